@@ -1,0 +1,74 @@
+"""The ``bioimp`` command line.
+
+Each sub-command is a thin shell over the public API: it parses arguments, calls the library and
+prints or writes what came back. Bad input ends with a one-line ``error: ...`` and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bioimp.errors import BioimpError
+
+# rad, added to the start pose to make the demo goal (a reach using every joint)
+DEMO_OFFSET = (0.4, 0.3, -0.3, 0.4, 0.5, -0.4, 0.6)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """Stage 1 end to end on the built-in Baxter arm: synthesise, fit, roll out, report."""
+    import jax
+    import numpy as np
+
+    from bioimp import demos, dmp, robots
+
+    model = robots.load(args.robot)
+    dt = float(model.opt.timestep)
+    start = np.asarray(model.key_qpos[0] if model.nkey else np.zeros(model.nq))
+    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    goal = np.clip(start + np.array(DEMO_OFFSET)[: model.nq], lo + 0.05, hi - 0.05)
+    demo = demos.reach_with_detour(start, goal, args.duration, dt, amplitude=0.15)
+    params = dmp.fit(demo, dt, n_basis=args.n_basis)
+    x, _ = jax.jit(dmp.rollout, static_argnums=1)(params, len(demo), dt)
+    err = np.asarray(x) - demo
+    names = robots.joint_names(model)
+    print(f"robot {args.robot}: {model.nq} joints, control rate {1 / dt:.0f} Hz")
+    print(
+        f"DMP fit to a {args.duration:.1f} s demonstration, {args.n_basis} basis functions per joint"
+    )
+    for j, name in enumerate(names):
+        print(f"  {name:>4}: RMSE {np.sqrt(np.mean(err[:, j] ** 2)):.2e} rad")
+    print(f"overall RMSE {np.sqrt(np.mean(err**2)):.2e} rad")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bioimp", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser(
+        "demo", help="fit a DMP to a synthetic demonstration and roll it out"
+    )
+    demo.add_argument(
+        "--robot", default="baxter_left", help="built-in robot or MJCF path"
+    )
+    demo.add_argument(
+        "--duration", type=float, default=3.0, help="demonstration length, s"
+    )
+    demo.add_argument(
+        "--n-basis", type=int, default=100, help="basis functions per joint"
+    )
+    demo.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except BioimpError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,397 @@
+"""Discrete Dynamical Movement Primitives, paper Eqs. 1-6 (stage 1: learning the motion).
+
+For each joint j, with one phase s shared by all joints (Eq. 3)::
+
+    tau * y_dot = k (g - x) - d y - k (g - x0) s + k f(s)      (Eq. 1)
+    tau * x_dot = y                                             (Eq. 2)
+    tau * s_dot = -alpha_s s,   s(0) = 1                        (Eq. 3)
+    f(s) = sum_i gamma_i psi_i(s) s / sum_i psi_i(s)            (Eq. 4)
+    psi_i(s) = exp(-h_i (s - c_i)^2)                            (Eq. 5)
+
+x is the joint angle (rad) and y = tau x_dot its scaled velocity; the reference velocity handed to the
+controller is x_dot = y / tau (rad/s). d = 2 sqrt(k) by default (critical damping, Sec. 3.1.1). Paper
+defaults (Sec. 4.1): tau = 1 s, alpha_s = 1, k = 100.
+
+Choices where the paper is silent, each tested in tests/test_dmp.py:
+
+- Basis centres (Sec. 3.1.1, "evenly distributed along the phase variable s"): by default evenly spaced
+  in s over [s(T), 1], where T is the demonstration's duration; ``centres="time"`` spaces them evenly in
+  time instead, c_i = s(t_i) with t_i evenly spaced over [0, T] (the movement_primitives convention).
+- Widths (Eq. 5): neighbouring basis functions cross at height ``overlap``:
+  h_i = -ln(overlap) / (c_{i+1} - c_i)^2, the last width equal to the one before it.
+- Target forcing term (Eq. 6, second step): Eq. 1 solved for f,
+  f_target = (tau^2 x_ddot - k (g - x) + d tau x_dot + k (g - x0) s) / k, with x_dot and x_ddot from
+  second-order central differences (numpy.gradient) where the caller does not supply them.
+- Regression (Eq. 6, third step): ``method="lwr"`` (default) is locally weighted regression, each gamma_i
+  minimising sum_t psi_i(s_t) (f_target,t - gamma_i s_t)^2 (Ijspeert et al. 2013, Eq. 2.14);
+  ``method="lstsq"`` solves the full linear least-squares problem of Eq. 6 on the normalised basis.
+- Integration: one step per control period. The phase is advanced exactly,
+  s <- s exp(-alpha_s dt / tau) (Eq. 3 is linear). Eqs. 1-2 are advanced by explicit Euler,
+  ``scheme="euler"`` (the default: all right-hand sides at the start of the step, which is what a
+  2000 Hz controller does), or by ``scheme="semi_implicit"`` (y first, then x with the new y, the
+  symplectic form most DMP codes use).
+- Goal and temporal scaling: a new goal g or tau is used as Eq. 1 states; the term -k (g - x0) s makes
+  the start free of jumps, and with g = x0 the movement is the forcing term alone (no division by
+  g - x0 anywhere, so start equal to goal is safe).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from bioimp.errors import BioimpError
+
+PAPER_TAU = 1.0  # s, Sec. 4.1
+PAPER_ALPHA_S = 1.0  # Sec. 4.1
+PAPER_K = 100.0  # Sec. 4.1
+DEFAULT_N_BASIS = 100
+DEFAULT_OVERLAP = 0.5
+
+SCHEMES = ("euler", "semi_implicit")
+CENTRES = ("phase", "time")
+METHODS = ("lwr", "lstsq")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DMPParams:
+    """A fitted DMP for n joints with N basis functions. Every field is an array leaf.
+
+    Attributes:
+      weights: (n, N) gamma_i of Eq. 4, per joint.
+      centres: (N,) c_i of Eq. 5, in phase units.
+      widths: (N,) h_i of Eq. 5.
+      x0: (n,) start angles, rad.
+      goal: (n,) goal angles g, rad.
+      k: (n,) spring constant of Eq. 1.
+      d: (n,) damping of Eq. 1.
+      alpha_s: () canonical-system constant of Eq. 3.
+      tau: () temporal constant of Eqs. 1-3, s.
+    """
+
+    weights: Float[Array, "n_joints n_basis"]
+    centres: Float[Array, " n_basis"]
+    widths: Float[Array, " n_basis"]
+    x0: Float[Array, " n_joints"]
+    goal: Float[Array, " n_joints"]
+    k: Float[Array, " n_joints"]
+    d: Float[Array, " n_joints"]
+    alpha_s: Float[Array, ""]
+    tau: Float[Array, ""]
+
+    @property
+    def n_joints(self) -> int:
+        return self.weights.shape[-2]
+
+    @property
+    def n_basis(self) -> int:
+        return self.weights.shape[-1]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DMPState:
+    """The integrated state: angle x (rad), scaled velocity y = tau x_dot (rad), phase s."""
+
+    x: Float[Array, " n_joints"]
+    y: Float[Array, " n_joints"]
+    s: Float[Array, ""]
+
+
+# ----------------------------------------------------------------------------------------------
+# Basis (Eqs. 4-5)
+
+
+def _basis_centres(n_basis, alpha_s, tau, duration, placement):
+    s_end = np.exp(-alpha_s * duration / tau)
+    if placement == "phase":
+        return np.linspace(1.0, s_end, n_basis)
+    return np.exp(-alpha_s * np.linspace(0.0, duration, n_basis) / tau)
+
+
+def _basis_widths(centres, overlap):
+    gaps = np.abs(np.diff(centres))
+    widths = -np.log(overlap) / gaps**2
+    return np.append(widths, widths[-1])
+
+
+def _normalised_basis(xp, centres, widths, s):
+    """psi_i(s) / sum_j psi_j(s), for s of any shape (...,) -> (..., N)."""
+    log_psi = -widths * (s[..., None] - centres) ** 2
+    # subtracting the largest exponent keeps the normalisation finite far from every centre
+    psi = xp.exp(log_psi - xp.max(log_psi, axis=-1, keepdims=True))
+    return psi / xp.sum(psi, axis=-1, keepdims=True)
+
+
+def forcing(params: DMPParams, s: Float[Array, ""]) -> Float[Array, " n_joints"]:
+    """f(s) of Eq. 4 for every joint."""
+    basis = _normalised_basis(jnp, params.centres, params.widths, s)
+    return params.weights @ basis * s
+
+
+# ----------------------------------------------------------------------------------------------
+# Fitting (Eq. 6)
+
+
+def _check_demo(demo, dt, name="demo"):
+    demo = np.asarray(demo, dtype=float)
+    if demo.ndim != 2:
+        raise BioimpError(
+            f"{name}: must be a 2-D array (T samples, n joints), got shape {demo.shape}"
+            + ("; for one joint pass demo[:, None]" if demo.ndim == 1 else "")
+        )
+    if demo.shape[0] < 3:
+        raise BioimpError(
+            f"{name}: needs at least 3 samples to differentiate, got {demo.shape[0]}"
+        )
+    if demo.shape[1] < 1:
+        raise BioimpError(f"{name}: has no joint columns")
+    if not np.all(np.isfinite(demo)):
+        rows = np.flatnonzero(~np.all(np.isfinite(demo), axis=1))
+        raise BioimpError(f"{name}: contains NaN or inf (first at sample {rows[0]})")
+    dt_arr = np.asarray(dt, dtype=float)
+    if dt_arr.ndim == 1:  # sample times
+        if dt_arr.shape[0] != demo.shape[0]:
+            raise BioimpError(
+                f"dt: {dt_arr.shape[0]} sample times given for a demo of {demo.shape[0]} samples"
+            )
+        steps = np.diff(dt_arr)
+        if np.any(steps <= 0) or not np.allclose(steps, steps[0], rtol=1e-6, atol=0):
+            raise BioimpError("dt: sample times must be increasing and evenly spaced")
+        dt_arr = steps[0]
+    elif dt_arr.ndim != 0:
+        raise BioimpError(
+            f"dt: must be a scalar period in s or a 1-D array of times, got {dt_arr.shape}"
+        )
+    dt = float(dt_arr)
+    if not np.isfinite(dt) or dt <= 0:
+        raise BioimpError(f"dt: must be a positive sample period in s, got {dt}")
+    return demo, dt
+
+
+def _check_derivative(value, demo, name):
+    if value is None:
+        return None
+    value = np.asarray(value, dtype=float)
+    if value.shape != demo.shape:
+        raise BioimpError(
+            f"{name}: shape {value.shape} does not match demo shape {demo.shape}"
+        )
+    if not np.all(np.isfinite(value)):
+        raise BioimpError(f"{name}: contains NaN or inf")
+    return value
+
+
+def _choice(name, value, allowed):
+    if value not in allowed:
+        raise BioimpError(
+            f"{name}: {value!r} is not one of {', '.join(map(repr, allowed))}"
+        )
+
+
+def _positive(name, value):
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise BioimpError(f"{name}: must be positive and finite, got {value!r}")
+    return arr
+
+
+def fit(
+    demo,
+    dt,
+    *,
+    n_basis: int = DEFAULT_N_BASIS,
+    k=PAPER_K,
+    d=None,
+    alpha_s: float = PAPER_ALPHA_S,
+    tau: float = PAPER_TAU,
+    centres: Literal["phase", "time"] = "phase",
+    overlap: float = DEFAULT_OVERLAP,
+    method: Literal["lwr", "lstsq"] = "lwr",
+    regularization: float = 0.0,
+    velocities=None,
+    accelerations=None,
+) -> DMPParams:
+    """Fit a DMP to one demonstration by the three steps of Sec. 3.1.2 (Eq. 6).
+
+    Args:
+      demo: (T, n) joint angles in rad, sampled every ``dt``.
+      dt: sample period in s, or the (T,) evenly spaced sample times.
+      n_basis: N, the number of Gaussian basis functions per joint.
+      k: spring constant of Eq. 1, a scalar or one per joint.
+      d: damping of Eq. 1; default 2 sqrt(k).
+      alpha_s: canonical-system constant of Eq. 3.
+      tau: temporal constant of Eqs. 1-3, s.
+      centres: ``"phase"`` (evenly in s, the paper's rule) or ``"time"`` (evenly in time).
+      overlap: height in (0, 1) at which neighbouring basis functions cross.
+      method: ``"lwr"`` (locally weighted regression) or ``"lstsq"`` (plain least squares).
+      regularization: ridge term added to the least-squares normal equations (``"lstsq"`` only).
+      velocities: optional (T, n) demo velocities, rad/s; numerical differentiation otherwise.
+      accelerations: optional (T, n) demo accelerations, rad/s^2.
+
+    Returns:
+      The fitted `DMPParams`, as arrays of JAX's default float type.
+
+    Raises:
+      BioimpError: a demo that is not 2-D, has fewer than 3 samples or non-finite values, a dt that
+        does not match it, or an option outside its allowed values.
+    """
+    demo, dt = _check_demo(demo, dt)
+    velocities = _check_derivative(velocities, demo, "velocities")
+    accelerations = _check_derivative(accelerations, demo, "accelerations")
+    _choice("centres", centres, CENTRES)
+    _choice("method", method, METHODS)
+    if int(n_basis) != n_basis or n_basis < 2:
+        raise BioimpError(f"n_basis: must be an integer >= 2, got {n_basis!r}")
+    if not 0.0 < overlap < 1.0:
+        raise BioimpError(f"overlap: must lie in (0, 1), got {overlap!r}")
+    if regularization < 0:
+        raise BioimpError(f"regularization: must be >= 0, got {regularization!r}")
+    n_samples, n_joints = demo.shape
+    k = np.broadcast_to(_positive("k", k), (n_joints,)).astype(float)
+    d = (
+        2.0 * np.sqrt(k)
+        if d is None
+        else np.broadcast_to(_positive("d", d), (n_joints,))
+    )
+    alpha_s, tau = float(_positive("alpha_s", alpha_s)), float(_positive("tau", tau))
+
+    # First step: the phase along the demonstration (Eq. 3, solved exactly).
+    times = dt * np.arange(n_samples)
+    s = np.exp(-alpha_s * times / tau)
+
+    # Second step: the target forcing term from Eq. 1.
+    xd = np.gradient(demo, dt, axis=0) if velocities is None else velocities
+    xdd = np.gradient(xd, dt, axis=0) if accelerations is None else accelerations
+    x0, goal = demo[0], demo[-1]
+    f_target = (
+        tau**2 * xdd - k * (goal - demo) + d * tau * xd + k * (goal - x0) * s[:, None]
+    ) / k
+
+    # Third step: regression of f_target on the basis.
+    c = _basis_centres(int(n_basis), alpha_s, tau, times[-1], centres)
+    h = _basis_widths(c, overlap)
+    basis = _normalised_basis(np, c, h, s)  # (T, N), normalised psi
+    if method == "lwr":
+        # each gamma_i is its own weighted fit, with psi_i as the sample weights (Ijspeert et al.)
+        psi = np.exp(-h * (s[:, None] - c) ** 2)
+        numer = (psi * s[:, None]).T @ f_target  # (N, n)
+        denom = (psi * s[:, None] ** 2).sum(axis=0)[:, None]
+        weights = (numer / np.maximum(denom, 1e-300)).T
+    else:
+        design = basis * s[:, None]
+        gram = design.T @ design + regularization * np.eye(design.shape[1])
+        weights = np.linalg.lstsq(gram, design.T @ f_target, rcond=None)[0].T
+
+    as_jax = lambda a: jnp.asarray(a, dtype=jnp.result_type(float))
+    return DMPParams(
+        weights=as_jax(weights),
+        centres=as_jax(c),
+        widths=as_jax(h),
+        x0=as_jax(x0),
+        goal=as_jax(goal),
+        k=as_jax(k),
+        d=as_jax(d),
+        alpha_s=as_jax(alpha_s),
+        tau=as_jax(tau),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Integration (Eqs. 1-3)
+
+
+def initial_state(params: DMPParams, x0=None) -> DMPState:
+    """Rest at ``x0`` (default: the demonstration's start) with phase 1."""
+    x = params.x0 if x0 is None else jnp.asarray(x0, params.x0.dtype)
+    return DMPState(x=x, y=jnp.zeros_like(x), s=jnp.ones((), x.dtype))
+
+
+def step(
+    params: DMPParams,
+    state: DMPState,
+    dt,
+    *,
+    scheme: Literal["euler", "semi_implicit"] = "euler",
+) -> DMPState:
+    """Advance the DMP by one control period ``dt`` (s). Pure and jittable.
+
+    The start ``params.x0``, goal ``params.goal`` and ``params.tau`` are read from ``params``, so a
+    goal change or a temporal scaling is `dataclasses.replace` on the params (see `rollout`).
+    """
+    tau = params.tau
+    spring = params.k * (params.goal - state.x)
+    y_dot = (
+        spring
+        - params.d * state.y
+        - params.k * (params.goal - params.x0) * state.s
+        + params.k * forcing(params, state.s)
+    ) / tau
+    y_new = state.y + dt * y_dot
+    y_for_x = state.y if scheme == "euler" else y_new
+    x_new = state.x + dt * y_for_x / tau
+    s_new = state.s * jnp.exp(-params.alpha_s * dt / tau)
+    return DMPState(x=x_new, y=y_new, s=s_new)
+
+
+def velocity(params: DMPParams, state: DMPState) -> Float[Array, " n_joints"]:
+    """The reference joint velocity x_dot = y / tau (Eq. 2), rad/s."""
+    return state.y / params.tau
+
+
+def with_task(params: DMPParams, *, x0=None, goal=None, tau=None) -> DMPParams:
+    """The same movement with another start, goal and/or temporal constant (None keeps the fit's)."""
+    changes = {}
+    dtype = params.x0.dtype
+    if x0 is not None:
+        changes["x0"] = jnp.broadcast_to(jnp.asarray(x0, dtype), params.x0.shape)
+    if goal is not None:
+        changes["goal"] = jnp.broadcast_to(jnp.asarray(goal, dtype), params.goal.shape)
+    if tau is not None:
+        changes["tau"] = jnp.asarray(tau, dtype)
+    return dataclasses.replace(params, **changes)
+
+
+def rollout(
+    params: DMPParams,
+    n_steps: int,
+    dt,
+    x0=None,
+    goal=None,
+    tau=None,
+    *,
+    scheme: Literal["euler", "semi_implicit"] = "euler",
+):
+    """Integrate the DMP from rest for ``n_steps`` control periods. Pure, jittable and vmappable.
+
+    Args:
+      params: a fitted DMP.
+      n_steps: number of samples returned (static under jit).
+      dt: control period, s.
+      x0, goal, tau: optional new start (n,), goal (n,) and temporal constant; these may be traced,
+        so ``jax.vmap`` over a batch of goals or taus works.
+      scheme: ``"euler"`` or ``"semi_implicit"`` (see the module docstring).
+
+    Returns:
+      ``(x, x_dot)``: reference angles (rad) and velocities (rad/s), each (n_steps, n), sample i at
+      time i * dt; sample 0 is the start at rest.
+    """
+    if scheme not in SCHEMES:  # a Python-level check: scheme is static
+        raise BioimpError(
+            f"scheme: {scheme!r} is not one of {', '.join(map(repr, SCHEMES))}"
+        )
+    params = with_task(params, x0=x0, goal=goal, tau=tau)
+    state = initial_state(params)
+
+    def body(state, _):
+        out = (state.x, velocity(params, state))
+        return step(params, state, dt, scheme=scheme), out
+
+    _, (x, xd) = jax.lax.scan(body, state, None, length=int(n_steps))
+    return x, xd

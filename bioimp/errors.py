@@ -1,0 +1,8 @@
+"""The one exception type bioimp raises for bad user input.
+
+Every message names the offending field and what is allowed, so that the CLI can print it as is.
+"""
+
+
+class BioimpError(ValueError):
+    """Bad input to a bioimp function or command: a field, its value and what is allowed."""

@@ -1,0 +1,27 @@
+"""Test set-up: bioimp is imported first so that its XLA flags are in place before JAX starts."""
+
+import numpy as np
+import pytest
+
+import bioimp
+
+DT = 0.0005  # s, the paper's 2000 Hz control rate (Sec. 4)
+NEUTRAL = np.array(
+    [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]
+)  # rad, baxter_interface neutral
+REACH = np.array(
+    [0.6, 0.3, -0.4, 0.5, 0.3, -0.4, 0.8]
+)  # rad, a reach that moves every joint
+
+
+@pytest.fixture(scope="session")
+def baxter():
+    return bioimp.robots.load("baxter_left")
+
+
+@pytest.fixture(scope="session")
+def smooth_demo():
+    """Minimum-jerk reach plus a sine detour, 7 joints, 2000 Hz, 3 s (the issue's test movement)."""
+    return bioimp.demos.reach_with_detour(
+        NEUTRAL, NEUTRAL + REACH, 3.0, DT, amplitude=0.2
+    )
