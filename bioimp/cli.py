@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bioimp import __version__
 from bioimp.errors import BioimpError
 
 # rad, added to the start pose to make the demo goal (a reach using every joint)
@@ -20,7 +21,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    from bioimp import demos, dmp, robots
+    from bioimp import adaptation, demos, dmp, robots, sim
 
     model = robots.load(args.robot)
     dt = float(model.opt.timestep)
@@ -39,11 +40,44 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     for j, name in enumerate(names):
         print(f"  {name:>4}: RMSE {np.sqrt(np.mean(err[:, j] ** 2)):.2e} rad")
     print(f"overall RMSE {np.sqrt(np.mean(err**2)):.2e} rad")
+
+    gains = adaptation.paper("pouring")
+    result = sim.simulate(model, params, gains, n_steps=len(demo), backend=args.backend)
+    m = {k: np.asarray(v) for k, v in result.metrics.items()}
+    print(
+        f"closed loop, pouring gains (Sec. 4.1), backend {result.backend} on {result.device}: "
+        f"tracking RMSE {m['rmse']:.3e} rad, max |e| {m['max_abs_error']:.3e} rad, "
+        f"effort {m['effort']:.3g} (N m)^2, diverged {bool(m['diverged'])}"
+    )
+    print(
+        "  final stiffness (N m/rad): "
+        + " ".join(f"{k:.1f}" for k in m["stiffness_final"])
+    )
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from bioimp import bench
+
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    unknown = sorted(set(backends) - set(bench.BENCH_BACKENDS))
+    if unknown:
+        raise BioimpError(
+            f"--backends: unknown {unknown}; choose from {', '.join(bench.BENCH_BACKENDS)}"
+        )
+    if args.batch < 1 or args.steps < 1:
+        raise BioimpError("--batch and --steps: must be positive integers")
+    result = bench.run(batch=args.batch, steps=args.steps, backends=backends)
+    print(bench.table(result))
+    if args.json:
+        bench.write_json(result, args.json)
+        print(f"wrote {args.json}")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bioimp", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"bioimp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
         "demo", help="fit a DMP to a synthetic demonstration and roll it out"
@@ -57,7 +91,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--n-basis", type=int, default=100, help="basis functions per joint"
     )
+    demo.add_argument(
+        "--backend",
+        choices=("mjx", "mujoco"),
+        default=None,
+        help="physics backend (default: mjx with a GPU, else mujoco)",
+    )
     demo.set_defaults(func=_cmd_demo)
+    bench = sub.add_parser("bench", help="controller-steps per second on each backend")
+    bench.add_argument("--batch", type=int, default=64, help="gain configurations")
+    bench.add_argument(
+        "--steps", type=int, default=2000, help="control steps (2000 = 1 s)"
+    )
+    bench.add_argument(
+        "--backends",
+        default="mjx,mujoco,naive",
+        help="comma-separated: mjx, mujoco, naive",
+    )
+    bench.add_argument(
+        "--json", default=None, help="also write the results to this JSON file"
+    )
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

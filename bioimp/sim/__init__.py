@@ -1,0 +1,204 @@
+"""The closed loop (paper Sec. 3.2-3.3, Fig. 2): reference -> adaptation law -> torque -> physics.
+
+Per control step: the reference x_r, x_r_dot (a DMP rolled out inside the loop, or an explicit
+trajectory), the errors e, e_dot (Eqs. 10-11), the law's new K and u and the torque tau_c = u + v
+(Eqs. 8-9, 14, 18, 22, 25, 26), the total torque = dynamics compensation + tau_c clipped to the
+motors' limits, an optional external wrench at the end effector (the J^T F of Eq. 7), and one
+physics step at the model's timestep. Metrics accumulate in the loop (`bioimp.metrics`).
+
+Two backends sit behind `simulate`:
+
+- ``"mjx"``: MuJoCo MJX, the whole run one `lax.scan`, vmapped over the gains, compiled once per
+  (model, options, batch shape); differentiable (``jax.grad`` through `simulate` works).
+- ``"mujoco"``: the MuJoCo C engine through `mujoco.batch`, multi-threaded, float64; the default
+  when JAX sees no accelerator, and the oracle for the MJX path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import weakref
+from typing import Literal
+
+import jax
+import mujoco
+import numpy as np
+
+from bioimp import adaptation, dmp
+from bioimp.errors import BioimpError
+from bioimp.sim import mjx_backend, mujoco_backend
+from bioimp.sim._control import (
+    COMPENSATIONS,
+    DEFAULT_MAX_QVEL,
+    JOINT_LIMITS,
+    TRACE_FIELDS,
+    SimOptions,
+    check_dmp_reference,
+    explicit_reference,
+    external_force,
+)
+
+BACKENDS = ("mjx", "mujoco")
+__all__ = [
+    "BACKENDS",
+    "COMPENSATIONS",
+    "JOINT_LIMITS",
+    "TRACE_FIELDS",
+    "SimOptions",
+    "SimResult",
+    "default_backend",
+    "simulate",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class SimResult:
+    """What a run returns.
+
+    Attributes:
+      metrics: name -> array of shape ``batch`` (or ``batch + (n_joints,)`` for per-joint ones); see
+        `bioimp.metrics`. JAX arrays from the MJX backend (so they can be differentiated), numpy
+        from the C backend.
+      traces: None, or name -> ``batch + (n_steps / trace_every, n_joints)`` arrays (`TRACE_FIELDS`)
+        sampled at t = i * trace_every * dt: the compliant profile Omega of Eq. 15.
+      backend: the backend that ran.
+      device: where it ran, e.g. ``"cpu:cpu"`` or ``"gpu:NVIDIA H100 80GB HBM3"``.
+      dt: the control period, s.
+    """
+
+    metrics: dict
+    traces: dict | None
+    backend: str
+    device: str
+    dt: float
+
+
+def default_backend() -> str:
+    """``"mjx"`` when JAX has an accelerator, else ``"mujoco"`` (the C engine is faster on CPUs)."""
+    return "mjx" if jax.default_backend() != "cpu" else "mujoco"
+
+
+_PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# the C backend's reference, rolled out once per (n_steps, scheme) shape, not once per call
+_dmp_rollout = jax.jit(dmp.rollout, static_argnums=1, static_argnames="scheme")
+
+
+def _plant_and_cache(model, joint_limits):
+    """The MJX plant of a model and its cache of compiled runs, built once per model object."""
+    plants = _PLANTS.setdefault(model, {})
+    if joint_limits not in plants:
+        plants[joint_limits] = (mjx_backend.Plant(model, joint_limits), {})
+    return plants[joint_limits]
+
+
+def _check_gains(gains, n_joints):
+    if not isinstance(gains, adaptation.Gains):
+        raise BioimpError(
+            "gains: must be a bioimp.adaptation.Gains (see adaptation.make)"
+        )
+    if gains.n_joints != n_joints:
+        raise BioimpError(
+            f"gains: built for {gains.n_joints} joints but the model has {n_joints}"
+        )
+
+
+def simulate(
+    model: mujoco.MjModel,
+    reference,
+    gains: adaptation.Gains,
+    *,
+    n_steps: int | None = None,
+    backend: Literal["mjx", "mujoco"] | None = None,
+    compensation: str = "bias",
+    law: str = "biomimetic",
+    force=None,
+    trace_every: int | None = None,
+    max_qvel: float = DEFAULT_MAX_QVEL,
+    dmp_scheme: str = "euler",
+    joint_limits: str = "off",
+    nthread: int = 0,
+) -> SimResult:
+    """Run the closed loop for one configuration or a batch of them.
+
+    Args:
+      model: the robot (`bioimp.robots.load`); its timestep is the control period.
+      reference: a fitted `bioimp.dmp.DMPParams`, a (T, n) angle trajectory (rad), a pair
+        (angles, velocities), or a (n,) fixed posture with zero velocity.
+      gains: `bioimp.adaptation.Gains`; leading batch axes run as one compiled, vmapped call.
+      n_steps: control steps; default: the explicit reference's length (required for DMPs and
+        postures).
+      backend: ``"mjx"`` or ``"mujoco"``; default `default_backend()`.
+      compensation: ``"bias"`` (default), ``"gravity"`` or ``"none"``.
+      law: ``"biomimetic"`` (default, Eqs. 22, 25, 26) or ``"original"`` (Eqs. 22-23).
+      force: optional (n_steps, 3) force or (n_steps, 6) wrench (N, N m), world frame, at the
+        end-effector site.
+      trace_every: record traces every this many steps (a divisor of n_steps); None for none.
+      max_qvel: |q_dot| (rad/s) beyond which a run is flagged ``diverged``.
+      dmp_scheme: the DMP reference's integration scheme.
+      joint_limits: ``"off"`` (default; differentiable, the ``out_of_range`` metric flags runs that
+        leave the joints' range) or ``"on"`` (MuJoCo's joint-limit constraints; see `SimOptions`).
+      nthread: C backend threads (0: all CPUs).
+
+    Returns:
+      A `SimResult`.
+
+    Raises:
+      BioimpError: a reference, gains or force that do not fit the model, or a bad option.
+    """
+    backend = default_backend() if backend is None else backend
+    if backend not in BACKENDS:
+        raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    n = model.nu
+    _check_gains(gains, n)
+    dt = float(model.opt.timestep)
+    if isinstance(reference, dmp.DMPParams):
+        check_dmp_reference(reference, n)
+        if n_steps is None:
+            raise BioimpError("n_steps: required with a DMP reference")
+        ref = reference
+    else:
+        ref = explicit_reference(reference, n, n_steps, dt)
+        n_steps = len(ref[0])
+    opts = SimOptions(
+        n_steps=int(n_steps),
+        compensation=compensation,
+        law=law,
+        trace_every=trace_every,
+        max_qvel=float(max_qvel),
+        dmp_scheme=dmp_scheme,
+        joint_limits=joint_limits,
+    )
+    wrench = external_force(force, opts.n_steps)
+    if backend == "mjx":
+        return _simulate_mjx(model, opts, gains, ref, wrench, dt)
+    return _simulate_mujoco(model, opts, gains, ref, wrench, dt, nthread)
+
+
+def _simulate_mjx(model, opts, gains, ref, wrench, dt):
+    plant, compiled = _plant_and_cache(model, opts.joint_limits)
+    batch_ndim = len(gains.batch_shape)
+    key = (opts, batch_ndim, isinstance(ref, dmp.DMPParams), wrench is None)
+    if key not in compiled:
+        compiled[key] = jax.jit(mjx_backend.batched(plant, opts, batch_ndim))
+    if not isinstance(ref, dmp.DMPParams):
+        ref = tuple(jax.numpy.asarray(a, gains.alpha.dtype) for a in ref)
+    force = None if wrench is None else jax.numpy.asarray(wrench, gains.alpha.dtype)
+    metrics, traces = compiled[key](gains, ref, force)
+    return SimResult(metrics, traces, "mjx", mjx_backend.device_name(), dt)
+
+
+def _simulate_mujoco(model, opts, gains, ref, wrench, dt, nthread):
+    if isinstance(ref, dmp.DMPParams):
+        x_r, x_r_dot = _dmp_rollout(ref, opts.n_steps, dt, scheme=opts.dmp_scheme)
+        ref = (np.asarray(x_r, np.float64), np.asarray(x_r_dot, np.float64))
+    batch_shape = gains.batch_shape
+    flat = jax.tree_util.tree_map(
+        lambda a: np.asarray(a).reshape((-1,) + np.shape(a)[len(batch_shape) :]), gains
+    )
+    metrics, traces = mujoco_backend.rollout(
+        model, opts, flat, ref[0], ref[1], wrench, nthread=nthread
+    )
+    unflat = lambda a: a.reshape(batch_shape + a.shape[1:])
+    metrics = {k: unflat(v) for k, v in metrics.items()}
+    traces = None if traces is None else {k: unflat(v) for k, v in traces.items()}
+    return SimResult(metrics, traces, "mujoco", "cpu:mujoco-c", dt)

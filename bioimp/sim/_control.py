@@ -1,0 +1,194 @@
+"""What both physics backends share: options, the reference, and one controller evaluation.
+
+The controller of a step (paper Eqs. 7-11 and the law of `bioimp.adaptation`) is written once,
+against an array namespace, and called by the MJX scan body and by the MuJoCo C loop alike.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+
+from bioimp import adaptation
+from bioimp.dmp import DMPParams
+from bioimp.errors import BioimpError
+
+COMPENSATIONS = ("bias", "gravity", "none")
+JOINT_LIMITS = ("off", "on")
+DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
+
+
+@dataclasses.dataclass(frozen=True)
+class SimOptions:
+    """Static settings of a closed-loop run (hashable: one compilation per distinct value).
+
+    Attributes:
+      n_steps: control steps (= physics steps; the model's timestep is the control period).
+      compensation: dynamics compensation added to tau_c: ``"bias"`` (MuJoCo's qfrc_bias, gravity +
+        Coriolis/centrifugal at the current state; the default, as the paper assumes the arm
+        dynamics known, Sec. 3.2), ``"gravity"`` (gravity only) or ``"none"``.
+      law: ``"biomimetic"`` or ``"original"`` (`bioimp.adaptation`).
+      trace_every: record the compliant profile (Eq. 15) every this many steps; None for no traces.
+      max_qvel: |q_dot| bound, rad/s, beyond which a run counts as diverged.
+      dmp_scheme: integration scheme of a DMP reference (`bioimp.dmp.step`).
+      joint_limits: ``"off"`` (default) simulates without the model's joint-limit constraints and
+        flags any run whose joints leave their range (metric ``out_of_range``); ``"on"`` keeps them,
+        so MJX runs MuJoCo's iterative constraint solver, whose while-loop `jax.grad` cannot
+        differentiate. The paper's movements stay inside the limits, where both agree exactly.
+    """
+
+    n_steps: int
+    compensation: str = "bias"
+    law: str = "biomimetic"
+    trace_every: int | None = None
+    max_qvel: float = DEFAULT_MAX_QVEL
+    dmp_scheme: str = "euler"
+    joint_limits: str = "off"
+
+    def __post_init__(self):
+        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
+            raise BioimpError(
+                f"n_steps: must be a positive integer, got {self.n_steps!r}"
+            )
+        if self.compensation not in COMPENSATIONS:
+            raise BioimpError(
+                f"compensation: {self.compensation!r} is not one of {', '.join(COMPENSATIONS)}"
+            )
+        if self.law not in adaptation.LAWS:
+            raise BioimpError(
+                f"law: {self.law!r} is not one of {', '.join(adaptation.LAWS)}"
+            )
+        if self.trace_every is not None:
+            every = self.trace_every
+            if int(every) != every or every < 1 or self.n_steps % every:
+                raise BioimpError(
+                    f"trace_every: must be a positive divisor of n_steps={self.n_steps}, "
+                    f"got {every!r}"
+                )
+        if self.joint_limits not in JOINT_LIMITS:
+            raise BioimpError(
+                f"joint_limits: {self.joint_limits!r} is not one of {', '.join(JOINT_LIMITS)}"
+            )
+        if not self.max_qvel > 0:
+            raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")
+
+
+TRACE_FIELDS = ("q", "q_dot", "x_r", "x_r_dot", "k", "u", "tau_c", "tau")
+
+
+def physics_model(model, joint_limits: str):
+    """The model the physics runs: a copy without joint-limit constraints for ``"off"``."""
+    if joint_limits == "on" or not model.jnt_limited.any():
+        return model
+    free = copy.deepcopy(model)
+    free.jnt_limited[:] = 0
+    return free
+
+
+def joint_range(model) -> np.ndarray:
+    """(n, 2) joint range in rad, +-inf for unlimited joints."""
+    rng = np.array(model.jnt_range, dtype=float)
+    rng[~np.asarray(model.jnt_limited, bool)] = (-np.inf, np.inf)
+    return rng
+
+
+def explicit_reference(reference, n_joints: int, n_steps: int | None, dt: float):
+    """Angles and velocities (n_steps, n) from an explicit reference.
+
+    ``reference`` is a (n,) fixed posture (zero velocity, as in the sawing task, Sec. 4.3), a (T, n)
+    array of angles (velocities by central differences), or a pair (angles, velocities).
+    """
+    if isinstance(reference, tuple):
+        if len(reference) != 2:
+            raise BioimpError("reference: a tuple must be (angles, velocities)")
+        x = np.asarray(reference[0], float)
+        xd = np.asarray(reference[1], float)
+        if xd.shape != x.shape:
+            raise BioimpError(
+                f"reference: velocities shape {xd.shape} does not match angles {x.shape}"
+            )
+    else:
+        x = np.asarray(reference, float)
+        xd = None
+    if x.ndim == 1:
+        x = x[None, :]
+        xd = np.zeros_like(x) if xd is None else xd.reshape(x.shape)
+        if n_steps is None:
+            raise BioimpError("n_steps: required with a fixed-posture reference")
+        x, xd = np.repeat(x, n_steps, axis=0), np.repeat(xd, n_steps, axis=0)
+    if x.ndim != 2:
+        raise BioimpError(
+            f"reference: must be (n,) or (T, n) joint angles, got shape {x.shape}"
+        )
+    if x.shape[1] != n_joints:
+        raise BioimpError(
+            f"reference: has {x.shape[1]} joints but the model has {n_joints}"
+        )
+    if not (np.all(np.isfinite(x)) and (xd is None or np.all(np.isfinite(xd)))):
+        raise BioimpError("reference: contains NaN or inf")
+    if xd is None:
+        if len(x) < 2:
+            raise BioimpError("reference: needs at least 2 samples to differentiate")
+        xd = np.gradient(x, dt, axis=0)
+    n_steps = len(x) if n_steps is None else n_steps
+    if n_steps > len(x):
+        raise BioimpError(
+            f"n_steps: {n_steps} is longer than the reference ({len(x)} samples)"
+        )
+    return x[:n_steps], xd[:n_steps]
+
+
+def check_dmp_reference(params: DMPParams, n_joints: int) -> None:
+    if params.n_joints != n_joints:
+        raise BioimpError(
+            f"reference: the DMP has {params.n_joints} joints but the model has {n_joints}"
+        )
+
+
+def external_force(force, n_steps: int):
+    """(n_steps, 6) world-frame wrench [force N, torque N m] at the end effector, or None."""
+    if force is None:
+        return None
+    f = np.asarray(force, float)
+    if f.ndim != 2 or f.shape[1] not in (3, 6):
+        raise BioimpError(
+            f"force: must be (T, 3) forces or (T, 6) wrenches in the world frame, got {f.shape}"
+        )
+    if len(f) < n_steps:
+        raise BioimpError(f"force: has {len(f)} samples but n_steps is {n_steps}")
+    if not np.all(np.isfinite(f)):
+        raise BioimpError("force: contains NaN or inf")
+    if f.shape[1] == 3:
+        f = np.concatenate([f, np.zeros_like(f)], axis=1)
+    return f[:n_steps]
+
+
+def wrench_at_site(wrench, site_pos, body_com, xp):
+    """xfrc_applied row for a wrench acting at ``site_pos``: MuJoCo applies it at the body's COM.
+
+    The force f at point p is the force f with the torque (p - com) x f at the COM (Eq. 7's J^T F).
+    """
+    torque = wrench[..., 3:] + xp.cross(site_pos - body_com, wrench[..., :3])
+    f = xp.broadcast_to(wrench[..., :3], torque.shape)
+    return xp.concatenate([f, torque], axis=-1)
+
+
+def control(
+    gains, adapt_state, q, q_dot, x_r, x_r_dot, compensation_torque, limits, law, xp
+):
+    """One controller evaluation: errors, the law, the total torque.
+
+    Returns:
+      ``(adapt_state, tau_c, v, e, tau)``: the adapted state, the controller torque u + v (Eq. 8),
+      its feedback part v (Eq. 9), the angle error e (Eq. 10) and the torque sent to the motors,
+      compensation + tau_c clipped to the actuator limits (N m).
+    """
+    e = x_r - q
+    e_dot = x_r_dot - q_dot
+    adapt_state, tau_c, v = adaptation.update(
+        gains, adapt_state, e, e_dot, law=law, xp=xp
+    )
+    tau = xp.clip(compensation_torque + tau_c, limits[:, 0], limits[:, 1])
+    return adapt_state, tau_c, v, e, tau

@@ -1,0 +1,212 @@
+"""The MJX backend: DMP step, adaptation law and physics step fused in one `lax.scan` body.
+
+This is the differentiable path: `rollout` is a pure function of (gains, reference, force), so
+`jax.vmap`, `jax.jit` and `jax.grad` apply to it. The physics step is MuJoCo's ``mj_step`` split as
+``mj_step1``/``mj_step2`` are in C: position and velocity stages at the current state (so the
+controller sees the current ``qfrc_bias`` and end-effector pose), then the controls, then actuation,
+acceleration, constraint solve where the model has constraint rows, and the Euler integrator with
+implicit joint damping -- the same sequence the C backend runs, which keeps the two comparable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional warp backend is absent;
+# keep that out of the output of every program that imports bioimp
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+
+from bioimp import adaptation, dmp, metrics, robots
+from bioimp.errors import BioimpError
+from bioimp.sim._control import (
+    SimOptions,
+    control,
+    joint_range,
+    physics_model,
+    wrench_at_site,
+)
+
+
+def _gravity_torque(mx, d):
+    """Gravity alone: the bias force at the current pose with zero velocity."""
+    still = mjx.com_vel(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
+    return mjx.rne(mx, still).qfrc_bias
+
+
+def _physics_step(mx, d, ctrl, xfrc, has_constraints):
+    d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    d = mjx.fwd_actuation(mx, d)
+    d = mjx.fwd_acceleration(mx, d)
+    d = mjx.solve(mx, d) if has_constraints else d.replace(qacc=d.qacc_smooth)
+    return mjx.euler(mx, d)
+
+
+class Plant:
+    """A model prepared for MJX: the device model, its initial data and the static facts."""
+
+    def __init__(self, model: mujoco.MjModel, joint_limits: str = "off"):
+        if model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+            raise BioimpError(
+                "model.opt.integrator: the MJX backend runs the Euler integrator; set "
+                'integrator="Euler" in the MJCF <option> (the C backend runs any)'
+            )
+        self.q_range = joint_range(model)
+        model = physics_model(model, joint_limits)
+        self.model = model
+        self.mx = mjx.put_model(model)
+        self.limits = robots.torque_limits(model)
+        self.site = robots.end_effector_site(model)
+        self.body = None if self.site is None else int(model.site_bodyid[self.site])
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        self.d0 = mjx.put_data(model, data)
+        # MJX sizes its constraint rows statically (every limited joint has one, active or not)
+        self.has_constraints = self.d0._impl.efc_J.size > 0
+
+
+def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
+    """One closed-loop run from rest at the reference's start. Pure; vmap it over ``gains``.
+
+    Args:
+      plant: the prepared model.
+      opts: static options.
+      gains: `bioimp.adaptation.Gains` without a batch prefix.
+      reference: a `bioimp.dmp.DMPParams` (rolled out inside the scan) or a pair (x_r, x_r_dot) of
+        (n_steps, n) arrays.
+      force: None or (n_steps, 6) world-frame wrench at the end-effector site.
+
+    Returns:
+      ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
+      a dict of (n_steps / trace_every, n) arrays named as `TRACE_FIELDS` (else None).
+    """
+    mx, limits = plant.mx, jnp.asarray(plant.limits, gains.alpha.dtype)
+    q_range = jnp.asarray(plant.q_range, gains.alpha.dtype)
+    use_dmp = isinstance(reference, dmp.DMPParams)
+    dtype = gains.alpha.dtype
+    if use_dmp:
+        ref_state = dmp.initial_state(reference)
+        q0 = reference.x0
+        xs = {}
+    else:
+        ref_state = None
+        q0 = reference[0][0]
+        xs = {
+            "x_r": jnp.asarray(reference[0], dtype),
+            "x_r_dot": jnp.asarray(reference[1], dtype),
+        }
+    if force is not None:
+        if plant.site is None:
+            raise BioimpError("force: the model has no site to apply it at")
+        xs["force"] = jnp.asarray(force, dtype)
+    d = plant.d0.replace(qpos=jnp.asarray(q0, plant.d0.qpos.dtype))
+    carry = (
+        d,
+        ref_state,
+        adaptation.initial_state(gains),
+        metrics.init(gains.alpha, jnp),
+    )
+
+    def step(carry, x):
+        d, ref_state, adapt, acc = carry
+        x = x or {}
+        d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
+        if use_dmp:
+            x_r, x_r_dot = ref_state.x, dmp.velocity(reference, ref_state)
+            ref_state = dmp.step(
+                reference, ref_state, mx.opt.timestep, scheme=opts.dmp_scheme
+            )
+        else:
+            x_r, x_r_dot = x["x_r"], x["x_r_dot"]
+        if opts.compensation == "bias":
+            comp = d.qfrc_bias
+        elif opts.compensation == "gravity":
+            comp = _gravity_torque(mx, d)
+        else:
+            comp = jnp.zeros_like(d.qfrc_bias)
+        q, q_dot = d.qpos, d.qvel
+        adapt, tau_c, v, e, tau = control(
+            gains, adapt, q, q_dot, x_r, x_r_dot, comp, limits, opts.law, jnp
+        )
+        xfrc = d.xfrc_applied
+        if "force" in x:
+            row = wrench_at_site(
+                x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
+            )
+            xfrc = xfrc.at[plant.body].set(row)
+        d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
+        acc = metrics.accumulate(
+            acc,
+            e=e,
+            tau_c=tau_c,
+            v=v,
+            u=adapt.u,
+            k=adapt.k,
+            q=d.qpos,
+            q_dot=d.qvel,
+            max_qvel=opts.max_qvel,
+            q_range=q_range,
+            xp=jnp,
+        )
+        record = dict(
+            q=q,
+            q_dot=q_dot,
+            x_r=x_r,
+            x_r_dot=x_r_dot,
+            k=adapt.k,
+            u=adapt.u,
+            tau_c=tau_c,
+            tau=tau,
+        )
+        return (d, ref_state, adapt, acc), record
+
+    if opts.trace_every is None:
+        carry, _ = jax.lax.scan(
+            lambda c, x: (step(c, x)[0], None), carry, xs or None, length=opts.n_steps
+        )
+        traces = None
+    else:
+        every = opts.trace_every
+        blocks = jax.tree_util.tree_map(
+            lambda a: a.reshape((-1, every) + a.shape[1:]), xs
+        )
+
+        def block(carry, xb):
+            first = jax.tree_util.tree_map(lambda a: a[0], xb)
+            rest = jax.tree_util.tree_map(lambda a: a[1:], xb)
+            carry, record = step(carry, first)
+            carry, _ = jax.lax.scan(
+                lambda c, x: (step(c, x)[0], None),
+                carry,
+                rest or None,
+                length=every - 1,
+            )
+            return carry, record
+
+        carry, traces = jax.lax.scan(
+            block, carry, blocks or None, length=opts.n_steps // every
+        )
+    return metrics.finalize(carry[3], jnp), traces
+
+
+def batched(plant: Plant, opts: SimOptions, batch_ndim: int):
+    """`rollout` vmapped over ``batch_ndim`` leading axes of the gains (reference, force shared)."""
+    fn = lambda gains, reference, force: rollout(plant, opts, gains, reference, force)
+    for _ in range(batch_ndim):
+        fn = jax.vmap(fn, in_axes=(0, None, None))
+    return fn
+
+
+def device_name() -> str:
+    dev = jax.devices()[0]
+    return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
+
+
+def to_numpy(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)

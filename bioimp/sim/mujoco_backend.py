@@ -1,0 +1,136 @@
+"""The MuJoCo C backend: `mujoco.batch.Batch` steps every configuration on a thread pool.
+
+For CPU-only users, and the oracle the MJX path is tested against. Each control step evaluates the
+same controller (`bioimp.sim._control.control`, the law of `bioimp.adaptation`) in numpy over the
+whole batch, writes the motor torques, and advances every simulation by one ``mj_step``, asking the
+batch for the position and velocity stages at the new state (as ``mj_step1`` would) so that the next
+controller evaluation sees the current ``qfrc_bias`` and end-effector pose. The arithmetic is
+float64 throughout.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from mujoco import batch as mj_batch
+
+from bioimp import adaptation, metrics, robots
+from bioimp.errors import BioimpError
+from bioimp.sim._control import (
+    TRACE_FIELDS,
+    SimOptions,
+    control,
+    joint_range,
+    physics_model,
+    wrench_at_site,
+)
+
+VEL_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)
+
+
+def rollout(
+    model: mujoco.MjModel,
+    opts: SimOptions,
+    gains: adaptation.Gains,
+    x_r: np.ndarray,
+    x_r_dot: np.ndarray,
+    force: np.ndarray | None = None,
+    nthread: int = 0,
+    progress=None,
+):
+    """Run a batch of configurations (the gains' single leading axis) against one reference.
+
+    Args:
+      model: the robot.
+      opts: static options (``opts.n_steps`` rows of ``x_r`` are used).
+      gains: `Gains` with shape (B,) scalars and (B, n) per-joint fields.
+      x_r, x_r_dot: (n_steps, n) reference angles (rad) and velocities (rad/s).
+      force: None or (n_steps, 6) world-frame wrench at the end-effector site.
+      nthread: threads for the batch (0: all CPUs).
+      progress: optional callable of the number of steps done, called now and then.
+
+    Returns:
+      ``(metrics, traces)`` as numpy arrays, with the layout of `bioimp.sim.mjx_backend.rollout`.
+    """
+    g = adaptation.Gains(
+        **{k: np.asarray(v, np.float64) for k, v in vars(gains).items()}
+    )
+    n_sim = g.batch_shape[0]
+    q_range = joint_range(model)
+    model = physics_model(model, opts.joint_limits)
+    sims = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
+    gravity = None
+    if opts.compensation == "gravity":
+        gravity = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
+    sims.reset()
+    sims.qpos[:] = x_r[0]
+    sims.qvel[:] = 0.0
+    sims.forward(stage=VEL_STAGE)
+    qpos, qvel, ctrl = sims.bind("qpos"), sims.bind("qvel"), sims.bind("ctrl")
+    bias = sims.bind("qfrc_bias")
+    site = robots.end_effector_site(model)
+    if force is not None:
+        if site is None:
+            raise BioimpError("force: the model has no site to apply it at")
+        body = int(model.site_bodyid[site])
+        xfrc = sims.bind("xfrc_applied")
+        site_xpos, xipos = sims.bind("site_xpos"), sims.bind("xipos")
+    limits = robots.torque_limits(model)
+    adapt = adaptation.AdaptState(k=g.k_init.copy(), u=g.u_init.copy())
+    acc = metrics.init(g.alpha, np)
+    every = opts.trace_every
+    records = {name: [] for name in TRACE_FIELDS} if every else None
+    for i in range(opts.n_steps):
+        q, q_dot = qpos.copy(), qvel.copy()
+        if opts.compensation == "bias":
+            comp = bias
+        elif opts.compensation == "gravity":
+            gravity.qpos[:] = q
+            gravity.qvel[:] = 0.0
+            gravity.forward(stage=VEL_STAGE)
+            comp = gravity.bind("qfrc_bias")
+        else:
+            comp = 0.0
+        adapt, tau_c, v, e, tau = control(
+            g, adapt, q, q_dot, x_r[i], x_r_dot[i], comp, limits, opts.law, np
+        )
+        ctrl[:] = tau
+        if force is not None:
+            xfrc[:, body] = wrench_at_site(
+                force[i], site_xpos[:, site], xipos[:, body], np
+            )
+        sims.step(stage=VEL_STAGE)
+        acc = metrics.accumulate(
+            acc,
+            e=e,
+            tau_c=tau_c,
+            v=v,
+            u=adapt.u,
+            k=adapt.k,
+            q=qpos,
+            q_dot=qvel,
+            max_qvel=opts.max_qvel,
+            q_range=q_range,
+            xp=np,
+        )
+        if every and i % every == 0:
+            step_values = dict(
+                q=q,
+                q_dot=q_dot,
+                x_r=np.broadcast_to(x_r[i], q.shape),
+                x_r_dot=np.broadcast_to(x_r_dot[i], q.shape),
+                k=adapt.k,
+                u=adapt.u,
+                tau_c=tau_c,
+                tau=tau,
+            )
+            for name in TRACE_FIELDS:
+                records[name].append(np.array(step_values[name]))
+        if progress is not None and (i + 1) % 500 == 0:
+            progress(i + 1)
+    traces = (
+        None
+        if records is None
+        else {k: np.stack(v, axis=1) for k, v in records.items()}
+    )
+    return metrics.finalize(acc, np), traces

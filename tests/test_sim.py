@@ -1,0 +1,332 @@
+"""The closed loop on both backends: MJX against the MuJoCo C oracle, the law in a divergent field,
+the paper's gain sets, compilation, transforms, gradients and bad input."""
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import bioimp
+from bioimp import adaptation, demos, dmp
+from bioimp.errors import BioimpError
+from bioimp.sim import mjx_backend
+
+from .conftest import DT, NEUTRAL, REACH
+
+ONE_SECOND = 2000  # control steps at 2000 Hz
+# MJX runs float32, the C backend float64; over 1 s the metrics agree to better than this.
+PARITY_RTOL_F32 = 1e-3
+PARITY_RTOL_F64 = 1e-6
+
+
+@pytest.fixture(scope="module")
+def reach_dmp():
+    demo = demos.reach_with_detour(NEUTRAL, NEUTRAL + REACH, 1.5, DT, amplitude=0.2)
+    return dmp.fit(demo, DT)
+
+
+def _random_gains(n, seed=0, dtype=None):
+    """The pouring gains (Sec. 4.1) first, then random ones around the paper's ranges."""
+    rng = np.random.default_rng(seed)
+    pour = adaptation.PAPER_GAINS["pouring"]
+    b = n - 1
+    return adaptation.make(
+        7,
+        pi=np.r_[pour["pi"], rng.uniform(0.8, 1.5, b)],
+        delta=np.r_[pour["delta"], rng.uniform(0.005, 0.012, b)],
+        alpha=np.r_[[pour["alpha"]], rng.uniform(2, 8, (b, 7))],
+        beta=np.r_[[pour["beta"]], rng.uniform(0.2, 5, (b, 7))],
+        a=np.r_[pour["a"], rng.uniform(0.05, 0.8, b)],
+        b=np.r_[pour["b"], rng.uniform(8, 12, b)],
+        k_min=np.r_[pour["k_min"], rng.uniform(2, 15, b)][:, None],
+        k_max=200.0,
+        dtype=dtype,
+    )
+
+
+def _assert_metrics_close(a, b, rtol):
+    assert a.keys() == b.keys()
+    for name in a:
+        x, y = np.asarray(a[name], float), np.asarray(b[name], float)
+        np.testing.assert_allclose(
+            x, y, rtol=rtol, atol=rtol * np.abs(y).max(), err_msg=name
+        )
+
+
+def _saw_force(n_steps, amplitude=20.0, hz=0.5):
+    t = DT * np.arange(n_steps)
+    f = np.zeros((n_steps, 3))
+    f[:, 0] = amplitude * np.sin(2 * np.pi * hz * t)  # push-pull along the world x axis
+    return f
+
+
+def test_parity_mjx_vs_c(baxter, reach_dmp):
+    gains = _random_gains(6)
+    kwargs = dict(n_steps=ONE_SECOND, force=_saw_force(ONE_SECOND), trace_every=100)
+    c = bioimp.simulate(baxter, reach_dmp, gains, backend="mujoco", **kwargs)
+    x = bioimp.simulate(baxter, reach_dmp, gains, backend="mjx", **kwargs)
+    assert (c.backend, x.backend) == ("mujoco", "mjx")
+    assert not np.any(np.asarray(c.metrics["diverged"]))
+    _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
+    for name in bioimp.sim.TRACE_FIELDS:
+        assert x.traces[name].shape == (6, ONE_SECOND // 100, 7)
+        np.testing.assert_allclose(
+            np.asarray(x.traces[name]),
+            c.traces[name],
+            rtol=PARITY_RTOL_F32,
+            atol=PARITY_RTOL_F32 * np.abs(c.traces[name]).max(),
+            err_msg=name,
+        )
+
+
+def test_parity_gravity_compensation_and_original_law(baxter, reach_dmp):
+    gains = _random_gains(3, seed=2)
+    kwargs = dict(
+        n_steps=1000, compensation="gravity", law="original", joint_limits="on"
+    )
+    c = bioimp.simulate(baxter, reach_dmp, gains, backend="mujoco", **kwargs)
+    x = bioimp.simulate(baxter, reach_dmp, gains, backend="mjx", **kwargs)
+    _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
+
+
+def test_parity_float64(baxter, reach_dmp):
+    with jax.enable_x64(True):
+        params = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), reach_dmp
+        )
+        gains = _random_gains(3, seed=3, dtype=jnp.float64)
+        model = bioimp.robots.load(
+            "baxter_left"
+        )  # a fresh model: a fresh float64 plant
+        c = bioimp.simulate(model, params, gains, n_steps=ONE_SECOND, backend="mujoco")
+        x = bioimp.simulate(model, params, gains, n_steps=ONE_SECOND, backend="mjx")
+        assert x.metrics["rmse"].dtype == jnp.float64
+    _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F64)
+
+
+DIVERGENT_ARM = """
+<mujoco>
+  <option timestep="0.0005" gravity="0 0 0"/>
+  <worldbody>
+    <body>
+      <joint name="q" type="hinge" axis="0 0 1" stiffness="-{kappa}" springref="0" armature="0.05"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1"/>
+    </body>
+  </worldbody>
+  <actuator><motor joint="q" ctrlrange="-100 100"/></actuator>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+def test_divergent_field_is_stabilised(tmp_path, backend):
+    """1-DOF arm in a divergent field tau_ext = kappa (q - 0) (a negative joint spring): the law
+    raises K above kappa and holds the reference, as in the paper's motivation ([26, 28])."""
+    kappa = 20.0
+    path = tmp_path / "divergent.xml"
+    path.write_text(DIVERGENT_ARM.format(kappa=kappa))
+    model = bioimp.robots.load(path)
+    n = 6000
+    move = demos.minimum_jerk([0.0], [0.1], 0.5, DT)
+    reference = np.concatenate([move, np.full((n - len(move), 1), 0.1)])
+    gains = adaptation.make(
+        1,
+        pi=1.0,
+        delta=0.01,
+        alpha=5.0,
+        beta=30.0,
+        a=0.05,
+        b=10.0,
+        k_min=2.0,
+        k_max=200.0,
+    )
+    r = bioimp.simulate(model, reference, gains, backend=backend, trace_every=100)
+    k = np.asarray(r.traces["k"])[:, 0]
+    q = np.asarray(r.traces["q"])[:, 0]
+    assert not bool(r.metrics["diverged"])
+    assert k[-1] > kappa  # stiffer than the field
+    assert k[0] < kappa  # ... which it was not at the start
+    # held: the residual error is the field's torque over K (kappa q / K = 0.011 rad at K_max)
+    assert abs(q[-1] - 0.1) < 0.02
+    assert abs(q[-1] - q[-10]) < 1e-3  # settled, not drifting away
+
+
+def test_paper_gain_sets_are_stable(baxter):
+    """Sec. 4's three published gain sets on the Baxter model, 3 s each, none diverges."""
+    demo = demos.reach_with_detour(NEUTRAL, NEUTRAL + REACH, 3.0, DT, amplitude=0.2)
+    params = dmp.fit(demo, DT)
+    n = len(demo)
+    for name in ("pouring", "handover"):
+        r = bioimp.simulate(
+            baxter, params, adaptation.paper(name), n_steps=n, backend="mujoco"
+        )
+        assert not bool(r.metrics["diverged"]), name
+        assert float(r.metrics["rmse"]) < 0.2, name
+    r = bioimp.simulate(
+        baxter,
+        NEUTRAL,
+        adaptation.paper("sawing"),
+        n_steps=n,
+        force=_saw_force(n),
+        backend="mujoco",
+    )
+    assert not bool(r.metrics["diverged"])
+
+
+def test_divergence_is_flagged_with_nan_metrics(tmp_path):
+    path = tmp_path / "divergent.xml"
+    path.write_text(DIVERGENT_ARM.format(kappa=400.0))  # beyond K_max: cannot be held
+    model = bioimp.robots.load(path)
+    reference = np.concatenate(
+        [demos.minimum_jerk([0.0], [0.1], 0.5, DT), np.full((3000, 1), 0.1)]
+    )
+    gains = adaptation.make(
+        1,
+        pi=1.0,
+        delta=0.01,
+        alpha=0.0,
+        beta=1.0,
+        a=0.05,
+        b=10.0,
+        k_min=2.0,
+        k_max=50.0,
+    )
+    for backend in ("mujoco", "mjx"):
+        r = bioimp.simulate(model, reference, gains, backend=backend)
+        assert bool(r.metrics["diverged"]), backend
+        assert np.isnan(float(r.metrics["rmse"])), backend
+
+
+def test_one_compilation_per_shape(reach_dmp, monkeypatch):
+    model = bioimp.robots.load("baxter_left")  # fresh: nothing compiled yet
+    monkeypatch.setattr(
+        mjx_backend, "rollout", chex.assert_max_traces(mjx_backend.rollout, n=1)
+    )
+    for seed in range(3):  # new values, same shapes: no retrace
+        bioimp.simulate(
+            model, reach_dmp, _random_gains(4, seed=seed), n_steps=100, backend="mjx"
+        )
+
+
+def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
+    gains = _random_gains(3, seed=5)
+    n = 200
+    batched = bioimp.simulate(
+        baxter, reach_dmp, gains, n_steps=n, backend="mjx"
+    ).metrics
+    plant = mjx_backend.Plant(baxter)
+    opts = bioimp.sim.SimOptions(n_steps=n)
+    for i in range(3):
+        one = jax.tree_util.tree_map(lambda a, i=i: a[i], gains)
+        looped = bioimp.simulate(
+            baxter, reach_dmp, one, n_steps=n, backend="mjx"
+        ).metrics
+        eager, _ = mjx_backend.rollout(plant, opts, one, reach_dmp)
+        for name in batched:
+            np.testing.assert_allclose(
+                np.asarray(batched[name][i], float),
+                np.asarray(looped[name], float),
+                rtol=1e-5,
+                err_msg=name,
+            )
+            np.testing.assert_allclose(
+                np.asarray(eager[name], float),
+                np.asarray(looped[name], float),
+                rtol=1e-5,
+                err_msg=name,
+            )
+
+
+def test_gradient_matches_finite_differences(baxter, reach_dmp):
+    """jax.grad through bioimp.simulate (MJX), against central differences, in float64."""
+    with jax.enable_x64(True):
+        model = bioimp.robots.load("baxter_left")
+        params = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), reach_dmp
+        )
+        base = adaptation.paper("pouring", dtype=jnp.float64)  # K leaves K_min here
+
+        def loss(beta_scale):
+            g = dataclasses.replace(base, beta=base.beta * beta_scale)
+            m = bioimp.simulate(model, params, g, n_steps=1000, backend="mjx").metrics
+            return m["rmse"] + 1e-3 * m["effort"]
+
+        grad = jax.grad(loss)(1.0)
+        h = 1e-4
+        fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
+    assert np.isfinite(float(grad)) and float(grad) != 0.0
+    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-4)
+
+
+def test_default_backend_on_cpu(baxter):
+    assert bioimp.sim.default_backend() == "mujoco"  # CI has no accelerator
+    r = bioimp.simulate(baxter, NEUTRAL, adaptation.paper("sawing"), n_steps=10)
+    assert r.backend == "mujoco" and r.device == "cpu:mujoco-c"
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"reference": np.zeros((100, 6))},
+            "reference: has 6 joints but the model has 7",
+        ),
+        ({"reference": np.full((100, 7), np.nan)}, "reference: contains NaN"),
+        ({"force": np.zeros((100, 2))}, "force: must be"),
+        ({"force": np.zeros((10, 3))}, "force: has 10 samples"),
+        ({"trace_every": 7}, "trace_every: must be a positive divisor"),
+        ({"backend": "warp"}, "backend"),
+        ({"compensation": "full"}, "compensation"),
+        ({"n_steps": 500}, "n_steps: 500 is longer than the reference"),
+        ({"gains": "pouring"}, "gains: must be a bioimp.adaptation.Gains"),
+        (
+            {
+                "gains": adaptation.make(
+                    6, **{**adaptation.PAPER_GAINS["sawing"], "beta": 1.0}
+                )
+            },
+            "gains: built for 6 joints",
+        ),
+    ],
+)
+def test_bad_input(baxter, kwargs, message):
+    args = dict(reference=np.tile(NEUTRAL, (100, 1)), gains=adaptation.paper("pouring"))
+    args.update(kwargs)
+    reference, gains = args.pop("reference"), args.pop("gains")
+    with pytest.raises(BioimpError, match=message):
+        bioimp.simulate(baxter, reference, gains, **args)
+
+
+def test_wrong_gain_shape_is_named():
+    with pytest.raises(BioimpError, match="gains.beta: expected a scalar or 7 values"):
+        adaptation.paper("pouring", beta=[0.3] * 6)
+    with pytest.raises(BioimpError, match="gains.k_min: must be >= 0"):
+        adaptation.paper("pouring", k_min=-1.0)
+
+
+def test_dmp_reference_with_wrong_joints(baxter):
+    params = dmp.fit(np.zeros((10, 3)), DT)
+    with pytest.raises(BioimpError, match="the DMP has 3 joints but the model has 7"):
+        bioimp.simulate(baxter, params, adaptation.paper("pouring"), n_steps=10)
+
+
+def test_model_with_non_euler_integrator_is_refused_by_mjx(tmp_path):
+    path = tmp_path / "rk4.xml"
+    path.write_text(
+        DIVERGENT_ARM.format(kappa=1.0).replace(
+            'gravity="0 0 0"', 'gravity="0 0 0" integrator="RK4"'
+        )
+    )
+    model = bioimp.robots.load(path)
+    gains = adaptation.make(
+        1, pi=1.0, delta=0.01, alpha=1.0, beta=1.0, a=0.1, b=1.0, k_min=1, k_max=10
+    )
+    with pytest.raises(BioimpError, match="integrator"):
+        bioimp.simulate(model, np.zeros(1), gains, n_steps=10, backend="mjx")
+    assert (
+        bioimp.simulate(model, np.zeros(1), gains, n_steps=10, backend="mujoco").backend
+        == "mujoco"
+    )
