@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from bioimp import adaptation
+from bioimp import adaptation, metrics
 from bioimp.dmp import DMPParams
 from bioimp.errors import BioimpError
 
@@ -173,6 +173,38 @@ def wrench_at_site(wrench, site_pos, body_com, xp):
     torque = wrench[..., 3:] + xp.cross(site_pos - body_com, wrench[..., :3])
     f = xp.broadcast_to(wrench[..., :3], torque.shape)
     return xp.concatenate([f, torque], axis=-1)
+
+
+def fold_metrics(acc, *, e, tau_c, v, adapt, q, q_dot, opts, q_range, xp):
+    """Fold a step into the metric sums; q and q_dot are the state after the physics step."""
+    return metrics.accumulate(
+        acc,
+        e=e,
+        tau_c=tau_c,
+        v=v,
+        u=adapt.u,
+        k=adapt.k,
+        q=q,
+        q_dot=q_dot,
+        max_qvel=opts.max_qvel,
+        q_range=q_range,
+        xp=xp,
+    )
+
+
+def trace_record(*, q, q_dot, x_r, x_r_dot, adapt, tau_c, tau, xp) -> dict:
+    """One step's values of `TRACE_FIELDS` (q, q_dot: the state the controller saw)."""
+    values = dict(
+        q=q,
+        q_dot=q_dot,
+        x_r=xp.broadcast_to(x_r, q.shape),
+        x_r_dot=xp.broadcast_to(x_r_dot, q.shape),
+        k=adapt.k,
+        u=adapt.u,
+        tau_c=tau_c,
+        tau=tau,
+    )
+    return {name: values[name] for name in TRACE_FIELDS}
 
 
 def control(

@@ -28,8 +28,10 @@ from bioimp.errors import BioimpError
 from bioimp.sim._control import (
     SimOptions,
     control,
+    fold_metrics,
     joint_range,
     physics_model,
+    trace_record,
     wrench_at_site,
 )
 
@@ -141,28 +143,27 @@ def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
             )
             xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
-        acc = metrics.accumulate(
+        acc = fold_metrics(
             acc,
             e=e,
             tau_c=tau_c,
             v=v,
-            u=adapt.u,
-            k=adapt.k,
+            adapt=adapt,
             q=d.qpos,
             q_dot=d.qvel,
-            max_qvel=opts.max_qvel,
+            opts=opts,
             q_range=q_range,
             xp=jnp,
         )
-        record = dict(
+        record = trace_record(
             q=q,
             q_dot=q_dot,
             x_r=x_r,
             x_r_dot=x_r_dot,
-            k=adapt.k,
-            u=adapt.u,
+            adapt=adapt,
             tau_c=tau_c,
             tau=tau,
+            xp=jnp,
         )
         return (d, ref_state, adapt, acc), record
 

@@ -20,8 +20,10 @@ from bioimp.sim._control import (
     TRACE_FIELDS,
     SimOptions,
     control,
+    fold_metrics,
     joint_range,
     physics_model,
+    trace_record,
     wrench_at_site,
 )
 
@@ -100,32 +102,31 @@ def rollout(
                 force[i], site_xpos[:, site], xipos[:, body], np
             )
         sims.step(stage=VEL_STAGE)
-        acc = metrics.accumulate(
+        acc = fold_metrics(
             acc,
             e=e,
             tau_c=tau_c,
             v=v,
-            u=adapt.u,
-            k=adapt.k,
+            adapt=adapt,
             q=qpos,
             q_dot=qvel,
-            max_qvel=opts.max_qvel,
+            opts=opts,
             q_range=q_range,
             xp=np,
         )
         if every and i % every == 0:
-            step_values = dict(
+            record = trace_record(
                 q=q,
                 q_dot=q_dot,
-                x_r=np.broadcast_to(x_r[i], q.shape),
-                x_r_dot=np.broadcast_to(x_r_dot[i], q.shape),
-                k=adapt.k,
-                u=adapt.u,
+                x_r=x_r[i],
+                x_r_dot=x_r_dot[i],
+                adapt=adapt,
                 tau_c=tau_c,
                 tau=tau,
+                xp=np,
             )
-            for name in TRACE_FIELDS:
-                records[name].append(np.array(step_values[name]))
+            for name, value in record.items():
+                records[name].append(np.array(value))
         if progress is not None and (i + 1) % 500 == 0:
             progress(i + 1)
     traces = (
