@@ -23,7 +23,7 @@ import numpy as np
 
 from bioimp import adaptation, demos, dmp, robots, sim
 
-BENCH_BACKENDS = ("mjx", "mujoco", "naive")
+BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics")
 BENCH_DEMO_SECONDS = 3.0
 BENCH_REACH = (
     0.6,
@@ -117,6 +117,25 @@ def _naive(model, params, gains, steps):
     return time.perf_counter() - t0
 
 
+def _physics(model, batch, steps):
+    """The C engine alone: the same batch stepped with zero torque and no controller.
+
+    The ceiling of the ``mujoco`` backend on this machine: its closed loop adds the numpy law
+    and metrics to exactly these `mujoco.batch` steps.
+    """
+    from mujoco import batch as mj_batch
+
+    from bioimp.sim._control import physics_model
+
+    sims = mj_batch.Batch(physics_model(model, "off"), nsim=batch, persistent=True)
+    sims.reset(keyframe=0)
+    sims.step(stage=int(mujoco.mjtStage.mjSTAGE_VEL))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        sims.step(stage=int(mujoco.mjtStage.mjSTAGE_VEL))
+    return time.perf_counter() - t0
+
+
 def run(
     batch: int = 64, steps: int = 2000, backends=BENCH_BACKENDS, naive_steps: int = 2000
 ):
@@ -134,6 +153,19 @@ def run(
                     compile_s=0.0,
                     run_s=wall,
                     steps_per_s=naive_steps / wall,
+                )
+            )
+            continue
+        if backend == "physics":
+            wall = _physics(model, batch, steps)
+            rows.append(
+                dict(
+                    backend="physics",
+                    batch=batch,
+                    steps=steps,
+                    compile_s=0.0,
+                    run_s=wall,
+                    steps_per_s=batch * steps / wall,
                 )
             )
             continue

@@ -105,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--backends",
-        default="mjx,mujoco,naive",
-        help="comma-separated: mjx, mujoco, naive",
+        default="mjx,mujoco,naive,physics",
+        help="comma-separated: mjx, mujoco, naive, physics (C engine alone, no controller: the ceiling of mujoco)",
     )
     bench.add_argument(
         "--json", default=None, help="also write the results to this JSON file"

@@ -74,7 +74,10 @@ def accumulate(
     acc: MetricsAcc, *, e, tau_c, v, u, k, q, q_dot, max_qvel, q_range, xp
 ) -> MetricsAcc:
     """Fold one control step into the sums. Inputs are (..., n_joints); q_range is (n_joints, 2)."""
-    bad = ~xp.all(xp.isfinite(q), axis=-1) | ~xp.all(xp.abs(q_dot) <= max_qvel, axis=-1)
+    # NaN compares false and propagates through a sum, so one reduction per test suffices.
+    bad = ~(xp.max(xp.abs(q_dot), axis=-1) <= max_qvel) | ~xp.isfinite(
+        xp.sum(q, axis=-1)
+    )
     outside = xp.any((q < q_range[:, 0]) | (q > q_range[:, 1]), axis=-1)
     return MetricsAcc(
         sq_error=acc.sq_error + xp.mean(e**2, axis=-1),

@@ -21,14 +21,14 @@ def test_bench_writes_json(tmp_path, capsys):
         "--steps",
         "50",
         "--backends",
-        "mujoco,naive",
+        "mujoco,naive,physics",
         "--json",
         str(path),
     ]
     assert cli.main(argv) == 0
     result = json.loads(path.read_text())
     rows = {r["backend"]: r for r in result["results"]}
-    assert set(rows) == {"mujoco", "naive"}
+    assert set(rows) == {"mujoco", "naive", "physics"}
     assert rows["mujoco"]["batch"] == 3 and rows["mujoco"]["steps_per_s"] > 0
     assert result["environment"]["versions"]["mujoco"] == "4.0.1"
     assert "steps/s" in capsys.readouterr().out

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import mujoco
 import numpy as np
 
 from bioimp import adaptation, metrics
@@ -79,11 +80,29 @@ TRACE_FIELDS = ("q", "q_dot", "x_r", "x_r_dot", "k", "u", "tau_c", "tau")
 
 
 def physics_model(model, joint_limits: str):
-    """The model the physics runs: a copy without joint-limit constraints for ``"off"``."""
-    if joint_limits == "on" or not model.jnt_limited.any():
+    """The model the physics runs.
+
+    With ``"off"`` a copy without joint-limit constraints. When nothing is left for MuJoCo's
+    constraint pipeline to do (no limits, contacts disabled, no equality constraints, no
+    friction loss) it is switched off too (``mjDSBL_CONSTRAINT``): the dynamics are the same and
+    the C step is about a tenth cheaper.
+    """
+    limited = model.jnt_limited.any() and joint_limits == "on"
+    no_contact = bool(model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    idle = (
+        not limited
+        and no_contact
+        and model.neq == 0
+        and not np.any(model.dof_frictionloss)
+        and model.ntendon == 0
+    )
+    if not idle and (joint_limits == "on" or not model.jnt_limited.any()):
         return model
     free = copy.deepcopy(model)
-    free.jnt_limited[:] = 0
+    if joint_limits == "off":
+        free.jnt_limited[:] = 0
+    if idle:
+        free.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
     return free
 
 
