@@ -11,17 +11,13 @@ those match.
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 import time
-from importlib import metadata
 
 import jax
 import mujoco
 import numpy as np
 
-from bioimp import adaptation, demos, dmp, robots, sim
+from bioimp import adaptation, demos, dmp, provenance, robots, sim
 
 BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics")
 BENCH_DEMO_SECONDS = 3.0
@@ -34,29 +30,6 @@ BENCH_REACH = (
     -0.4,
     0.8,
 )  # rad, a reach that moves every Baxter joint
-
-
-def versions() -> dict:
-    out = {"python": platform.python_version()}
-    for name in ("bioimp", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def environment() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "jax_backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", dev.platform),
-        "n_devices": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "versions": versions(),
-    }
 
 
 def workload(batch: int, seed: int = 0):
@@ -180,7 +153,7 @@ def run(
                 steps_per_s=batch * steps / warm,
             )
         )
-    return {"environment": environment(), "results": rows}
+    return {"environment": provenance.environment(), "results": rows}
 
 
 def table(result: dict) -> str:
@@ -199,7 +172,4 @@ def table(result: dict) -> str:
 
 
 def write_json(result: dict, path: str) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        json.dump(result, fh, indent=2)
-    os.replace(tmp, path)  # never a half-written file
+    provenance.write_json(path, result)  # never a half-written file

@@ -75,6 +75,45 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from bioimp import tasks
+
+    for name in tasks.names():
+        task = tasks.get(name)
+        print(f"{name:<9} {task.duration:>5.1f} s  {task.description}")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    """A task end to end: DMP fit, closed loop with the task's gains, figure and data files."""
+    import numpy as np
+
+    from bioimp import reproduce, tasks
+
+    task = tasks.get(args.task)
+    print(
+        f"task {task.name} ({task.source}): {task.duration:g} s at {task.control_rate:g} Hz, "
+        f"{task.n_steps} steps"
+    )
+    rep = reproduce.run(task, backend=args.backend)
+    paths = reproduce.write(rep, args.out)
+    m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}
+    if rep.dmp_fit_rmse is not None:
+        print(f"DMP fit to the demonstration: RMSE {rep.dmp_fit_rmse:.2e} rad")
+    print(
+        f"closed loop on {rep.result.backend} ({rep.result.device}) in {rep.wall_s:.1f} s: "
+        f"tracking RMSE {float(m['rmse']):.3e} rad, max |e| {float(m['max_abs_error']):.3e} rad, "
+        f"effort {float(m['effort']):.3g} (N m)^2, diverged {bool(m['diverged'])}"
+    )
+    k = np.asarray(rep.result.traces["k"])
+    print("stiffness K (N m/rad), start / max / final:")
+    for j, joint in enumerate(rep.joint_names):
+        print(f"  {joint:>4}: {k[0, j]:7.1f} {k[:, j].max():7.1f} {k[-1, j]:7.1f}")
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bioimp", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"bioimp {__version__}")
@@ -112,6 +151,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", default=None, help="also write the results to this JSON file"
     )
     bench.set_defaults(func=_cmd_bench)
+    listing = sub.add_parser(
+        "tasks", help="list the built-in tasks (the paper's experiments)"
+    )
+    listing.set_defaults(func=_cmd_tasks)
+    rep = sub.add_parser(
+        "reproduce",
+        help="run a task with its published gains; write figure, profile table, metrics",
+    )
+    rep.add_argument(
+        "task", help="built-in task (pouring, handover, sawing) or a task file"
+    )
+    rep.add_argument(
+        "--out", required=True, help="output directory (created if needed)"
+    )
+    rep.add_argument(
+        "--backend",
+        choices=("mjx", "mujoco"),
+        default=None,
+        help="physics backend (default: mjx with a GPU, else mujoco)",
+    )
+    rep.set_defaults(func=_cmd_reproduce)
     return parser
 
 

@@ -56,3 +56,28 @@ def reach_with_detour(
     """Minimum-jerk reach plus a sinusoidal detour: the test and demo movement of bioimp."""
     base = minimum_jerk(start, goal, duration, dt)
     return base + detour(len(base), amplitude, cycles)
+
+
+def via_points(poses, times, dt: float) -> np.ndarray:
+    """A chain of minimum-jerk sub-movements through ``poses``, at rest at each of them.
+
+    Human discrete movements decompose into such rest-to-rest strokes; a pose repeated gives a
+    hold. ``times`` are the instants (s) of the poses, starting at 0 and strictly increasing.
+
+    Returns:
+      (T, n) angles sampled every ``dt`` from 0 to ``times[-1]``.
+    """
+    poses = np.asarray(poses, float)
+    times = np.asarray(times, float)
+    if poses.ndim != 2 or len(poses) != len(times) or len(times) < 2:
+        raise BioimpError(
+            f"via_points: need (m, n) poses with m >= 2 matching {len(times)} times, "
+            f"got poses {poses.shape}"
+        )
+    if times[0] != 0.0 or np.any(np.diff(times) <= 0):
+        raise BioimpError("via_points: times must start at 0 and increase strictly")
+    t = np.arange(round(times[-1] / dt) + 1) * dt
+    seg = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    r = np.clip((t - times[seg]) / (times[seg + 1] - times[seg]), 0.0, 1.0)[:, None]
+    blend = 10 * r**3 - 15 * r**4 + 6 * r**5
+    return poses[seg] + (poses[seg + 1] - poses[seg]) * blend

@@ -42,3 +42,40 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys):
     assert not path.exists()
     assert cli.main(["demo", "--robot", "no_such_robot"]) == 2
     assert "neither a built-in robot" in capsys.readouterr().err
+
+
+def test_reproduce_a_task_file_from_the_command_line(tmp_path, capsys):
+    task = tmp_path / "hold.toml"
+    task.write_text(
+        "duration = 0.25\n[reference]\nposture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n"
+        '[payload]\nmass = 1.0\n[gains]\nbase = "sawing"\n'
+    )
+    out = tmp_path / "out"
+    assert (
+        cli.main(["reproduce", str(task), "--out", str(out), "--backend", "mujoco"])
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "closed loop on mujoco" in text and "wrote" in text
+    assert sorted(p.name for p in out.iterdir()) == [
+        "figure.png",
+        "metrics.json",
+        "profile.csv",
+    ]
+    meta = json.loads((out / "metrics.json").read_text())
+    assert meta["task"]["payload"]["mass"] == 1.0 and meta["task"]["n_steps"] == 500
+
+
+def test_reproduce_unknown_task_fails_cleanly(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert cli.main(["reproduce", "juggling", "--out", str(out)]) == 2
+    assert (
+        "error: task: 'juggling' is neither a built-in task" in capsys.readouterr().err
+    )
+    assert not out.exists()
+
+
+def test_tasks_lists_the_paper_experiments(capsys):
+    assert cli.main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in ("pouring", "handover", "sawing"))

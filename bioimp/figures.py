@@ -1,0 +1,66 @@
+"""Matplotlib figures of bioimp results (headless: the Agg backend, PNG files)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")  # no screen needed; set before pyplot is imported
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def close(fig) -> None:
+    plt.close(fig)
+
+
+def reproduction(rep):
+    """The layout of the paper's Figs. 3-5: one row per joint; columns angle (reference solid,
+    measured dashed), stiffness K and feedforward torque u over time. Tasks with an external
+    force get a last row with its components."""
+    traces = {k: np.asarray(v) for k, v in rep.result.traces.items()}
+    t = rep.times
+    n = len(rep.joint_names)
+    rows = n + (rep.wrench is not None)
+    fig, axes = plt.subplots(
+        rows, 3, figsize=(12, 1.55 * rows + 1.2), sharex=True, squeeze=False
+    )
+    columns = (
+        ("angle (rad)", None),
+        ("stiffness K (N m/rad)", "k"),
+        ("feedforward u (N m)", "u"),
+    )
+    for j, joint in enumerate(rep.joint_names):
+        ax = axes[j, 0]
+        ax.plot(t, traces["x_r"][:, j], "k-", lw=1.4, label="reference")
+        ax.plot(t, traces["q"][:, j], "C3--", lw=1.2, label="measured")
+        for c, (_, key) in enumerate(columns[1:], start=1):
+            axes[j, c].plot(t, traces[key][:, j], f"C{c - 1}-", lw=1.2)
+        axes[j, 0].set_ylabel(joint, rotation=0, labelpad=18, fontweight="bold")
+    for c, (title, _) in enumerate(columns):
+        axes[0, c].set_title(title, fontsize=10)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    if rep.wrench is not None:
+        for c in (1, 2):
+            axes[-1, c].remove()
+        ax = axes[-1, 0]
+        for i, label in enumerate(("F_x", "F_y", "F_z")):
+            ax.plot(t, rep.wrench[:, i], lw=1.0, label=label)
+        ax.set_ylabel("force\n(N)", rotation=0, labelpad=18)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+        ax.set_xlabel("time (s)")
+    for c in range(3):
+        bottom = axes[n - 1, c] if (rep.wrench is not None and c) else axes[-1, c]
+        bottom.set_xlabel("time (s)")
+        bottom.xaxis.set_tick_params(labelbottom=True)
+    for ax in fig.axes:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+    m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}
+    fig.suptitle(
+        f"{rep.task.name} ({rep.task.source}): tracking RMSE {float(m['rmse']):.3g} rad, "
+        f"effort {float(m['effort']):.3g} (N m)^2, backend {rep.result.backend}",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,73 @@
+"""What every output records next to its numbers: versions, device, and atomic file writing.
+
+A result is reproducible only with the spec, seed, package versions and device that made it, so
+`bench`, `reproduce` and `sweep` all write `environment()` beside their data; and none of them
+leaves a half-written file behind (`write_json`, `write_text` replace the target at once).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from importlib import metadata
+
+PACKAGES = (
+    "bioimp",
+    "jax",
+    "jaxlib",
+    "mujoco",
+    "mujoco-mjx",
+    "numpy",
+    "scipy",
+    "optax",
+    "pyarrow",
+)
+
+
+def versions() -> dict:
+    """Python and the installed versions of the packages results depend on (None if absent)."""
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def environment() -> dict:
+    """JAX backend and device, CPU count, XLA flags and `versions()`."""
+    import jax
+
+    dev = jax.devices()[0]
+    return {
+        "jax_backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", dev.platform),
+        "n_devices": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "versions": versions(),
+    }
+
+
+def write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, so readers never see half of it."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def write_json(path, obj) -> None:
+    write_text(path, json.dumps(obj, indent=2, default=_jsonable) + "\n")
+
+
+def _jsonable(value):
+    """numpy / jax scalars and arrays as plain JSON values."""
+    import numpy as np
+
+    arr = np.asarray(value)
+    return arr.item() if arr.ndim == 0 else arr.tolist()

@@ -1,0 +1,150 @@
+"""Reproduce a task end to end: fit the DMP, run the closed loop with the task's gains, write results.
+
+`run` returns a `Reproduction` (the simulation result with its traces, the DMP's fit to the
+demonstration, timings); `write` puts three files in a directory:
+
+- ``figure.png``: per joint, reference and measured angle, stiffness K and feedforward u over time,
+  the layout of the paper's Figs. 3-5 (and the external force, where the task has one);
+- ``profile.csv``: the compliant profile Omega of Eq. 15 -- q, q_dot, K, u, tau (and the reference)
+  per joint over time;
+- ``metrics.json``: the metrics, the task's settings, backend, device and package versions.
+
+The files are written to a scratch directory beside the target and moved in only when all three are
+complete, so a failed run leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+import time
+
+import numpy as np
+
+from bioimp import dmp, figures, provenance, robots, sim
+from bioimp.tasks import Task
+
+MAX_TRACE_ROWS = 5000
+OUTPUT_FILES = ("figure.png", "profile.csv", "metrics.json")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Reproduction:
+    task: Task
+    joint_names: tuple[str, ...]
+    result: sim.SimResult
+    times: np.ndarray  # (R,) s, the traces' sample instants
+    wrench: np.ndarray | None  # (R, 6) the external wrench at those instants
+    dmp_fit_rmse: float | None  # rad, DMP rollout vs the demonstration
+    wall_s: float
+
+
+def trace_every(n_steps: int, max_rows: int = MAX_TRACE_ROWS) -> int:
+    """The smallest divisor of ``n_steps`` that keeps the traces at most ``max_rows`` long."""
+    every = max(1, -(-n_steps // max_rows))
+    while n_steps % every:
+        every += 1
+    return every
+
+
+def run(task: Task, backend: str | None = None) -> Reproduction:
+    """Fit the task's reference and run its published gains once, with traces."""
+    t0 = time.perf_counter()
+    model = task.model()
+    reference = task.reference()
+    fit_rmse = None
+    if isinstance(reference, dmp.DMPParams):
+        n = len(task.demonstration)
+        x, _ = dmp.rollout(reference, n, task.dt)
+        fit_rmse = float(np.sqrt(np.mean((np.asarray(x) - task.demonstration) ** 2)))
+    wrench = task.wrench()
+    every = trace_every(task.n_steps)
+    result = sim.simulate(
+        model,
+        reference,
+        task.make_gains(model.nu),
+        n_steps=task.n_steps,
+        backend=backend,
+        force=wrench,
+        trace_every=every,
+    )
+    return Reproduction(
+        task=task,
+        joint_names=robots.joint_names(model),
+        result=result,
+        times=task.times[::every],
+        wrench=None if wrench is None else wrench[::every],
+        dmp_fit_rmse=fit_rmse,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def profile_table(rep: Reproduction) -> tuple[list[str], np.ndarray]:
+    """Column names and (R, c) values of the compliant profile (Eq. 15)."""
+    traces = {k: np.asarray(v) for k, v in rep.result.traces.items()}
+    names, cols = ["t"], [rep.times]
+    fields = (
+        ("q", "q"),
+        ("q_dot", "q_dot"),
+        ("x_r", "x_r"),
+        ("x_r_dot", "x_r_dot"),
+        ("K", "k"),
+        ("u", "u"),
+        ("tau_c", "tau_c"),
+        ("tau", "tau"),
+    )
+    for label, key in fields:
+        for j, joint in enumerate(rep.joint_names):
+            names.append(f"{label}_{joint}")
+            cols.append(traces[key][:, j])
+    if rep.wrench is not None:
+        for j, axis in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
+            names.append(f"F_{axis}")
+            cols.append(rep.wrench[:, j])
+    return names, np.stack(cols, axis=1)
+
+
+def summary(rep: Reproduction) -> dict:
+    metrics = {k: np.asarray(v).tolist() for k, v in rep.result.metrics.items()}
+    return {
+        "task": rep.task.settings(),
+        "metrics": metrics,
+        "dmp_fit_rmse_rad": rep.dmp_fit_rmse,
+        "joints": list(rep.joint_names),
+        "backend": rep.result.backend,
+        "device": rep.result.device,
+        "seed": None,  # deterministic: no random draws
+        "wall_s": rep.wall_s,
+        "environment": provenance.environment(),
+    }
+
+
+def write(rep: Reproduction, out_dir) -> list[str]:
+    """Write `OUTPUT_FILES` into ``out_dir`` (created if needed); returns their paths."""
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    scratch = tempfile.mkdtemp(prefix=".reproduce-", dir=out_dir)
+    try:
+        fig = figures.reproduction(rep)
+        fig.savefig(os.path.join(scratch, "figure.png"), dpi=110)
+        figures.close(fig)
+        names, table = profile_table(rep)
+        np.savetxt(
+            os.path.join(scratch, "profile.csv"),
+            table,
+            delimiter=",",
+            header=",".join(names),
+            comments="",
+            fmt="%.8g",
+        )
+        provenance.write_json(os.path.join(scratch, "metrics.json"), summary(rep))
+        paths = []
+        for name in OUTPUT_FILES:
+            target = os.path.join(out_dir, name)
+            os.replace(os.path.join(scratch, name), target)
+            paths.append(target)
+        return paths
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
