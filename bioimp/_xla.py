@@ -59,3 +59,24 @@ def configure() -> None:
             "far slower. Import bioimp before using jax, or set the flag yourself.",
             stacklevel=3,
         )
+
+
+DEFAULT_CACHE_DIR = os.path.join(
+    os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "bioimp", "jax"
+)
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Turn on JAX's persistent compilation cache, so a second run does not recompile.
+
+    The directory is ``path``, else ``$BIOIMP_CACHE_DIR``, else ``~/.cache/bioimp/jax``. Programs
+    that compile in under a second are not stored. Returns the directory used.
+    """
+    import jax
+
+    path = path or os.environ.get("BIOIMP_CACHE_DIR") or DEFAULT_CACHE_DIR
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path

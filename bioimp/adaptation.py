@@ -142,13 +142,14 @@ def make(
     mu=DEFAULT_MU,
     batch_shape: tuple[int, ...] | None = None,
     dtype=None,
+    xp=jnp,
 ) -> Gains:
     """Validate and broadcast gains into a `Gains` pytree.
 
     Each argument is a scalar, a per-joint vector (per-joint fields only), or either with a leading
     batch shape. Scalar fields: pi, delta, a, b, gamma, mu. Per-joint: alpha, beta, k_min, k_max,
     k_init (default k_min), u_init (default 0). gamma (the original law's constant, Eq. 22) defaults
-    to a, the value Eq. 25 takes at eps = 0.
+    to a, the value Eq. 25 takes at eps = 0. ``xp=numpy`` gives numpy leaves (float64 by default).
 
     Raises:
       BioimpError: a field of the wrong shape, non-finite, or outside its range (pi, delta, a, b,
@@ -187,6 +188,11 @@ def make(
         else:
             arrays[name] = np.broadcast_to(arr, batch)
     _check_ranges(arrays)
+    if (
+        xp is np
+    ):  # numpy leaves, float64 by default: for the C backend, exact whatever JAX's x64
+        dtype = np.float64 if dtype is None else dtype
+        return Gains(**{k: np.array(v, dtype) for k, v in arrays.items()})
     dtype = jnp.result_type(float) if dtype is None else dtype
     return Gains(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
 

@@ -114,6 +114,57 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """Run (or resume) a sweep spec; print the best configurations and the paths written."""
+    import os
+
+    from bioimp import sweep
+
+    spec = sweep.load_spec(args.spec)
+    ray_address = False
+    if args.ray is not None:
+        ray_address = None if args.ray == "local" else args.ray
+    meta = sweep.run(
+        spec,
+        args.out or os.path.join("runs", spec.name),
+        backend=args.backend,
+        chunk_size=args.chunk_size,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        ray_address=ray_address,
+    )
+    out = args.out or os.path.join("runs", spec.name)
+    table = sweep.results.load(out)
+    rate = meta["steps_per_s"]
+    print(
+        f"{spec.name}: {meta['n_configs']} configurations x {meta['n_steps']} steps on "
+        f"{meta['backend']} ({meta['environment']['device']}), {meta['chunks_computed']} chunks "
+        f"computed, {meta['chunks_resumed']} resumed, {meta['wall_s']:.1f} s"
+        + (f", {rate:,.0f} steps/s" if rate else "")
+    )
+    n_div = int(sum(table["diverged"].to_pylist()))
+    if n_div:
+        print(f"{n_div} configurations diverged (score inf)")
+    print(
+        f"best by score = {spec.score['tracking']:g} * rmse + {spec.score['effort']:g} * effort:"
+    )
+    print(sweep.results.format_best(table, [a.name for a in spec.axes], k=args.top))
+    print(f"wrote {os.path.join(out, 'results')}/ ({meta['n_chunks']} Parquet files)")
+    print(f"wrote {os.path.join(out, 'sweep.json')}")
+    if not args.no_plots:
+        for path in sweep.plots.plot_all(out):
+            print(f"wrote {path}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from bioimp import sweep
+
+    for path in sweep.plots.plot_all(args.out):
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bioimp", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"bioimp {__version__}")
@@ -172,6 +223,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="physics backend (default: mjx with a GPU, else mujoco)",
     )
     rep.set_defaults(func=_cmd_reproduce)
+    sw = sub.add_parser(
+        "sweep", help="run a sweep spec (TOML); resumes an interrupted one"
+    )
+    sw.add_argument("spec", help="sweep spec, e.g. sweeps/quickstart.toml")
+    sw.add_argument(
+        "--out", default=None, help="output directory (default: runs/<name>)"
+    )
+    sw.add_argument(
+        "--backend",
+        choices=("mjx", "mujoco"),
+        default=None,
+        help="physics backend (default: the spec's, else mjx with a GPU, else mujoco)",
+    )
+    sw.add_argument(
+        "--chunk-size", type=int, default=None, help="configurations per call"
+    )
+    sw.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the chunks as Ray tasks: a cluster address, or none for a local Ray",
+    )
+    sw.add_argument(
+        "--overwrite", action="store_true", help="discard earlier results in --out"
+    )
+    sw.add_argument(
+        "--top", type=int, default=5, help="how many best configurations to print"
+    )
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.add_argument("--no-plots", action="store_true", help="do not write the plots")
+    sw.set_defaults(func=_cmd_sweep)
+    pl = sub.add_parser(
+        "plot", help="figures of a finished sweep: Pareto, responses, heatmaps"
+    )
+    pl.add_argument("out", help="a sweep's output directory")
+    pl.set_defaults(func=_cmd_plot)
     return parser
 
 

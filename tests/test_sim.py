@@ -82,6 +82,40 @@ def test_parity_mjx_vs_c(baxter, reach_dmp):
         )
 
 
+def test_per_configuration_conditions_parity_and_single_runs(baxter, reach_dmp):
+    """Goals, taus and force-profile mixes that differ per configuration: MJX agrees with C, and
+    each batched row equals its configuration simulated alone."""
+    n = 3
+    gains = _random_gains(n, seed=5)
+    goal = np.asarray(reach_dmp.goal) + np.array([[0.0], [0.05], [-0.05]])
+    tau = np.array([1.0, 1.2, 0.9])
+    profiles = np.stack([_saw_force(1000), _saw_force(1000, amplitude=5.0, hz=2.0)])
+    weights = np.array([[1.0, 0.0], [0.5, 2.0], [0.0, 1.0]])
+    kwargs = dict(
+        n_steps=1000, goal=goal, tau=tau, force=profiles, force_weights=weights
+    )
+    c = bioimp.simulate(baxter, reach_dmp, gains, backend="mujoco", **kwargs)
+    x = bioimp.simulate(baxter, reach_dmp, gains, backend="mjx", **kwargs)
+    _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
+    for b in range(n):
+        one = bioimp.simulate(
+            baxter,
+            reach_dmp,
+            jax.tree_util.tree_map(lambda a, b=b: a[b], gains),
+            backend="mujoco",
+            n_steps=1000,
+            goal=goal[b],
+            tau=tau[b],
+            force=np.tensordot(weights[b], profiles, axes=1),
+        )
+        # float64 throughout on the C backend (its DMP reference is rolled out in float64 too)
+        for name in ("rmse", "effort", "stiffness_final"):
+            np.testing.assert_allclose(
+                np.asarray(one.metrics[name]), np.asarray(c.metrics[name])[b], rtol=1e-9
+            )
+    assert len({float(v) for v in np.asarray(c.metrics["rmse"])}) == n
+
+
 def test_parity_gravity_compensation_and_original_law(baxter, reach_dmp):
     gains = _random_gains(3, seed=2)
     kwargs = dict(
@@ -279,6 +313,12 @@ def test_default_backend_on_cpu(baxter):
         ({"force": np.zeros((10, 3))}, "force: has 10 samples"),
         ({"trace_every": 7}, "trace_every: must be a positive divisor"),
         ({"backend": "warp"}, "backend"),
+        ({"goal": np.zeros(7)}, "goal, tau: apply to a DMP reference only"),
+        ({"force_weights": np.ones(1)}, "force_weights: given without a force"),
+        (
+            {"force": np.zeros((2, 100, 3)), "force_weights": np.ones(3)},
+            r"force_weights: expected \(2,\)",
+        ),
         ({"compensation": "full"}, "compensation"),
         ({"n_steps": 500}, "n_steps: 500 is longer than the reference"),
         ({"gains": "pouring"}, "gains: must be a bioimp.adaptation.Gains"),

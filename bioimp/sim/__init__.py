@@ -17,6 +17,7 @@ Two backends sit behind `simulate`:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import weakref
 from typing import Literal
 
@@ -34,6 +35,7 @@ from bioimp.sim._control import (
     TRACE_FIELDS,
     SimOptions,
     check_dmp_reference,
+    check_force_weights,
     explicit_reference,
     external_force,
 )
@@ -83,6 +85,13 @@ _PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _dmp_rollout = jax.jit(dmp.rollout, static_argnums=1, static_argnames="scheme")
 
 
+@functools.partial(jax.jit, static_argnums=(1, 3))
+def _dmp_rollout_batched(params, n_steps, dt, scheme):
+    """(B, T, n) references for a DMP whose goal (B, n) and tau (B,) vary per configuration."""
+    roll = lambda p: dmp.rollout(p, n_steps, dt, scheme=scheme)
+    return jax.vmap(roll, in_axes=(_dmp_batch_axes(),))(params)
+
+
 def _plant_and_cache(model, joint_limits):
     """The MJX plant of a model and its cache of compiled runs, built once per model object."""
     plants = _PLANTS.setdefault(model, {})
@@ -112,6 +121,9 @@ def simulate(
     compensation: str = "bias",
     law: str = "biomimetic",
     force=None,
+    force_weights=None,
+    goal=None,
+    tau=None,
     trace_every: int | None = None,
     max_qvel: float = DEFAULT_MAX_QVEL,
     dmp_scheme: str = "euler",
@@ -131,7 +143,11 @@ def simulate(
       compensation: ``"bias"`` (default), ``"gravity"`` or ``"none"``.
       law: ``"biomimetic"`` (default, Eqs. 22, 25, 26) or ``"original"`` (Eqs. 22-23).
       force: optional (n_steps, 3) force or (n_steps, 6) wrench (N, N m), world frame, at the
-        end-effector site.
+        end-effector site; or a stack (K, n_steps, 3|6) of profiles mixed by ``force_weights``.
+      force_weights: optional (K,) or (batch..., K) weights: configuration b feels
+        sum_k w[b, k] F_k(t) (e.g. a force amplitude and a payload mass per configuration).
+      goal: DMP references only: a new goal, (n,) or (batch..., n) per configuration.
+      tau: DMP references only: a new temporal constant, () or (batch...) per configuration.
       trace_every: record traces every this many steps (a divisor of n_steps); None for none.
       max_qvel: |q_dot| (rad/s) beyond which a run is flagged ``diverged``.
       dmp_scheme: the DMP reference's integration scheme.
@@ -169,34 +185,109 @@ def simulate(
         joint_limits=joint_limits,
     )
     wrench = external_force(force, opts.n_steps)
+    batch_shape = gains.batch_shape
+    weights = check_force_weights(
+        force_weights, None if wrench is None else wrench.shape[1], batch_shape
+    )
+    ref, ref_batched = _with_conditions(ref, goal, tau, batch_shape, n)
     if backend == "mjx":
-        return _simulate_mjx(model, opts, gains, ref, wrench, dt)
-    return _simulate_mujoco(model, opts, gains, ref, wrench, dt, nthread)
+        return _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt)
+    return _simulate_mujoco(
+        model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread
+    )
 
 
-def _simulate_mjx(model, opts, gains, ref, wrench, dt):
+def _with_conditions(ref, goal, tau, batch_shape, n):
+    """The reference with the goal / tau conditions in; and whether they carry the batch axes."""
+    if goal is None and tau is None:
+        return ref, False
+    if not isinstance(ref, dmp.DMPParams):
+        raise BioimpError("goal, tau: apply to a DMP reference only")
+    dtype = ref.x0.dtype
+    g = ref.goal if goal is None else jax.numpy.asarray(goal, dtype)
+    t = ref.tau if tau is None else jax.numpy.asarray(tau, dtype)
+    if g.shape not in ((n,), tuple(batch_shape) + (n,)):
+        raise BioimpError(
+            f"goal: expected ({n},) or {tuple(batch_shape) + (n,)}, got {g.shape}"
+        )
+    if t.shape not in ((), tuple(batch_shape)):
+        raise BioimpError(f"tau: expected () or {tuple(batch_shape)}, got {t.shape}")
+    if not (np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(t) > 0)):
+        raise BioimpError("goal, tau: must be finite, with tau > 0")
+    batched = g.ndim > 1 or t.ndim > 0
+    if batched:  # both carry the batch axes, so one vmap signature serves every case
+        g = jax.numpy.broadcast_to(g, tuple(batch_shape) + (n,))
+        t = jax.numpy.broadcast_to(t, tuple(batch_shape))
+    return dataclasses.replace(ref, goal=g, tau=t), batched
+
+
+def _dmp_batch_axes():
+    """vmap axes of a DMP whose goal and tau carry the batch axis; the fit itself is shared."""
+    axes = {f.name: None for f in dataclasses.fields(dmp.DMPParams)}
+    return dmp.DMPParams(**{**axes, "goal": 0, "tau": 0})
+
+
+def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
     plant, compiled = _plant_and_cache(model, opts.joint_limits)
     batch_ndim = len(gains.batch_shape)
-    key = (opts, batch_ndim, isinstance(ref, dmp.DMPParams), wrench is None)
+    per_config_mix = weights is not None and weights.ndim > 1
+    key = (
+        opts,
+        batch_ndim,
+        isinstance(ref, dmp.DMPParams),
+        ref_batched,
+        None if wrench is None else wrench.shape[1],
+        weights is None,
+        per_config_mix,
+    )
     if key not in compiled:
-        compiled[key] = jax.jit(mjx_backend.batched(plant, opts, batch_ndim))
+        compiled[key] = jax.jit(
+            mjx_backend.batched(
+                plant,
+                opts,
+                batch_ndim,
+                _dmp_batch_axes() if ref_batched else None,
+                0 if per_config_mix else None,
+            )
+        )
+    dtype = gains.alpha.dtype
     if not isinstance(ref, dmp.DMPParams):
-        ref = tuple(jax.numpy.asarray(a, gains.alpha.dtype) for a in ref)
-    force = None if wrench is None else jax.numpy.asarray(wrench, gains.alpha.dtype)
-    metrics, traces = compiled[key](gains, ref, force)
+        ref = tuple(jax.numpy.asarray(a, dtype) for a in ref)
+    force = None if wrench is None else jax.numpy.asarray(wrench, dtype)
+    weights = None if weights is None else jax.numpy.asarray(weights, dtype)
+    metrics, traces = compiled[key](gains, ref, force, weights)
     return SimResult(metrics, traces, "mjx", mjx_backend.device_name(), dt)
 
 
-def _simulate_mujoco(model, opts, gains, ref, wrench, dt, nthread):
-    if isinstance(ref, dmp.DMPParams):
-        x_r, x_r_dot = _dmp_rollout(ref, opts.n_steps, dt, scheme=opts.dmp_scheme)
-        ref = (np.asarray(x_r, np.float64), np.asarray(x_r_dot, np.float64))
+def _dmp_reference_f64(ref, ref_batched, opts, dt):
+    """The DMP rolled out in float64 (whatever JAX's default), as the C backend's arithmetic is:
+    (T, n) shared, or time-major (T, B, n) when goal / tau vary per configuration."""
+    with jax.enable_x64(True):
+        ref = jax.tree_util.tree_map(
+            lambda a: jax.numpy.asarray(np.asarray(a, np.float64)), ref
+        )
+        if not ref_batched:
+            x_r, x_r_dot = _dmp_rollout(ref, opts.n_steps, dt, scheme=opts.dmp_scheme)
+            return np.asarray(x_r), np.asarray(x_r_dot)
+        flat = lambda a, tail: a.reshape((-1,) + a.shape[a.ndim - tail :])
+        ref = dataclasses.replace(ref, goal=flat(ref.goal, 1), tau=flat(ref.tau, 0))
+        x_r, x_r_dot = _dmp_rollout_batched(ref, opts.n_steps, dt, opts.dmp_scheme)
+        return tuple(np.asarray(a).transpose(1, 0, 2) for a in (x_r, x_r_dot))
+
+
+def _simulate_mujoco(
+    model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread
+):
     batch_shape = gains.batch_shape
+    if isinstance(ref, dmp.DMPParams):
+        ref = _dmp_reference_f64(ref, ref_batched, opts, dt)
     flat = jax.tree_util.tree_map(
         lambda a: np.asarray(a).reshape((-1,) + np.shape(a)[len(batch_shape) :]), gains
     )
+    if weights is not None and weights.ndim > 1:
+        weights = weights.reshape(-1, weights.shape[-1])
     metrics, traces = mujoco_backend.rollout(
-        model, opts, flat, ref[0], ref[1], wrench, nthread=nthread
+        model, opts, flat, ref[0], ref[1], wrench, weights, nthread=nthread
     )
     unflat = lambda a: a.reshape(batch_shape + a.shape[1:])
     metrics = {k: unflat(v) for k, v in metrics.items()}

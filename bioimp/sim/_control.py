@@ -167,21 +167,46 @@ def check_dmp_reference(params: DMPParams, n_joints: int) -> None:
 
 
 def external_force(force, n_steps: int):
-    """(n_steps, 6) world-frame wrench [force N, torque N m] at the end effector, or None."""
+    """(n_steps, K, 6) world-frame wrench profiles [force N, torque N m] at the end effector, or None.
+
+    ``force`` is one profile, (T, 3) forces or (T, 6) wrenches, or a stack of K of them, (K, T, 3|6):
+    each configuration then feels the mix sum_k w_k F_k(t) with its own weights (``force_weights``),
+    so a sweep over force amplitudes or payload masses never stores one profile per configuration.
+    """
     if force is None:
         return None
     f = np.asarray(force, float)
-    if f.ndim != 2 or f.shape[1] not in (3, 6):
+    if f.ndim == 2:
+        f = f[None]
+    if f.ndim != 3 or f.shape[2] not in (3, 6):
         raise BioimpError(
-            f"force: must be (T, 3) forces or (T, 6) wrenches in the world frame, got {f.shape}"
+            "force: must be (T, 3) forces or (T, 6) wrenches in the world frame, or a stack "
+            f"(K, T, 3|6) of such profiles, got {np.shape(force)}"
         )
-    if len(f) < n_steps:
-        raise BioimpError(f"force: has {len(f)} samples but n_steps is {n_steps}")
+    if f.shape[1] < n_steps:
+        raise BioimpError(f"force: has {f.shape[1]} samples but n_steps is {n_steps}")
     if not np.all(np.isfinite(f)):
         raise BioimpError("force: contains NaN or inf")
-    if f.shape[1] == 3:
-        f = np.concatenate([f, np.zeros_like(f)], axis=1)
-    return f[:n_steps]
+    if f.shape[2] == 3:
+        f = np.concatenate([f, np.zeros_like(f)], axis=2)
+    return np.ascontiguousarray(f[:, :n_steps].transpose(1, 0, 2))
+
+
+def check_force_weights(weights, n_profiles: int | None, batch_shape):
+    """None (every profile at weight 1) or weights of shape (K,) or batch_shape + (K,)."""
+    if weights is None:
+        return None
+    if n_profiles is None:
+        raise BioimpError("force_weights: given without a force")
+    w = np.asarray(weights, float)
+    if w.shape not in ((n_profiles,), tuple(batch_shape) + (n_profiles,)):
+        raise BioimpError(
+            f"force_weights: expected ({n_profiles},) or {tuple(batch_shape) + (n_profiles,)} "
+            f"for {n_profiles} force profile(s), got {w.shape}"
+        )
+    if not np.all(np.isfinite(w)):
+        raise BioimpError("force_weights: contains NaN or inf")
+    return w
 
 
 def wrench_at_site(wrench, site_pos, body_com, xp):

@@ -73,7 +73,9 @@ class Plant:
         self.has_constraints = self.d0._impl.efc_J.size > 0
 
 
-def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
+def rollout(
+    plant: Plant, opts: SimOptions, gains, reference, force=None, force_weights=None
+):
     """One closed-loop run from rest at the reference's start. Pure; vmap it over ``gains``.
 
     Args:
@@ -82,7 +84,8 @@ def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
       gains: `bioimp.adaptation.Gains` without a batch prefix.
       reference: a `bioimp.dmp.DMPParams` (rolled out inside the scan) or a pair (x_r, x_r_dot) of
         (n_steps, n) arrays.
-      force: None or (n_steps, 6) world-frame wrench at the end-effector site.
+      force: None or (n_steps, K, 6) world-frame wrench profiles at the end-effector site.
+      force_weights: None (each profile at weight 1) or (K,) weights of the profiles' mix.
 
     Returns:
       ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
@@ -107,6 +110,11 @@ def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
         if plant.site is None:
             raise BioimpError("force: the model has no site to apply it at")
         xs["force"] = jnp.asarray(force, dtype)
+        mix = (
+            jnp.ones(force.shape[1], dtype)
+            if force_weights is None
+            else jnp.asarray(force_weights, dtype)
+        )
     d = plant.d0.replace(qpos=jnp.asarray(q0, plant.d0.qpos.dtype))
     carry = (
         d,
@@ -139,7 +147,7 @@ def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
         xfrc = d.xfrc_applied
         if "force" in x:
             row = wrench_at_site(
-                x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
+                mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
             )
             xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
@@ -196,11 +204,20 @@ def rollout(plant: Plant, opts: SimOptions, gains, reference, force=None):
     return metrics.finalize(carry[3], jnp), traces
 
 
-def batched(plant: Plant, opts: SimOptions, batch_ndim: int):
-    """`rollout` vmapped over ``batch_ndim`` leading axes of the gains (reference, force shared)."""
-    fn = lambda gains, reference, force: rollout(plant, opts, gains, reference, force)
+def batched(
+    plant: Plant, opts: SimOptions, batch_ndim: int, reference_axes, weights_axis
+):
+    """`rollout` vmapped over ``batch_ndim`` leading axes of the gains.
+
+    ``reference_axes`` is None (one reference for the batch) or a `bioimp.dmp.DMPParams` of 0/None
+    saying which of its leaves (goal, tau) carry the batch axes too; ``weights_axis`` is 0 when each
+    configuration has its own force mix, else None. The force profiles are always shared.
+    """
+    fn = lambda gains, reference, force, weights: rollout(
+        plant, opts, gains, reference, force, weights
+    )
     for _ in range(batch_ndim):
-        fn = jax.vmap(fn, in_axes=(0, None, None))
+        fn = jax.vmap(fn, in_axes=(0, reference_axes, None, weights_axis))
     return fn
 
 

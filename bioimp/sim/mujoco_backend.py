@@ -37,8 +37,8 @@ def rollout(
     x_r: np.ndarray,
     x_r_dot: np.ndarray,
     force: np.ndarray | None = None,
+    force_weights: np.ndarray | None = None,
     nthread: int = 0,
-    progress=None,
 ):
     """Run a batch of configurations (the gains' single leading axis) against one reference.
 
@@ -46,10 +46,11 @@ def rollout(
       model: the robot.
       opts: static options (``opts.n_steps`` rows of ``x_r`` are used).
       gains: `Gains` with shape (B,) scalars and (B, n) per-joint fields.
-      x_r, x_r_dot: (n_steps, n) reference angles (rad) and velocities (rad/s).
-      force: None or (n_steps, 6) world-frame wrench at the end-effector site.
+      x_r, x_r_dot: (n_steps, n) reference angles (rad) and velocities (rad/s) shared by the
+        batch, or (n_steps, B, n) one per configuration.
+      force: None or (n_steps, K, 6) world-frame wrench profiles at the end-effector site.
+      force_weights: None (each profile at weight 1), (K,) or (B, K) weights of their mix.
       nthread: threads for the batch (0: all CPUs).
-      progress: optional callable of the number of steps done, called now and then.
 
     Returns:
       ``(metrics, traces)`` as numpy arrays, with the layout of `bioimp.sim.mjx_backend.rollout`.
@@ -65,7 +66,7 @@ def rollout(
     if opts.compensation == "gravity":
         gravity = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
     sims.reset()
-    sims.qpos[:] = x_r[0]
+    sims.qpos[:] = x_r[0]  # (n,) or (B, n)
     sims.qvel[:] = 0.0
     sims.forward(stage=VEL_STAGE)
     qpos, qvel, ctrl = sims.bind("qpos"), sims.bind("qvel"), sims.bind("ctrl")
@@ -77,6 +78,7 @@ def rollout(
         body = int(model.site_bodyid[site])
         xfrc = sims.bind("xfrc_applied")
         site_xpos, xipos = sims.bind("site_xpos"), sims.bind("xipos")
+        mix = np.ones(force.shape[1]) if force_weights is None else force_weights
     limits = robots.torque_limits(model)
     adapt = adaptation.AdaptState(k=g.k_init.copy(), u=g.u_init.copy())
     acc = metrics.init(g.alpha, np)
@@ -99,7 +101,7 @@ def rollout(
         ctrl[:] = tau
         if force is not None:
             xfrc[:, body] = wrench_at_site(
-                force[i], site_xpos[:, site], xipos[:, body], np
+                mix @ force[i], site_xpos[:, site], xipos[:, body], np
             )
         sims.step(stage=VEL_STAGE)
         acc = fold_metrics(
@@ -127,8 +129,6 @@ def rollout(
             )
             for name, value in record.items():
                 records[name].append(np.array(value))
-        if progress is not None and (i + 1) % 500 == 0:
-            progress(i + 1)
     traces = (
         None
         if records is None

@@ -1,0 +1,207 @@
+"""From a spec to chunks of work: the task, the design's values, and each chunk's batched inputs.
+
+A `Plan` is everything a worker needs to evaluate any chunk (so a local run, a resumed run and a Ray
+task all build the same plan from the same spec and get the same numbers). A chunk is one batched
+`bioimp.simulate` call: the gains of its configurations as one `Gains` pytree with a leading axis,
+and the task conditions as per-configuration DMP goals / taus and force-profile weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from bioimp import adaptation, dmp, robots, sim, tasks
+from bioimp.sweep import design
+from bioimp.sweep.spec import JOINT_GAINS, SweepSpec
+
+MJX_GPU_CHUNK_MAX = (
+    32768  # the best H100 batch measured (BENCHMARKS.md); larger runs slower
+)
+MJX_GPU_BYTES_PER_CONFIG = (
+    256 * 1024
+)  # generous bound on one configuration's forward working set
+MJX_GPU_MEMORY_FRACTION = 0.5  # of the device's memory a chunk may plan for
+MJX_CPU_CHUNK = 64
+C_CHUNK_PER_CORE = 32
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plan:
+    spec: SweepSpec
+    task: tasks.Task
+    model: object
+    joint_names: tuple[str, ...]
+    reference: object  # DMPParams or (n,) posture
+    backend: str
+    n_steps: int
+    chunk_size: int
+    n_configs: int
+    values: dict  # axis name -> (n_configs,) values
+    profiles: np.ndarray | None  # (K, n_steps, 6) force profiles
+    profile_axes: tuple[
+        str, ...
+    ]  # what scales each profile: "task.force_scale" / "task.payload_mass"
+    spec_hash: str
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_configs // self.chunk_size)
+
+    def chunk_ids(self, index: int) -> np.ndarray:
+        start = index * self.chunk_size
+        return np.arange(start, min(start + self.chunk_size, self.n_configs))
+
+
+def default_chunk_size(backend: str, n_configs: int) -> int:
+    import jax
+
+    if backend == "mujoco":
+        size = C_CHUNK_PER_CORE * max(1, os.cpu_count() or 1)
+    elif jax.default_backend() == "cpu":
+        size = MJX_CPU_CHUNK
+    else:  # sized to the device's memory, a power of two, at most the best measured batch
+        stats = jax.local_devices()[0].memory_stats() or {}
+        budget = stats.get("bytes_limit", 16 * 2**30) * MJX_GPU_MEMORY_FRACTION
+        fit = max(256, int(budget // MJX_GPU_BYTES_PER_CONFIG))
+        size = (
+            min(MJX_GPU_CHUNK_MAX, 2 ** (fit.bit_length() - 1))
+            * jax.local_device_count()
+        )
+    size = min(size, n_configs)
+    n_dev = jax.local_device_count() if backend == "mjx" else 1
+    return (
+        -(-size // n_dev) * n_dev
+    )  # a multiple of the devices the chunk is sharded over
+
+
+def make(
+    spec: SweepSpec, backend: str | None = None, chunk_size: int | None = None
+) -> Plan:
+    backend = backend or spec.backend or sim.default_backend()
+    task = tasks.get(spec.task)
+    if spec.duration is not None:
+        task = _shortened(task, spec.duration)
+    model = task.model()
+    values = design.expand(spec)
+    n_configs = len(next(iter(values.values())))
+    n_steps = task.n_steps
+    if "task.tau" in values:  # slower movements need a longer horizon (spec docstring)
+        n_steps = round(n_steps * max(1.0, values["task.tau"].max() / task.dmp.tau))
+    profiles, profile_axes = [], []
+    if task.force is not None:
+        profiles.append(_padded(task.force, n_steps))
+        profile_axes.append("task.force_scale")
+    if task.payload is not None or "task.payload_mass" in values:
+        payload = task.payload or tasks.Payload(mass=1.0)
+        t = np.arange(n_steps) * task.dt
+        profiles.append(payload.weight(t, mass=1.0))
+        profile_axes.append("task.payload_mass")
+    chunk = chunk_size or spec.chunk_size or default_chunk_size(backend, n_configs)
+    return Plan(
+        spec=spec,
+        task=task,
+        model=model,
+        joint_names=robots.joint_names(model),
+        reference=task.reference(),
+        backend=backend,
+        n_steps=n_steps,
+        chunk_size=int(chunk),
+        n_configs=n_configs,
+        values=values,
+        profiles=np.stack(profiles) if profiles else None,
+        profile_axes=tuple(profile_axes),
+        spec_hash=spec.hash(backend),
+    )
+
+
+def _shortened(task: tasks.Task, duration: float) -> tasks.Task:
+    n = round(duration * task.control_rate)
+    force = None
+    if task.force is not None:
+        force = _padded(task.force, n)
+    return dataclasses.replace(task, duration=duration, force=force)
+
+
+def _padded(force: np.ndarray, n: int) -> np.ndarray:
+    """The first n rows of a (T, 6) profile, zero beyond its end."""
+    out = np.zeros((n, 6))
+    m = min(n, len(force))
+    out[:m] = force[:m]
+    return out
+
+
+def chunk_inputs(plan: Plan, index: int, pad: bool):
+    """The batched inputs of chunk ``index``: ``(ids, gains, goal, tau, weights)``.
+
+    With ``pad`` the last chunk is filled up to ``chunk_size`` by repeating its last configuration,
+    so every chunk has the same shape and the compiled program is reused; ``ids`` lists only the
+    real configurations (the first ``len(ids)`` rows).
+    """
+    ids = plan.chunk_ids(index)
+    rows = ids
+    if pad and len(ids) < plan.chunk_size:
+        rows = np.concatenate([ids, np.full(plan.chunk_size - len(ids), ids[-1])])
+    c, n = len(rows), len(plan.joint_names)
+    base = {**plan.task.gains, **plan.spec.fixed}
+    fields = {}
+    for name in ("pi", "delta", "a", "b", "gamma", "mu") + JOINT_GAINS:
+        if name in base:
+            value = np.asarray(base[name], float)
+            shape = (c, n) if name in JOINT_GAINS else (c,)
+            fields[name] = np.broadcast_to(value, shape).copy()
+    gain_axes = [a for a in plan.spec.axes if a.kind == "gain"]
+    for axis in sorted(gain_axes, key=lambda a: a.scale_base):  # factors act last
+        v = plan.values[axis.name][rows]
+        if axis.target not in fields:
+            fields[axis.target] = np.broadcast_to(
+                adaptation.make(n, **base).__getattribute__(axis.target), (c,)
+            ).copy()
+        if axis.scale_base:
+            fields[axis.target] = fields[axis.target] * (
+                v[:, None] if fields[axis.target].ndim == 2 else v
+            )
+        elif axis.joint is not None:
+            fields[axis.target][:, plan.joint_names.index(axis.joint)] = v
+        elif axis.target in JOINT_GAINS:
+            fields[axis.target][:] = v[:, None]
+        else:
+            fields[axis.target] = v.copy()
+    if "k_init" not in {a.target for a in gain_axes} and "k_init" not in base:
+        fields["k_init"] = fields[
+            "k_min"
+        ].copy()  # K starts at K_min (default), also when swept
+    if plan.backend == "mjx":
+        gains = adaptation.make(n, **fields, batch_shape=(c,), dtype=np.float32)
+    else:
+        gains = adaptation.make(n, **fields, batch_shape=(c,), xp=np)
+
+    goal = tau = None
+    if "task.tau" in plan.values:
+        tau = plan.values["task.tau"][rows]
+    offsets = [
+        a for a in plan.spec.axes if a.kind == "condition" and a.target == "goal_offset"
+    ]
+    if offsets:
+        goal = np.broadcast_to(np.asarray(plan.reference.goal, float), (c, n)).copy()
+        for axis in offsets:
+            v = plan.values[axis.name][rows]
+            if axis.joint is None:
+                goal += v[:, None]
+            else:
+                goal[:, plan.joint_names.index(axis.joint)] += v
+    weights = None
+    if plan.profiles is not None:
+        weights = np.ones((c, len(plan.profile_axes)))
+        for k, name in enumerate(plan.profile_axes):
+            if name in plan.values:
+                weights[:, k] = plan.values[name][rows]
+            elif name == "task.payload_mass":
+                weights[:, k] = plan.task.payload.mass
+    return ids, gains, goal, tau, weights
+
+
+def is_dmp(plan: Plan) -> bool:
+    return isinstance(plan.reference, dmp.DMPParams)

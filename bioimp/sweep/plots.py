@@ -1,0 +1,171 @@
+"""Figures of a finished sweep (`bioimp plot OUT`): Pareto scatter, response curves, heatmaps."""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+import numpy as np
+from matplotlib import ticker
+
+from bioimp import figures
+from bioimp.sweep import results
+
+plt = figures.plt
+
+
+def pareto(table, meta, path) -> str:
+    rmse = table["rmse"].to_numpy()
+    effort = table["effort"].to_numpy()
+    diverged = table["diverged"].to_numpy(zero_copy_only=False)
+    front = results.pareto_front(rmse, effort)
+    fig, ax = plt.subplots(figsize=(6.5, 4.8))
+    ok = ~diverged
+    ax.scatter(
+        rmse[ok], effort[ok], s=10, c="0.6", label=f"configurations ({ok.sum()})"
+    )
+    ax.plot(
+        rmse[front],
+        effort[front],
+        "C3o-",
+        ms=5,
+        lw=1.2,
+        label=f"Pareto front ({len(front)})",
+    )
+    best = int(np.argmin(table["score"].to_numpy()))
+    ax.scatter(
+        rmse[best],
+        effort[best],
+        marker="*",
+        s=180,
+        c="C0",
+        zorder=5,
+        label="best score",
+    )
+    ax.set_xlabel("tracking RMSE (rad)")
+    ax.set_ylabel("effort, mean ||tau_c||^2 ((N m)^2)")
+    if np.all(effort[ok] > 0) and effort[ok].max() / max(effort[ok].min(), 1e-300) > 50:
+        ax.set_yscale("log")
+    ax.set_title(
+        f"{meta['spec']['name']}: tracking vs effort ({int(diverged.sum())} diverged)"
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    figures.close(fig)
+    return path
+
+
+def responses(table, meta, path) -> str:
+    """Score, RMSE and effort against each axis: lines through a grid's means, or a scatter with a
+    binned mean for sampled designs."""
+    axes = results.axis_columns(meta)
+    grid = meta["spec"]["design"] == "grid"
+    fig, grid_axes = plt.subplots(
+        3, len(axes), figsize=(3.2 * len(axes) + 0.6, 7.5), squeeze=False, sharey="row"
+    )
+    metrics = (
+        ("rmse", "RMSE (rad)"),
+        ("effort", "effort ((N m)^2)"),
+        ("score", "score"),
+    )
+    finite = np.isfinite(table["score"].to_numpy())
+    for c, name in enumerate(axes):
+        x = table[name].to_numpy()
+        log_x = any(
+            a["name"] == name and a["scale"] == "log" for a in meta["spec"]["axes"]
+        )
+        for r, (metric, label) in enumerate(metrics):
+            ax = grid_axes[r, c]
+            y = table[metric].to_numpy().astype(float)
+            if grid:
+                levels = np.unique(x)
+                mean = [
+                    np.mean(y[(x == v) & finite])
+                    if np.any((x == v) & finite)
+                    else np.nan
+                    for v in levels
+                ]
+                ax.plot(levels, mean, "C0o-", ms=4)
+            else:
+                ax.scatter(x[finite], y[finite], s=6, c="0.6")
+                edges = (
+                    np.geomspace(x.min(), x.max(), 9)
+                    if log_x
+                    else np.linspace(x.min(), x.max(), 9)
+                )
+                idx = np.clip(np.digitize(x, edges) - 1, 0, 7)
+                centres = (
+                    np.sqrt(edges[:-1] * edges[1:])
+                    if log_x
+                    else (edges[:-1] + edges[1:]) / 2
+                )
+                mean = [
+                    np.mean(y[(idx == b) & finite])
+                    if np.any((idx == b) & finite)
+                    else np.nan
+                    for b in range(8)
+                ]
+                ax.plot(centres, mean, "C3-", lw=1.5)
+            if log_x:
+                ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+                ax.xaxis.set_major_formatter(ticker.FormatStrFormatter("%.3g"))
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.set_ylabel(label)
+            if r == 2:
+                ax.set_xlabel(name)
+    fig.suptitle(
+        f"{meta['spec']['name']}: response to each axis (mean over the others)"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    figures.close(fig)
+    return path
+
+
+def heatmaps(table, meta, out_dir) -> list[str]:
+    """Mean score over the other axes for each pair of grid axes."""
+    if meta["spec"]["design"] != "grid":
+        return []
+    paths = []
+    score = table["score"].to_numpy()
+    for a, b in itertools.combinations(results.axis_columns(meta), 2):
+        xa, xb = table[a].to_numpy(), table[b].to_numpy()
+        va, vb = np.unique(xa), np.unique(xb)
+        if len(va) < 2 or len(vb) < 2:
+            continue
+        grid = np.full((len(vb), len(va)), np.nan)
+        for i, u in enumerate(va):
+            for j, w in enumerate(vb):
+                sel = (xa == u) & (xb == w) & np.isfinite(score)
+                if sel.any():
+                    grid[j, i] = score[sel].mean()
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        ax.set_xticks(range(len(va)), [f"{v:.3g}" for v in va], rotation=45, fontsize=7)
+        ax.set_yticks(range(len(vb)), [f"{v:.3g}" for v in vb], fontsize=7)
+        ax.set_xlabel(a)
+        ax.set_ylabel(b)
+        fig.colorbar(im, ax=ax, label="mean score (lower is better)")
+        ax.set_title(f"{meta['spec']['name']}: score over {a} x {b}", fontsize=10)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"heatmap-{a}-{b}.png")
+        fig.savefig(path, dpi=110)
+        figures.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_all(sweep_dir) -> list[str]:
+    table = results.load(sweep_dir)
+    meta = results.metadata(sweep_dir)
+    out = os.path.join(os.fspath(sweep_dir), "plots")
+    os.makedirs(out, exist_ok=True)
+    paths = [
+        pareto(table, meta, os.path.join(out, "pareto.png")),
+        responses(table, meta, os.path.join(out, "responses.png")),
+    ]
+    return paths + heatmaps(table, meta, out)

@@ -1,0 +1,427 @@
+"""Sweep specs, designs, chunk inputs, and identical results across fresh / resumed / sharded / Ray runs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from bioimp import adaptation, cli, tasks
+from bioimp.errors import BioimpError
+from bioimp.sweep import design, execute, plan, results, spec
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _spec(tmp_path, body: str, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(body)
+    return spec.load(path)
+
+
+SMALL = """
+name = "small"
+task = "handover"
+design = "lhs"
+samples = 12
+seed = 3
+duration = 0.25
+chunk_size = 4
+[axes]
+pi = { range = [1.0, 1.6] }
+"beta.S1" = { range = [0.5, 5.0], scale = "log" }
+"task.payload_mass" = { range = [0.0, 1.0] }
+"task.goal_offset.E1" = { values = [-0.05, 0.0, 0.05] }
+[score]
+effort = 0.001
+"""
+
+
+def _metric_columns(table):
+    return {c: table[c].to_numpy(zero_copy_only=False) for c in table.column_names}
+
+
+# --- specs --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ("design = 'grid'\n[axes]\npi = { values = [1] }", "task: required"),
+        (
+            "task = 'pouring'\ndesign = 'halton'\n[axes]\npi = { values = [1] }",
+            "design: 'halton'",
+        ),
+        (
+            "task = 'pouring'\n[axes]\nzeta = { values = [1] }",
+            "axes.zeta: 'zeta' is not a gain",
+        ),
+        (
+            "task = 'pouring'\n[axes]\n'beta.W9' = { values = [1] }",
+            "unknown joint 'W9'",
+        ),
+        ("task = 'pouring'\n[axes]\n'pi.W2' = { values = [1] }", "pi is a scalar gain"),
+        (
+            "task = 'pouring'\n[axes]\npi = { range = [1, 2] }",
+            "a grid axis needs values",
+        ),
+        ("task = 'pouring'\n[axes]\npi = { range = [2, 1], num = 3 }", "needs lo < hi"),
+        (
+            "task = 'pouring'\n[axes]\npi = { range = [0, 1], num = 3, scale = 'log' }",
+            "log axis needs lo > 0",
+        ),
+        (
+            "task = 'pouring'\n[axes]\npi = { values = [1], step = 2 }",
+            "unknown key.*step",
+        ),
+        (
+            "task = 'pouring'\ndesign = 'sobol'\n[axes]\npi = { range = [1, 2] }",
+            "samples: required",
+        ),
+        (
+            "task = 'pouring'\nsamples = 4\n[axes]\npi = { values = [1] }",
+            "samples: a grid's size",
+        ),
+        (
+            "task = 'pouring'\ncolour = 1\n[axes]\npi = { values = [1] }",
+            "spec: unknown key.*colour",
+        ),
+        (
+            "task = 'pouring'\n[fixed]\nk_min = -1\n[axes]\npi = { values = [1] }",
+            "gains.k_min",
+        ),
+        (
+            "task = 'pouring'\n[axes]\n'task.force_scale' = { values = [1] }",
+            "has no external force",
+        ),
+        (
+            "task = 'sawing'\n[axes]\n'task.tau' = { values = [1] }",
+            "holds a fixed posture",
+        ),
+        (
+            "task = 'pouring'\n[axes]\n'task.wind' = { values = [1] }",
+            "unknown task condition",
+        ),
+        (
+            "task = 'pouring'\n[axes]\npi = { values = [1] }\n[score]\nspeed = 1",
+            "score: unknown",
+        ),
+        ("task = 'pouring'\n[axes]\n", "axes: at least one axis"),
+    ],
+)
+def test_bad_specs_name_the_field(tmp_path, body, message):
+    with pytest.raises(BioimpError, match=message):
+        _spec(tmp_path, body)
+
+
+def test_missing_spec_file():
+    with pytest.raises(BioimpError, match="no such sweep spec"):
+        spec.load("nope.toml")
+
+
+# --- designs ------------------------------------------------------------------------------------
+
+
+def test_grid_is_the_cartesian_product_in_order(tmp_path):
+    s = _spec(
+        tmp_path,
+        "task = 'pouring'\n[axes]\npi = { values = [1.0, 1.2] }\n"
+        "a = { range = [0.01, 1.0], num = 3, scale = 'log' }",
+    )
+    v = design.expand(s)
+    np.testing.assert_allclose(v["pi"], [1, 1, 1, 1.2, 1.2, 1.2])
+    np.testing.assert_allclose(v["a"], [0.01, 0.1, 1.0] * 2)
+    assert design.n_configs(s) == 6
+
+
+@pytest.mark.parametrize("kind", ["random", "sobol", "lhs"])
+def test_sampled_designs_are_seeded_and_in_range(tmp_path, kind):
+    body = (
+        f"task = 'pouring'\ndesign = '{kind}'\nsamples = 64\nseed = 7\n[axes]\n"
+        "pi = { range = [1.0, 2.0] }\nb = { range = [1.0, 100.0], scale = 'log' }\n"
+        "alpha = { values = [3.0, 5.0] }"
+    )
+    one, two = (
+        design.expand(_spec(tmp_path, body)),
+        design.expand(_spec(tmp_path, body)),
+    )
+    for name in one:
+        np.testing.assert_array_equal(one[name], two[name])
+    assert one["pi"].min() >= 1.0 and one["pi"].max() < 2.0
+    assert one["b"].min() >= 1.0 and one["b"].max() < 100.0
+    assert set(np.unique(one["alpha"])) == {3.0, 5.0}
+    other = design.expand(_spec(tmp_path, body.replace("seed = 7", "seed = 8")))
+    assert not np.array_equal(one["pi"], other["pi"])
+    if kind == "lhs":  # one sample per stratum
+        strata = np.floor((one["pi"] - 1.0) * 64).astype(int)
+        assert sorted(strata) == list(range(64))
+
+
+# --- chunk inputs -------------------------------------------------------------------------------
+
+
+def test_chunk_inputs_apply_each_axis_kind(tmp_path):
+    s = _spec(
+        tmp_path,
+        "task = 'handover'\nduration = 0.5\n[fixed]\na = 0.4\n[axes]\n"
+        "'beta.W2' = { values = [0.7, 0.9] }\n'alpha.scale' = { values = [2.0] }\n"
+        "k_min = { values = [20.0] }\n'task.goal_offset.E1' = { values = [0.1] }\n"
+        "'task.tau' = { values = [1.0, 1.5] }\n'task.payload_mass' = { values = [2.0] }",
+    )
+    p = plan.make(s, backend="mujoco")
+    ids, g, goal, tau, w = plan.chunk_inputs(p, 0, pad=False)
+    assert len(ids) == 4 and g.batch_shape == (4,)
+    paper = adaptation.PAPER_GAINS["handover"]
+    np.testing.assert_allclose(
+        g.beta[:, :6], np.broadcast_to(paper["beta"][:6], (4, 6))
+    )
+    np.testing.assert_allclose(g.beta[:, 6], [0.7, 0.7, 0.9, 0.9])
+    np.testing.assert_allclose(g.alpha, 10.0)  # 2 x the paper's 5
+    np.testing.assert_allclose(g.a, 0.4)
+    np.testing.assert_allclose(g.k_init, 20.0)  # K starts at the swept K_min
+    base_goal = np.asarray(p.reference.goal)
+    np.testing.assert_allclose(goal[:, 3], base_goal[3] + 0.1)
+    np.testing.assert_allclose(goal[:, :3], np.broadcast_to(base_goal[:3], (4, 3)))
+    np.testing.assert_allclose(tau, [1.0, 1.5, 1.0, 1.5])
+    assert p.n_steps == 1500  # the horizon grows with the largest tau
+    assert p.profile_axes == ("task.payload_mass",)
+    np.testing.assert_allclose(w, 2.0)
+
+
+def test_padding_keeps_chunk_shapes_equal(tmp_path):
+    s = _spec(tmp_path, SMALL.replace("samples = 12", "samples = 10"))
+    p = plan.make(s, backend="mjx")
+    assert p.n_chunks == 3
+    ids, g, *_ = plan.chunk_inputs(p, 2, pad=True)
+    assert list(ids) == [8, 9] and g.batch_shape == (4,)
+
+
+# --- runs ---------------------------------------------------------------------------------------
+
+
+def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):
+    s = _spec(tmp_path, SMALL)
+    out = tmp_path / "out"
+    meta = execute.run(s, out, backend="mujoco", progress=False, stop_after=1)
+    assert meta["status"] == "partial" and meta["chunks_computed"] == 1
+    meta = execute.run(s, out, backend="mujoco", progress=False)
+    assert meta["status"] == "complete"
+    assert (meta["chunks_computed"], meta["chunks_resumed"]) == (2, 1)
+    table = results.load(out)
+    assert table.num_rows == 12 and table["config_id"].to_pylist() == list(range(12))
+    for column in (
+        "pi",
+        "beta.S1",
+        "task.payload_mass",
+        "rmse",
+        "effort",
+        "diverged",
+        "stiffness_final.W2",
+        "score",
+        "chunk_id",
+    ):
+        assert column in table.column_names
+    score = table["score"].to_numpy()
+    np.testing.assert_allclose(
+        score, table["rmse"].to_numpy() + 0.001 * table["effort"].to_numpy()
+    )
+    file_meta = pq.read_schema(execute.chunk_path(str(out), 0)).metadata
+    assert file_meta[b"bioimp.spec_hash"].decode() == meta["spec_hash"]
+    saved = json.loads((out / "sweep.json").read_text())
+    assert saved["seed"] == 3 and saved["environment"]["versions"]["mujoco"] == "4.0.1"
+    assert (out / "spec.toml").read_text() == SMALL
+    assert not list((out / "results").glob("*.tmp"))
+    # a different spec may not mix its chunks into this directory
+    other = _spec(tmp_path, SMALL.replace("seed = 3", "seed = 4"), name="other.toml")
+    with pytest.raises(BioimpError, match="another sweep spec"):
+        execute.run(other, out, backend="mujoco", progress=False)
+
+
+def test_the_sweep_matches_single_simulations(tmp_path):
+    """A sweep row equals bioimp.simulate run alone with that configuration's gains and conditions."""
+    import bioimp
+
+    s = _spec(tmp_path, SMALL)
+    out = tmp_path / "out"
+    execute.run(s, out, backend="mujoco", progress=False)
+    table = results.load(out)
+    task = tasks.get("handover")
+    row = table.slice(5, 1).to_pylist()[0]
+    model = task.model()
+    ref = task.reference()
+    gains = task.make_gains(
+        7, pi=row["pi"], beta=[4.0, row["beta.S1"], 1.0, 3.5, 0.3, 0.3, 0.3]
+    )
+    goal = np.asarray(ref.goal).copy()
+    goal[3] += row["task.goal_offset.E1"]
+    t = np.arange(500) * task.dt
+    result = bioimp.simulate(
+        model,
+        ref,
+        gains,
+        n_steps=500,
+        backend="mujoco",
+        goal=goal,
+        force=task.payload.weight(t, mass=row["task.payload_mass"]),
+    )
+    np.testing.assert_allclose(float(result.metrics["rmse"]), row["rmse"], rtol=1e-6)
+    np.testing.assert_allclose(
+        float(result.metrics["effort"]), row["effort"], rtol=1e-6
+    )
+
+
+def _sweep_cmd(spec_path, out, *extra):
+    return [
+        sys.executable,
+        "-m",
+        "bioimp.cli",
+        "sweep",
+        str(spec_path),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-plots",
+        *extra,
+    ]
+
+
+def test_killed_then_resumed_equals_fresh_bitwise(tmp_path):
+    """Kill a real sweep process after its first chunk file lands, rerun, compare with a fresh run:
+    the same compiled program per chunk, so every metric column is bitwise equal."""
+    body = SMALL.replace("duration = 0.25", "duration = 1.0").replace(
+        "samples = 12", "samples = 24"
+    )
+    path = tmp_path / "s.toml"
+    path.write_text(body)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _sweep_cmd(path, killed, "--backend", "mujoco"),
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    first = killed / "results" / "chunk-00000.parquet"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = len(list((killed / "results").glob("chunk-*.parquet")))
+    assert 1 <= n_before < 6, n_before
+    subprocess.run(
+        _sweep_cmd(path, killed, "--backend", "mujoco"),
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
+    meta = json.loads((killed / "sweep.json").read_text())
+    assert meta["chunks_resumed"] == n_before and meta["status"] == "complete"
+    fresh = tmp_path / "fresh"
+    execute.run(spec.load(path), fresh, backend="mujoco", progress=False)
+    a, b = _metric_columns(results.load(fresh)), _metric_columns(results.load(killed))
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
+    """MJX backend, float32: one device vs the configuration axis sharded over 4 simulated CPU
+    devices. The partitioned program runs 1 configuration per device instead of 4 in one, so XLA
+    fuses and vectorises the float32 arithmetic differently; over 500 steps the metrics agree to
+    1e-5 relative (seen: up to 2e-6), not bitwise. The design columns are bitwise equal."""
+    path = tmp_path / "s.toml"
+    path.write_text(SMALL)
+    outs = {}
+    for n_dev in (1, 4):
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "")
+            + f" --xla_force_host_platform_device_count={n_dev}"
+        )
+        out = tmp_path / f"dev{n_dev}"
+        subprocess.run(
+            _sweep_cmd(path, out, "--backend", "mjx"),
+            cwd=REPO,
+            env=env,
+            check=True,
+            capture_output=True,
+        )
+        meta = json.loads((out / "sweep.json").read_text())
+        assert meta["environment"]["n_devices"] == n_dev
+        outs[n_dev] = _metric_columns(results.load(out))
+    for name, one in outs[1].items():
+        four = outs[4][name]
+        if name in (
+            "config_id",
+            "chunk_id",
+            "pi",
+            "beta.S1",
+            "task.payload_mass",
+            "task.goal_offset.E1",
+            "diverged",
+            "out_of_range",
+        ):
+            np.testing.assert_array_equal(one, four, err_msg=name)
+        else:
+            np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.filterwarnings(
+    "ignore:os.fork:RuntimeWarning"
+)  # Ray fork+execs its workers
+def test_ray_run_equals_local_run(tmp_path):
+    """The chunks as Ray tasks on a local Ray instance give bitwise the local run's columns."""
+    pytest.importorskip("ray")
+    path = tmp_path / "s.toml"
+    path.write_text(SMALL)
+    s = spec.load(path)
+    local = tmp_path / "local"
+    execute.run(s, local, backend="mujoco", progress=False)
+    via_ray = tmp_path / "ray"
+    meta = execute.run(s, via_ray, backend="mujoco", progress=False, ray_address=None)
+    assert meta["runner"] == "ray" and meta["status"] == "complete"
+    a, b = _metric_columns(results.load(local)), _metric_columns(results.load(via_ray))
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_cli_sweep_prints_the_best_and_plots(tmp_path, capsys):
+    path = tmp_path / "g.toml"
+    path.write_text(
+        "name = 'g'\ntask = 'sawing'\nduration = 0.2\n[axes]\npi = { values = [1.0, 1.3] }\n"
+        "'task.force_scale' = { values = [0.5, 1.0, 2.0] }\n[score]\neffort = 0.01\n"
+    )
+    out = tmp_path / "out"
+    assert (
+        cli.main(
+            [
+                "sweep",
+                str(path),
+                "--out",
+                str(out),
+                "--backend",
+                "mujoco",
+                "--no-progress",
+                "--top",
+                "3",
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "best by score" in text and "task.force_scale" in text
+    assert len([line for line in text.splitlines() if line.strip()[:1].isdigit()]) == 3
+    names = sorted(p.name for p in (out / "plots").iterdir())
+    assert names == ["heatmap-pi-task.force_scale.png", "pareto.png", "responses.png"]
+    assert cli.main(["plot", str(out)]) == 0
+    assert cli.main(["plot", str(tmp_path / "nothing")]) == 2
+
+
+def test_pareto_front():
+    x = np.array([1.0, 2.0, 3.0, 1.5, np.inf])
+    y = np.array([5.0, 2.0, 1.0, 4.0, 0.0])
+    assert results.pareto_front(x, y).tolist() == [0, 3, 1, 2]
