@@ -11,6 +11,7 @@ those match.
 
 from __future__ import annotations
 
+import json
 import time
 
 import jax
@@ -173,3 +174,289 @@ def table(result: dict) -> str:
 
 def write_json(result: dict, path: str) -> None:
     provenance.write_json(path, result)  # never a half-written file
+
+
+# --- the issue-6 suite: forward over batch sizes, gradients, memory, compile cold/warm, C peers ---
+
+SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
+GRAD_BATCH = 4096
+LOSS_EFFORT_WEIGHT = 1e-3
+
+
+def _loss(model, params, steps, **options):
+    """Mean score over the batch: the scalar a gain fit would minimise."""
+
+    def loss(gains):
+        m = sim.simulate(
+            model, params, gains, n_steps=steps, backend="mjx", **options
+        ).metrics
+        return jax.numpy.mean(m["rmse"]) + LOSS_EFFORT_WEIGHT * jax.numpy.mean(
+            m["effort"]
+        )
+
+    return loss
+
+
+def _memory(compiled) -> dict:
+    analysis = compiled.memory_analysis()
+    if analysis is None:
+        return {}
+    return {
+        "temp_bytes": int(analysis.temp_size_in_bytes),
+        "argument_bytes": int(analysis.argument_size_in_bytes),
+        "output_bytes": int(analysis.output_size_in_bytes),
+    }
+
+
+def _peak_device_bytes():
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def forward_row(model, params, batch, steps, **options) -> dict:
+    """MJX forward throughput, with the compiled program's memory (XLA's analysis)."""
+    _, _, gains = workload(batch)
+    fn = jax.jit(
+        lambda g: (
+            sim.simulate(
+                model, params, g, n_steps=steps, backend="mjx", **options
+            ).metrics
+        )
+    )
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(gains))  # compile and a first run (allocation, autotuning)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    metrics = jax.block_until_ready(fn(gains))
+    run_s = time.perf_counter() - t0
+    compile_s = max(first - run_s, 0.0)
+    compiled = fn.lower(
+        gains
+    ).compile()  # for XLA's memory analysis (a persistent-cache hit)
+    assert not np.any(np.asarray(metrics["diverged"])), "benchmark workload diverged"
+    mem = _memory(compiled)
+    return dict(
+        backend="mjx",
+        mode="forward",
+        batch=batch,
+        steps=steps,
+        options=options,
+        compile_s=compile_s,
+        run_s=run_s,
+        steps_per_s=batch * steps / run_s,
+        bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
+        memory=mem,
+        peak_device_bytes=_peak_device_bytes(),
+    )
+
+
+def gradient_row(model, params, batch, steps, run: bool = True, **options) -> dict:
+    """jax.grad of the mean score w.r.t. every gain: configuration-steps/s and saved bytes.
+
+    ``bytes_per_config_step`` is XLA's temporary buffer size of the compiled gradient program per
+    configuration-step: an upper bound on the reverse-mode state it keeps (residuals, checkpoints).
+    With ``run=False`` the program is only compiled and analysed (for settings that would not fit).
+    """
+    _, _, gains = workload(batch)
+    grad = jax.jit(jax.grad(_loss(model, params, steps, **options)))
+    if run:
+        t0 = time.perf_counter()
+        g = jax.block_until_ready(grad(gains))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(grad(gains))
+        run_s = time.perf_counter() - t0
+        compile_s = max(first - run_s, 0.0)
+    else:
+        t0 = time.perf_counter()
+        grad.lower(gains).compile()
+        compile_s = time.perf_counter() - t0
+    mem = _memory(grad.lower(gains).compile())
+    row = dict(
+        backend="mjx",
+        mode="gradient",
+        batch=batch,
+        steps=steps,
+        options=options,
+        compile_s=compile_s,
+        bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
+        memory=mem,
+    )
+    if run:
+        finite = all(
+            np.all(np.isfinite(np.asarray(v))) for v in jax.tree_util.tree_leaves(g)
+        )
+        row.update(
+            run_s=run_s,
+            steps_per_s=batch * steps / run_s,
+            gradient_finite=bool(finite),
+            peak_device_bytes=_peak_device_bytes(),
+        )
+    return row
+
+
+def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
+    """Time to a first result in two fresh processes sharing one persistent cache: cold, then warm."""
+    import subprocess
+    import sys
+
+    code = (
+        "import time; t0 = time.perf_counter(); import bioimp, jax, json, numpy as np; "
+        f"from bioimp import _xla, bench, sim; _xla.enable_compilation_cache({cache_dir!r}); "
+        f"m, p, g = bench.workload({batch}); t1 = time.perf_counter(); "
+        f"jax.block_until_ready(sim.simulate(m, p, g, n_steps={steps}, backend='mjx').metrics); "
+        "t2 = time.perf_counter(); "
+        f"jax.block_until_ready(sim.simulate(m, p, g, n_steps={steps}, backend='mjx').metrics); "
+        "t3 = time.perf_counter(); "
+        "print(json.dumps(dict(start_to_result_s=t2 - t0, first_call_s=t2 - t1, run_s=t3 - t2)))"
+    )
+    rows = []
+    for label in ("cold", "warm"):
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True
+        )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(
+            dict(
+                backend="mjx",
+                mode=f"compile-{label}",
+                batch=batch,
+                steps=steps,
+                compile_s=r["first_call_s"] - r["run_s"],
+                start_to_result_s=r["start_to_result_s"],
+                run_s=r["run_s"],
+                steps_per_s=batch * steps / r["run_s"],
+            )
+        )
+    return rows
+
+
+def suite(
+    batches=SUITE_BATCHES,
+    steps: int = 2000,
+    grad_batch: int = GRAD_BATCH,
+    c_batch: int = 1024,
+    variants=(),
+    variant_batch: int = 32768,
+    parts=(
+        "compile",
+        "forward",
+        "gradient",
+        "cpu",
+    ),  # + forward-variants, gradient-variants
+    cache_dir: str | None = None,
+    log=lambda row: print(_row_line(row), flush=True),
+) -> dict:
+    """Everything issue 6 asks for in one process on one machine (see BENCHMARKS.md).
+
+    ``variants`` are extra `simulate` options (e.g. ``{"unroll": 2}``) measured forward at
+    ``variant_batch`` and with gradients at ``grad_batch``, beside the defaults.
+    """
+    import tempfile
+
+    from bioimp import _xla
+
+    # a private persistent cache, so the memory analyses re-use the timed runs' compilations
+    _xla.enable_compilation_cache(tempfile.mkdtemp(prefix="bioimp-suite-cache-"))
+    model, params, _ = workload(1)
+    rows = []
+
+    def add(row):
+        rows.append(row)
+        log(row)
+
+    cache_dir = cache_dir or tempfile.mkdtemp(prefix="bioimp-cache-")
+    if "compile" in parts:
+        for row in compile_cache_rows(min(batches[0], 4096), steps, cache_dir):
+            add(row)
+    if "forward" in parts:
+        for batch in batches:
+            add(forward_row(model, params, batch, steps))
+    if "forward-variants" in parts:
+        for options in variants:
+            if set(options) != {"checkpoint_every"}:  # blocks change reverse mode only
+                add(forward_row(model, params, variant_batch, steps, **options))
+    if "gradient" in parts:
+        add(gradient_row(model, params, grad_batch, steps))
+        add(
+            gradient_row(
+                model, params, grad_batch, steps, checkpoint_every=None, run=False
+            )
+        )
+    if "gradient-variants" in parts:
+        for options in variants:
+            add(gradient_row(model, params, grad_batch, steps, **options))
+    if "cpu" not in parts:
+        return {"environment": provenance.environment(), "results": rows}
+    # the same host's CPUs: MuJoCo C with the same controller, the naive loop, the engine alone
+    _, _, gains = workload(c_batch)
+    first, warm = _time_simulate(model, params, gains, steps, "mujoco")
+    add(
+        dict(
+            backend="mujoco",
+            mode="forward",
+            batch=c_batch,
+            steps=steps,
+            compile_s=first - warm,
+            run_s=warm,
+            steps_per_s=c_batch * steps / warm,
+        )
+    )
+    wall = _naive(model, params, gains, steps)
+    add(
+        dict(
+            backend="naive",
+            mode="forward",
+            batch=1,
+            steps=steps,
+            compile_s=0.0,
+            run_s=wall,
+            steps_per_s=steps / wall,
+        )
+    )
+    wall = _physics(model, c_batch, steps)
+    add(
+        dict(
+            backend="physics",
+            mode="forward",
+            batch=c_batch,
+            steps=steps,
+            compile_s=0.0,
+            run_s=wall,
+            steps_per_s=c_batch * steps / wall,
+        )
+    )
+    return {"environment": provenance.environment(), "results": rows}
+
+
+def _row_line(r: dict) -> str:
+    opts = ",".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
+    rate = r.get("steps_per_s")
+    bpcs = r.get("bytes_per_config_step")
+    return (
+        f"{r['backend']:<8} {r['mode']:<14} {r['batch']:>7} {r['steps']:>5} "
+        f"{r.get('compile_s', 0.0):>8.2f} {'' if rate is None else f'{rate:,.0f}':>14} "
+        f"{'' if bpcs is None else f'{bpcs:,.1f}':>10} {opts}"
+    )
+
+
+def markdown(result: dict) -> str:
+    env = result["environment"]
+    lines = [
+        f"device: {env['device']} ({env['jax_backend']}), {env['cpu_count']} CPUs, "
+        f"jax {env['versions']['jax']}, mujoco {env['versions']['mujoco']}, "
+        f"mjx {env['versions']['mujoco-mjx']}",
+        "",
+        "| backend | mode | batch | steps | compile s | steps/s | B per config-step | options |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["results"]:
+        rate = r.get("steps_per_s")
+        bpcs = r.get("bytes_per_config_step")
+        opts = ", ".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
+        lines.append(
+            f"| {r['backend']} | {r['mode']} | {r['batch']:,} | {r['steps']} | "
+            f"{r.get('compile_s', 0.0):.2f} | {'' if rate is None else f'{rate:,.0f}'} | "
+            f"{'' if bpcs is None else f'{bpcs:,.1f}'} | {opts} |"
+        )
+    return "\n".join(lines)

@@ -67,6 +67,45 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         )
     if args.batch < 1 or args.steps < 1:
         raise BioimpError("--batch and --steps: must be positive integers")
+    if args.suite:
+        import json
+
+        try:
+            batches = tuple(int(b) for b in args.batches.split(","))
+            variants = tuple(json.loads(args.variants))
+        except ValueError as err:
+            raise BioimpError(f"--batches / --variants: {err}") from None
+        for v in variants:  # JSON has no tuples: checkpoint block sizes come as lists
+            if isinstance(v.get("checkpoint_every"), list):
+                v["checkpoint_every"] = tuple(v["checkpoint_every"])
+        parts = tuple(p.strip() for p in args.parts.split(","))
+
+        def log(
+            row,
+        ):  # each row as it lands: a long suite killed midway keeps what it measured
+            print(bench._row_line(row), flush=True)
+            if args.json:
+                with open(f"{args.json}.partial.jsonl", "a") as fh:
+                    fh.write(json.dumps(row, default=str) + "\n")
+
+        result = bench.suite(
+            batches=batches,
+            steps=args.steps,
+            grad_batch=args.grad_batch,
+            c_batch=args.batch,
+            variants=variants,
+            parts=parts,
+            log=log,
+        )
+        if args.json:
+            bench.write_json(result, args.json)
+            print(f"wrote {args.json}")
+        if args.markdown:
+            from bioimp import provenance
+
+            provenance.write_text(args.markdown, bench.markdown(result) + "\n")
+            print(f"wrote {args.markdown}")
+        return 0
     result = bench.run(batch=args.batch, steps=args.steps, backends=backends)
     print(bench.table(result))
     if args.json:
@@ -200,6 +239,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--json", default=None, help="also write the results to this JSON file"
+    )
+    bench.add_argument(
+        "--suite",
+        action="store_true",
+        help="the GPU suite: compile cold/warm, MJX forward over --batches, gradients, "
+        "memory, and the C backend at --batch on this host's CPUs",
+    )
+    bench.add_argument(
+        "--batches",
+        default=",".join(
+            str(b) for b in (1024, 4096, 16384, 32768, 65536, 131072, 262144)
+        ),
+        help="suite: MJX forward batch sizes",
+    )
+    bench.add_argument(
+        "--grad-batch", type=int, default=4096, help="suite: gradient batch"
+    )
+    bench.add_argument(
+        "--variants",
+        default="[]",
+        help="suite: JSON list of extra simulate options, e.g. '[{\"unroll\": 2}]'",
+    )
+    bench.add_argument(
+        "--parts",
+        default="compile,forward,gradient,cpu",
+        help="suite: which parts to run",
+    )
+    bench.add_argument(
+        "--markdown", default=None, help="suite: also write a markdown table"
     )
     bench.set_defaults(func=_cmd_bench)
     listing = sub.add_parser(

@@ -370,3 +370,44 @@ def test_model_with_non_euler_integrator_is_refused_by_mjx(tmp_path):
         bioimp.simulate(model, np.zeros(1), gains, n_steps=10, backend="mujoco").backend
         == "mujoco"
     )
+
+
+def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
+    """The MJX plant is built and cached on a model's first use; when that first use is inside
+    jax.jit, the cached arrays must still be concrete, or every later call fails."""
+    model = bioimp.robots.load("baxter_left")  # a model object never simulated before
+    gains = _random_gains(2)
+    run = lambda g: (
+        bioimp.simulate(model, reach_dmp, g, n_steps=20, backend="mjx").metrics
+    )
+    first = jax.jit(run)(gains)
+    again = jax.jit(lambda g: run(g))(gains)
+    eager = run(gains)
+    np.testing.assert_allclose(np.asarray(first["rmse"]), np.asarray(again["rmse"]))
+    np.testing.assert_allclose(
+        np.asarray(first["rmse"]), np.asarray(eager["rmse"]), rtol=1e-6
+    )
+
+
+@pytest.mark.slow  # ~4 min of gradient compiles on 2 cores; the FD test covers the default blocks
+def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_dmp):
+    """The rematerialised scan (issue 6) only trades memory for recomputation."""
+    gains = _random_gains(2, seed=7)
+
+    def loss(g, every):
+        m = bioimp.simulate(
+            baxter, reach_dmp, g, n_steps=65, backend="mjx", checkpoint_every=every
+        ).metrics
+        return jnp.mean(m["rmse"]) + 1e-3 * jnp.mean(m["effort"])
+
+    plain = jax.value_and_grad(lambda g: loss(g, None))(gains)
+    nested = jax.value_and_grad(lambda g: loss(g, (20, 6)))(gains)
+    np.testing.assert_allclose(float(plain[0]), float(nested[0]), rtol=1e-6)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(plain[1]),
+        jax.tree_util.tree_leaves(nested[1]),
+        strict=True,
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-9)
+    with pytest.raises(BioimpError, match="checkpoint_every"):
+        bioimp.simulate(baxter, reach_dmp, gains, n_steps=10, checkpoint_every=(10, 0))

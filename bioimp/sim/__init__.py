@@ -30,6 +30,7 @@ from bioimp.errors import BioimpError
 from bioimp.sim import mjx_backend, mujoco_backend
 from bioimp.sim._control import (
     COMPENSATIONS,
+    DEFAULT_CHECKPOINT_EVERY,
     DEFAULT_MAX_QVEL,
     JOINT_LIMITS,
     TRACE_FIELDS,
@@ -96,7 +97,10 @@ def _plant_and_cache(model, joint_limits):
     """The MJX plant of a model and its cache of compiled runs, built once per model object."""
     plants = _PLANTS.setdefault(model, {})
     if joint_limits not in plants:
-        plants[joint_limits] = (mjx_backend.Plant(model, joint_limits), {})
+        # concrete device arrays even when the first call is traced (simulate inside jax.jit or
+        # jax.grad): the plant is cached, and a cached tracer would leak into later traces
+        with jax.ensure_compile_time_eval():
+            plants[joint_limits] = (mjx_backend.Plant(model, joint_limits), {})
     return plants[joint_limits]
 
 
@@ -128,6 +132,8 @@ def simulate(
     max_qvel: float = DEFAULT_MAX_QVEL,
     dmp_scheme: str = "euler",
     joint_limits: str = "off",
+    checkpoint_every: int | tuple[int, ...] | None = DEFAULT_CHECKPOINT_EVERY,
+    unroll: int = 1,
     nthread: int = 0,
 ) -> SimResult:
     """Run the closed loop for one configuration or a batch of them.
@@ -153,6 +159,9 @@ def simulate(
       dmp_scheme: the DMP reference's integration scheme.
       joint_limits: ``"off"`` (default; differentiable, the ``out_of_range`` metric flags runs that
         leave the joints' range) or ``"on"`` (MuJoCo's joint-limit constraints; see `SimOptions`).
+      checkpoint_every: MJX: steps per `jax.checkpoint`ed block, bounding the memory of
+        `jax.grad` through the run (see `SimOptions`); no effect on the values.
+      unroll: MJX: loop steps per compiled iteration (`jax.lax.scan` unroll).
       nthread: C backend threads (0: all CPUs).
 
     Returns:
@@ -183,6 +192,8 @@ def simulate(
         max_qvel=float(max_qvel),
         dmp_scheme=dmp_scheme,
         joint_limits=joint_limits,
+        checkpoint_every=checkpoint_every,
+        unroll=unroll,
     )
     wrench = external_force(force, opts.n_steps)
     batch_shape = gains.batch_shape

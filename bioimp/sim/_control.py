@@ -18,6 +18,8 @@ from bioimp.errors import BioimpError
 
 COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
+# steps per rematerialised block of the MJX scan, outer then inner (reverse-mode memory; issue 6)
+DEFAULT_CHECKPOINT_EVERY = (100, 10)
 DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
 
 
@@ -38,6 +40,10 @@ class SimOptions:
         flags any run whose joints leave their range (metric ``out_of_range``); ``"on"`` keeps them,
         so MJX runs MuJoCo's iterative constraint solver, whose while-loop `jax.grad` cannot
         differentiate. The paper's movements stay inside the limits, where both agree exactly.
+      checkpoint_every: MJX only, without traces: run the scan in `jax.checkpoint`ed blocks of this
+        many steps (a tuple nests blocks, outer to inner), so `jax.grad` stores the loop state once
+        per block instead of every step's residuals; None stores all. Forward values unchanged.
+      unroll: MJX only: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
     """
 
     n_steps: int
@@ -47,8 +53,14 @@ class SimOptions:
     max_qvel: float = DEFAULT_MAX_QVEL
     dmp_scheme: str = "euler"
     joint_limits: str = "off"
+    checkpoint_every: int | tuple[int, ...] | None = DEFAULT_CHECKPOINT_EVERY
+    unroll: int = 1
 
     def __post_init__(self):
+        if int(self.unroll) != self.unroll or self.unroll < 1:
+            raise BioimpError(
+                f"unroll: must be a positive integer, got {self.unroll!r}"
+            )
         if int(self.n_steps) != self.n_steps or self.n_steps < 1:
             raise BioimpError(
                 f"n_steps: must be a positive integer, got {self.n_steps!r}"
@@ -71,6 +83,15 @@ class SimOptions:
         if self.joint_limits not in JOINT_LIMITS:
             raise BioimpError(
                 f"joint_limits: {self.joint_limits!r} is not one of {', '.join(JOINT_LIMITS)}"
+            )
+        every = self.checkpoint_every
+        sizes = (every,) if isinstance(every, int) else (every or ())
+        if not isinstance(sizes, tuple) or any(
+            not isinstance(k, int) or k < 1 for k in sizes
+        ):
+            raise BioimpError(
+                "checkpoint_every: must be None, a positive integer or a tuple of them "
+                f"(outer to inner), got {every!r}"
             )
         if not self.max_qvel > 0:
             raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")

@@ -11,6 +11,7 @@ implicit joint damping -- the same sequence the C backend runs, which keeps the 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 
 import jax
@@ -48,6 +49,51 @@ def _physics_step(mx, d, ctrl, xfrc, has_constraints):
     d = mjx.fwd_acceleration(mx, d)
     d = mjx.solve(mx, d) if has_constraints else d.replace(qacc=d.qacc_smooth)
     return mjx.euler(mx, d)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _PhysicsState:
+    qpos: jax.Array
+    qvel: jax.Array
+    time: jax.Array
+    warmstart: jax.Array | None
+
+
+def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
+    """``carry`` after ``n_steps`` of ``body(carry, x)`` over the rows of ``xs``.
+
+    ``every`` is None, a block size, or block sizes outer to inner, e.g. ``(100, 10)``. The steps
+    run in blocks under `jax.checkpoint`: reverse mode stores only the carry at block boundaries
+    (a few hundred bytes per configuration) and recomputes a block while differentiating it; with
+    a nested level the recomputation is itself blocked, so only one inner block's per-step
+    residuals (~14 kB a step for the Baxter arm) are live at a time. The values are unchanged.
+    """
+    sizes = () if not every else ((every,) if isinstance(every, int) else tuple(every))
+    sizes = tuple(k for k in sizes if k < n_steps)
+
+    def run(c, xs_, n, levels):
+        if not levels:
+            return jax.lax.scan(
+                lambda c_, x: (body(c_, x), None),
+                c,
+                xs_ or None,
+                length=n,
+                unroll=unroll,
+            )[0]
+        size, inner = levels[0], levels[1:]
+        n_blocks, rest = divmod(n, size)
+        head = jax.tree_util.tree_map(
+            lambda a: a[: n_blocks * size].reshape((n_blocks, size) + a.shape[1:]), xs_
+        )
+        block = jax.checkpoint(lambda c_, xb: (run(c_, xb, size, inner), None))
+        c, _ = jax.lax.scan(block, c, head or None, length=n_blocks)
+        if rest:
+            tail = jax.tree_util.tree_map(lambda a: a[n_blocks * size :], xs_)
+            c = run(c, tail, rest, inner)
+        return c
+
+    return run(carry, xs, n_steps, sizes)
 
 
 class Plant:
@@ -115,17 +161,29 @@ def rollout(
             if force_weights is None
             else jnp.asarray(force_weights, dtype)
         )
-    d = plant.d0.replace(qpos=jnp.asarray(q0, plant.d0.qpos.dtype))
+    d0 = plant.d0
+    # The scan carries only the state the next step needs, not MJX's whole Data: the position,
+    # velocity, time, and the solver's warm start where a constraint solver runs. Everything else
+    # in Data is recomputed from them at the start of each step (as mj_step1 would).
+    physics = _PhysicsState(
+        qpos=jnp.asarray(q0, d0.qpos.dtype),
+        qvel=d0.qvel,
+        time=d0.time,
+        warmstart=d0.qacc_warmstart if plant.has_constraints else None,
+    )
     carry = (
-        d,
+        physics,
         ref_state,
         adaptation.initial_state(gains),
         metrics.init(gains.alpha, jnp),
     )
 
     def step(carry, x):
-        d, ref_state, adapt, acc = carry
+        physics, ref_state, adapt, acc = carry
         x = x or {}
+        d = d0.replace(qpos=physics.qpos, qvel=physics.qvel, time=physics.time)
+        if plant.has_constraints:
+            d = d.replace(qacc_warmstart=physics.warmstart)
         d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
         if use_dmp:
             x_r, x_r_dot = ref_state.x, dmp.velocity(reference, ref_state)
@@ -151,6 +209,12 @@ def rollout(
             )
             xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
+        physics = _PhysicsState(
+            qpos=d.qpos,
+            qvel=d.qvel,
+            time=d.time,
+            warmstart=d.qacc_warmstart if plant.has_constraints else None,
+        )
         acc = fold_metrics(
             acc,
             e=e,
@@ -173,11 +237,16 @@ def rollout(
             tau=tau,
             xp=jnp,
         )
-        return (d, ref_state, adapt, acc), record
+        return (physics, ref_state, adapt, acc), record
 
     if opts.trace_every is None:
-        carry, _ = jax.lax.scan(
-            lambda c, x: (step(c, x)[0], None), carry, xs or None, length=opts.n_steps
+        carry = _checkpointed_scan(
+            lambda c, x: step(c, x)[0],
+            carry,
+            xs,
+            opts.n_steps,
+            opts.checkpoint_every,
+            opts.unroll,
         )
         traces = None
     else:

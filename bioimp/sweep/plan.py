@@ -17,12 +17,11 @@ from bioimp import adaptation, dmp, robots, sim, tasks
 from bioimp.sweep import design
 from bioimp.sweep.spec import JOINT_GAINS, SweepSpec
 
-MJX_GPU_CHUNK_MAX = (
-    32768  # the best H100 batch measured (BENCHMARKS.md); larger runs slower
-)
-MJX_GPU_BYTES_PER_CONFIG = (
-    256 * 1024
-)  # generous bound on one configuration's forward working set
+# The throughput plateau starts at 32768 configurations on the H100 and H200 (BENCHMARKS.md).
+MJX_GPU_CHUNK_MAX = 32768
+# One configuration's forward working set: 2.5 kB measured on the H200 (XLA's memory analysis,
+# 2000 steps), taken x3.
+MJX_GPU_BYTES_PER_CONFIG = 8 * 1024
 MJX_GPU_MEMORY_FRACTION = 0.5  # of the device's memory a chunk may plan for
 MJX_CPU_CHUNK = 64
 C_CHUNK_PER_CORE = 32
