@@ -91,6 +91,20 @@ def _naive(model, params, gains, steps):
     return time.perf_counter() - t0
 
 
+def _timed_row(
+    backend: str, batch: int, steps: int, run_s: float, compile_s=0.0
+) -> dict:
+    return dict(
+        backend=backend,
+        mode="forward",
+        batch=batch,
+        steps=steps,
+        compile_s=compile_s,
+        run_s=run_s,
+        steps_per_s=batch * steps / run_s,
+    )
+
+
 def _physics(model, batch, steps):
     """The C engine alone: the same batch stepped with zero torque and no controller.
 
@@ -119,41 +133,14 @@ def run(
     for backend in backends:
         if backend == "naive":
             wall = _naive(model, params, gains, naive_steps)
+            rows.append(_timed_row("naive", 1, naive_steps, wall))
+        elif backend == "physics":
             rows.append(
-                dict(
-                    backend="naive",
-                    batch=1,
-                    steps=naive_steps,
-                    compile_s=0.0,
-                    run_s=wall,
-                    steps_per_s=naive_steps / wall,
-                )
+                _timed_row("physics", batch, steps, _physics(model, batch, steps))
             )
-            continue
-        if backend == "physics":
-            wall = _physics(model, batch, steps)
-            rows.append(
-                dict(
-                    backend="physics",
-                    batch=batch,
-                    steps=steps,
-                    compile_s=0.0,
-                    run_s=wall,
-                    steps_per_s=batch * steps / wall,
-                )
-            )
-            continue
-        first, warm = _time_simulate(model, params, gains, steps, backend)
-        rows.append(
-            dict(
-                backend=backend,
-                batch=batch,
-                steps=steps,
-                compile_s=max(first - warm, 0.0),
-                run_s=warm,
-                steps_per_s=batch * steps / warm,
-            )
-        )
+        else:
+            first, warm = _time_simulate(model, params, gains, steps, backend)
+            rows.append(_timed_row(backend, batch, steps, warm, max(first - warm, 0.0)))
     return {"environment": provenance.environment(), "results": rows}
 
 
@@ -391,41 +378,9 @@ def suite(
     # the same host's CPUs: MuJoCo C with the same controller, the naive loop, the engine alone
     _, _, gains = workload(c_batch)
     first, warm = _time_simulate(model, params, gains, steps, "mujoco")
-    add(
-        dict(
-            backend="mujoco",
-            mode="forward",
-            batch=c_batch,
-            steps=steps,
-            compile_s=first - warm,
-            run_s=warm,
-            steps_per_s=c_batch * steps / warm,
-        )
-    )
-    wall = _naive(model, params, gains, steps)
-    add(
-        dict(
-            backend="naive",
-            mode="forward",
-            batch=1,
-            steps=steps,
-            compile_s=0.0,
-            run_s=wall,
-            steps_per_s=steps / wall,
-        )
-    )
-    wall = _physics(model, c_batch, steps)
-    add(
-        dict(
-            backend="physics",
-            mode="forward",
-            batch=c_batch,
-            steps=steps,
-            compile_s=0.0,
-            run_s=wall,
-            steps_per_s=c_batch * steps / wall,
-        )
-    )
+    add(_timed_row("mujoco", c_batch, steps, warm, first - warm))
+    add(_timed_row("naive", 1, steps, _naive(model, params, gains, steps)))
+    add(_timed_row("physics", c_batch, steps, _physics(model, c_batch, steps)))
     return {"environment": provenance.environment(), "results": rows}
 
 

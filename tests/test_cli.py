@@ -79,3 +79,36 @@ def test_tasks_lists_the_paper_experiments(capsys):
     assert cli.main(["tasks"]) == 0
     out = capsys.readouterr().out
     assert all(name in out for name in ("pouring", "handover", "sawing"))
+
+
+def test_bench_suite_writes_rows_json_and_markdown(tmp_path):
+    path, md = tmp_path / "suite.json", tmp_path / "suite.md"
+    argv = [
+        "bench",
+        "--suite",
+        "--parts",
+        "forward,cpu",
+        "--batches",
+        "4",
+        "--steps",
+        "20",
+        "--batch",
+        "4",
+        "--json",
+        str(path),
+        "--markdown",
+        str(md),
+    ]
+    assert cli.main(argv) == 0
+    rows = json.loads(path.read_text())["results"]
+    assert [(r["backend"], r["mode"]) for r in rows] == [
+        ("mjx", "forward"),
+        ("mujoco", "forward"),
+        ("naive", "forward"),
+        ("physics", "forward"),
+    ]
+    assert rows[0]["bytes_per_config_step"] > 0 and rows[0]["memory"]["temp_bytes"] > 0
+    assert all(r["steps_per_s"] > 0 for r in rows)
+    assert "| mjx | forward | 4 | 20 |" in md.read_text()
+    assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 4
+    assert cli.main(["bench", "--suite", "--variants", "not json"]) == 2

@@ -36,9 +36,8 @@ import dataclasses
 import hashlib
 import json
 import os
-import tomllib
 
-from bioimp import adaptation
+from bioimp import _toml, adaptation
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
@@ -216,13 +215,7 @@ def parse_axis(name: str, table, joint_names) -> Axis:
 def load(path) -> SweepSpec:
     """Read and check a sweep spec; raises `BioimpError` naming the field for anything wrong."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise BioimpError(f"spec: no such sweep spec {path!r}")
-    try:
-        with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as err:
-        raise BioimpError(f"spec: {path!r} is not valid TOML: {err}") from None
+    raw = _toml.read(path, "spec", "sweep spec")
     return from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
 
 

@@ -27,11 +27,10 @@ Paths are relative to the task file. Every error names the field it is about.
 from __future__ import annotations
 
 import os
-import tomllib
 
 import numpy as np
 
-from bioimp import adaptation, robots
+from bioimp import _toml, adaptation, robots
 from bioimp.errors import BioimpError
 from bioimp.tasks._signals import read_table, resample
 from bioimp.tasks._task import DEFAULT_RATE_HZ, DMPSettings, Payload, Task
@@ -88,13 +87,7 @@ def _path(base_dir: str, value, where: str) -> str:
 def load(path) -> Task:
     """Read a task file (see the module docstring) into a `Task`, checking it against its robot."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise BioimpError(f"task: no such task file {path!r}")
-    try:
-        with open(path, "rb") as fh:
-            spec = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as err:
-        raise BioimpError(f"task: {path!r} is not valid TOML: {err}") from None
+    spec = _toml.read(path, "task", "task file")
     base = os.path.dirname(os.path.abspath(path))
     _unknown("task", spec, TOP_KEYS)
     for section, keys in SECTION_KEYS.items():
