@@ -23,9 +23,12 @@ case "$what" in
       --json "$out/cpu_suite.json" --markdown "$out/cpu_suite.md"
     ;;
   gradient-blocks)
-    bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{"checkpoint_every": 10}, {"checkpoint_every": 20}]' \
-      --json "$out/gpu_blocks.json" --markdown "$out/gpu_blocks.md"
+    # single-level blocks of 10 steps at the 4096, then the same at 16384 configurations
+    bench --suite --parts gradient-variants --steps 2000 --variants '[{"checkpoint_every": 10}]' \
+      --json "$out/gpu_blocks_4096.json" --markdown "$out/gpu_blocks_4096.md"
+    bench --suite --parts gradient-variants --steps 2000 --grad-batch 16384 \
+      --variants '[{"checkpoint_every": 10}]' \
+      --json "$out/gpu_blocks_16384.json" --markdown "$out/gpu_blocks_16384.md"
     ;;
   variants)
     bench --suite --parts forward-variants,gradient-variants --steps 2000 \
