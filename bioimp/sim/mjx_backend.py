@@ -59,6 +59,12 @@ class _PhysicsState:
     time: jax.Array
     warmstart: jax.Array | None
 
+    @classmethod
+    def of(cls, d, has_constraints: bool) -> _PhysicsState:
+        """What the next step needs of ``d``; the solver's warm start only where it runs."""
+        warmstart = d.qacc_warmstart if has_constraints else None
+        return cls(qpos=d.qpos, qvel=d.qvel, time=d.time, warmstart=warmstart)
+
 
 def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
     """``carry`` after ``n_steps`` of ``body(carry, x)`` over the rows of ``xs``.
@@ -165,11 +171,8 @@ def rollout(
     # The scan carries only the state the next step needs, not MJX's whole Data: the position,
     # velocity, time, and the solver's warm start where a constraint solver runs. Everything else
     # in Data is recomputed from them at the start of each step (as mj_step1 would).
-    physics = _PhysicsState(
-        qpos=jnp.asarray(q0, d0.qpos.dtype),
-        qvel=d0.qvel,
-        time=d0.time,
-        warmstart=d0.qacc_warmstart if plant.has_constraints else None,
+    physics = _PhysicsState.of(
+        d0.replace(qpos=jnp.asarray(q0, d0.qpos.dtype)), plant.has_constraints
     )
     carry = (
         physics,
@@ -209,12 +212,7 @@ def rollout(
             )
             xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
-        physics = _PhysicsState(
-            qpos=d.qpos,
-            qvel=d.qvel,
-            time=d.time,
-            warmstart=d.qacc_warmstart if plant.has_constraints else None,
-        )
+        physics = _PhysicsState.of(d, plant.has_constraints)
         acc = fold_metrics(
             acc,
             e=e,
