@@ -12,6 +12,7 @@ those match.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import jax
@@ -165,9 +166,22 @@ def write_json(result: dict, path: str) -> None:
 
 # --- the issue-6 suite: forward over batch sizes, gradients, memory, compile cold/warm, C peers ---
 
+ROW_ENV = ("XLA_FLAGS", "BIOIMP_MJX_LIBRARY_SOLVE")
+SUITE_PARTS = (
+    "compile",
+    "forward",
+    "gradient",
+    "cpu",
+    "forward-variants",
+    "gradient-variants",
+    "profile",
+)
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
 GRAD_BATCH = 4096
 LOSS_EFFORT_WEIGHT = 1e-3
+PROFILE_STEPS = (
+    200  # enough for every checkpoint level (blocks of 100 of 10), a small trace
+)
 
 
 def _loss(model, params, steps, **options):
@@ -200,16 +214,24 @@ def _peak_device_bytes():
     return stats.get("peak_bytes_in_use")
 
 
-def forward_row(model, params, batch, steps, **options) -> dict:
-    """MJX forward throughput, with the compiled program's memory (XLA's analysis)."""
-    _, _, gains = workload(batch)
-    fn = jax.jit(
+def _forward_fn(model, params, steps, **options):
+    return jax.jit(
         lambda g: (
             sim.simulate(
                 model, params, g, n_steps=steps, backend="mjx", **options
             ).metrics
         )
     )
+
+
+def _gradient_fn(model, params, steps, **options):
+    return jax.jit(jax.grad(_loss(model, params, steps, **options)))
+
+
+def forward_row(model, params, batch, steps, **options) -> dict:
+    """MJX forward throughput, with the compiled program's memory (XLA's analysis)."""
+    _, _, gains = workload(batch)
+    fn = _forward_fn(model, params, steps, **options)
     t0 = time.perf_counter()
     jax.block_until_ready(fn(gains))  # compile and a first run (allocation, autotuning)
     first = time.perf_counter() - t0
@@ -245,7 +267,7 @@ def gradient_row(model, params, batch, steps, run: bool = True, **options) -> di
     With ``run=False`` the program is only compiled and analysed (for settings that would not fit).
     """
     _, _, gains = workload(batch)
-    grad = jax.jit(jax.grad(_loss(model, params, steps, **options)))
+    grad = _gradient_fn(model, params, steps, **options)
     if run:
         t0 = time.perf_counter()
         g = jax.block_until_ready(grad(gains))
@@ -280,6 +302,28 @@ def gradient_row(model, params, batch, steps, run: bool = True, **options) -> di
             peak_device_bytes=_peak_device_bytes(),
         )
     return row
+
+
+def profile_rows(model, params, batch, steps, log_dir, **options) -> list[dict]:
+    """Kernel-level profiles (`bioimp.profiling`) of the forward and the gradient program."""
+    from bioimp import profiling
+
+    _, _, gains = workload(batch)
+    rows = []
+    for mode, make in (("forward", _forward_fn), ("gradient", _gradient_fn)):
+        path = profiling.trace(make(model, params, steps, **options), (gains,), log_dir)
+        rows.append(
+            dict(
+                backend="mjx",
+                mode=f"profile-{mode}",
+                batch=batch,
+                steps=steps,
+                options=options,
+                trace=path,
+                profile=profiling.summarize(path, steps),
+            )
+        )
+    return rows
 
 
 def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
@@ -330,14 +374,18 @@ def suite(
         "forward",
         "gradient",
         "cpu",
-    ),  # + forward-variants, gradient-variants
+    ),  # + forward-variants, gradient-variants, profile
     cache_dir: str | None = None,
+    profile_dir: str | None = None,
+    profile_steps: int = PROFILE_STEPS,
     log=lambda row: print(_row_line(row), flush=True),
 ) -> dict:
     """Everything issue 6 asks for in one process on one machine (see BENCHMARKS.md).
 
     ``variants`` are extra `simulate` options (e.g. ``{"unroll": 2}``) measured forward at
-    ``variant_batch`` and with gradients at ``grad_batch``, beside the defaults.
+    ``variant_batch`` and with gradients at ``grad_batch``, beside the defaults. ``profile``
+    traces the forward and gradient programs of ``profile_steps`` steps at ``grad_batch`` into
+    ``profile_dir``: with each variant, or with the defaults where there is none.
     """
     import tempfile
 
@@ -349,6 +397,10 @@ def suite(
     rows = []
 
     def add(row):
+        # the settings that change a row's program without being simulate options
+        flags = {k: os.environ[k] for k in ROW_ENV if k in os.environ}
+        if flags:
+            row["env"] = flags
         rows.append(row)
         log(row)
 
@@ -373,6 +425,13 @@ def suite(
     if "gradient-variants" in parts:
         for options in variants:
             add(gradient_row(model, params, grad_batch, steps, **options))
+    if "profile" in parts:
+        profile_dir = profile_dir or tempfile.mkdtemp(prefix="bioimp-profile-")
+        for options in variants or ({},):
+            for row in profile_rows(
+                model, params, grad_batch, profile_steps, profile_dir, **options
+            ):
+                add(row)
     if "cpu" not in parts:
         return {"environment": provenance.environment(), "results": rows}
     # the same host's CPUs: MuJoCo C with the same controller, the naive loop, the engine alone
@@ -385,6 +444,17 @@ def suite(
 
 
 def _row_line(r: dict) -> str:
+    env = " ".join(f"{k}={v}" for k, v in (r.get("env") or {}).items())
+    if env:
+        return _row_line({k: v for k, v in r.items() if k != "env"}) + f"  [{env}]"
+    if "profile" in r:
+        from bioimp import profiling
+
+        opts = ",".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
+        return (
+            f"{r['mode']} batch {r['batch']} x {r['steps']} steps {opts}\n"
+            + profiling.format_summary(r["profile"])
+        )
     opts = ",".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
     rate = r.get("steps_per_s")
     bpcs = r.get("bytes_per_config_step")
@@ -405,7 +475,10 @@ def markdown(result: dict) -> str:
         "| backend | mode | batch | steps | compile s | steps/s | B per config-step | options |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    profiles = [r for r in result["results"] if "profile" in r]
     for r in result["results"]:
+        if "profile" in r:
+            continue
         rate = r.get("steps_per_s")
         bpcs = r.get("bytes_per_config_step")
         opts = ", ".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
@@ -414,4 +487,8 @@ def markdown(result: dict) -> str:
             f"{r.get('compile_s', 0.0):.2f} | {'' if rate is None else f'{rate:,.0f}'} | "
             f"{'' if bpcs is None else f'{bpcs:,.1f}'} | {opts} |"
         )
+    for r in profiles:
+        opts = ", ".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
+        lines += ["", f"{r['mode']}, {r['batch']:,} x {r['steps']} steps {opts}", "```"]
+        lines += [_row_line(r).split("\n", 1)[1], "```"]
     return "\n".join(lines)

@@ -79,6 +79,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             if isinstance(v.get("checkpoint_every"), list):
                 v["checkpoint_every"] = tuple(v["checkpoint_every"])
         parts = tuple(p.strip() for p in args.parts.split(","))
+        unknown = sorted(set(parts) - set(bench.SUITE_PARTS))
+        if unknown:
+            raise BioimpError(
+                f"--parts: unknown {', '.join(unknown)}; "
+                f"choose from {', '.join(bench.SUITE_PARTS)}"
+            )
 
         def log(
             row,
@@ -95,6 +101,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             c_batch=args.batch,
             variants=variants,
             parts=parts,
+            profile_dir=args.profile_dir,
+            profile_steps=args.profile_steps,
             log=log,
         )
         if args.json:
@@ -264,7 +272,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--parts",
         default="compile,forward,gradient,cpu",
-        help="suite: which parts to run",
+        help="suite: which parts to run, comma-separated, from "
+        "compile,forward,gradient,cpu,forward-variants,gradient-variants,profile",
+    )
+    bench.add_argument(
+        "--profile-dir",
+        default=None,
+        help="suite: where the profile part writes its traces (default: a temporary folder)",
+    )
+    bench.add_argument(
+        "--profile-steps",
+        type=int,
+        default=200,
+        help="suite: steps of the profiled programs",
     )
     bench.add_argument(
         "--markdown", default=None, help="suite: also write a markdown table"

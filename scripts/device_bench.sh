@@ -4,6 +4,8 @@
 #   bash scripts/device_bench.sh "$OUT" suite      # compile cold/warm, forward 1k..256k, gradients,
 #                                                  # memory; then the C backend on the host's CPUs
 #   bash scripts/device_bench.sh "$OUT" variants   # the optimisation variants (unroll, checkpoints)
+#   bash scripts/device_bench.sh "$OUT" round1     # kernel profiles; unrolled vs library solve;
+#                                                  # CUDA command buffers for whole loops
 set -uo pipefail
 out=${1:-out}
 what=${2:-suite}
@@ -38,5 +40,24 @@ case "$what" in
     XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL" \
       bench --suite --parts forward --batches 4096,32768 --steps 2000 \
       --json "$out/gpu_cmdbuf.json" --markdown "$out/gpu_cmdbuf.md"
+    ;;
+  round1)
+    ck='[{"checkpoint_every": 10}]'
+    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    # 1. forward at a launch-bound and a plateau batch: the unrolled damping solve vs MJX's
+    # (every run appends its rows to one $out/r1.json.partial.jsonl: few files come back)
+    bench --suite --parts forward --batches 4096,32768 --steps 2000 --json "$out/r1.json"
+    BIOIMP_MJX_LIBRARY_SOLVE=1 bench --suite --parts forward --batches 4096,32768 --steps 2000 \
+      --json "$out/r1.json"
+    # 2. where the time goes: kernels per step and device busy fraction, forward and gradient
+    bench --suite --parts profile --grad-batch 4096 --profile-steps 200 --variants "$ck" \
+      --profile-dir /tmp/prof --json "$out/r1.json" --markdown "$out/r1_profile.md"
+    for f in $(find /tmp/prof -name perfetto_trace.json.gz -size -15M | head -2); do
+      cp "$f" "$out/trace_$(basename "$(dirname "$f")").json.gz"; done
+    # 3. the gradient with single-level blocks of 10 (compiled once more: no cache across runs)
+    bench --suite --parts gradient-variants --steps 2000 --variants "$ck" --json "$out/r1.json"
+    # 4. whole loops as CUDA graphs
+    XLA_FLAGS="$cmdbuf" bench --suite --parts forward,gradient-variants --batches 4096 \
+      --steps 2000 --variants "$ck" --json "$out/r1.json"
     ;;
 esac

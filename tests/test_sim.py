@@ -411,3 +411,50 @@ def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_d
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-9)
     with pytest.raises(BioimpError, match="checkpoint_every"):
         bioimp.simulate(baxter, reach_dmp, gains, n_steps=10, checkpoint_every=(10, 0))
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 16])
+def test_unrolled_spd_solve_matches_cho_solve_values_and_gradients(n):
+    """`_linalg.solve_spd` (the damping solve of issue 6) is Cholesky, written out: same x, same VJP."""
+    from bioimp.sim import _linalg
+
+    rng = np.random.default_rng(n)
+    r = rng.normal(size=(n, n))
+    a = jnp.asarray(r @ r.T + n * np.eye(n))
+    b = jnp.asarray(rng.normal(size=n))
+
+    def library(a, b):
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a, lower=True), b)
+
+    x = _linalg.solve_spd(
+        a, b
+    )  # float32 (the tests run without x64), a well-conditioned a
+    np.testing.assert_allclose(np.asarray(a @ x), np.asarray(b), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(x), np.asarray(library(a, b)), rtol=1e-5, atol=1e-6
+    )
+    w = jnp.asarray(rng.normal(size=n))
+    ga = jax.grad(lambda a, b: w @ _linalg.solve_spd(a, b), argnums=(0, 1))(a, b)
+    gl = jax.grad(lambda a, b: w @ library(a, b), argnums=(0, 1))(a, b)
+    # only the lower triangle is read, so compare the gradients on symmetric perturbations
+    sym = lambda g: np.asarray(g + g.T - jnp.diag(jnp.diag(g)))
+    np.testing.assert_allclose(
+        np.tril(sym(ga[0])), np.tril(sym(gl[0])), rtol=1e-5, atol=1e-8
+    )
+    np.testing.assert_allclose(
+        np.asarray(ga[1]), np.asarray(gl[1]), rtol=1e-5, atol=1e-8
+    )
+    assert np.isnan(np.asarray(_linalg.solve_spd(-a, b))).all()
+
+
+def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp, monkeypatch):
+    """The Baxter arm's implicit-damping step through the unrolled solve, against `mjx.euler`'s own."""
+    opts = bioimp.sim.SimOptions(n_steps=400)
+    gains = jax.tree_util.tree_map(lambda a: a[0], _random_gains(1, seed=3))
+    unrolled = mjx_backend.Plant(baxter)
+    monkeypatch.setenv(mjx_backend.LIBRARY_SOLVE_ENV, "1")
+    library = mjx_backend.Plant(baxter)
+    assert unrolled.mx_advance is not None and library.mx_advance is None
+    a = mjx_backend.rollout(unrolled, opts, gains, reach_dmp)[0]
+    b = mjx_backend.rollout(library, opts, gains, reach_dmp)[0]
+    _assert_metrics_close(a, b, rtol=1e-5)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import os
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from bioimp import adaptation, dmp, metrics, robots
 from bioimp.errors import BioimpError
+from bioimp.sim import _linalg
 from bioimp.sim._control import (
     SimOptions,
     control,
@@ -36,6 +38,8 @@ from bioimp.sim._control import (
     wrench_at_site,
 )
 
+LIBRARY_SOLVE_ENV = "BIOIMP_MJX_LIBRARY_SOLVE"
+
 
 def _gravity_torque(mx, d):
     """Gravity alone: the bias force at the current pose with zero velocity."""
@@ -43,12 +47,29 @@ def _gravity_torque(mx, d):
     return mjx.rne(mx, still).qfrc_bias
 
 
-def _physics_step(mx, d, ctrl, xfrc, has_constraints):
+def _physics_step(plant, d, ctrl, xfrc):
+    """Actuation, acceleration, constraint solve where there are rows, Euler (`mjx.euler`).
+
+    Where the model has joint damping, Euler integrates it implicitly: MuJoCo solves
+    ``(M + h diag(damping)) qacc = qfrc_smooth + qfrc_constraint``. For a small arm that solve is
+    done here by `bioimp.sim._linalg.solve_spd` (the same Cholesky, unrolled) and `mjx.euler`
+    then runs on a copy of the model with that step switched off, so it only advances the state.
+    The unused ``qacc_smooth`` solve (and the factorisation of M behind it) are then dead code
+    that XLA removes. Results equal `mjx.euler`'s up to float rounding (parity tests).
+    """
+    mx = plant.mx
     d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
     d = mjx.fwd_actuation(mx, d)
     d = mjx.fwd_acceleration(mx, d)
-    d = mjx.solve(mx, d) if has_constraints else d.replace(qacc=d.qacc_smooth)
-    return mjx.euler(mx, d)
+    d = mjx.solve(mx, d) if plant.has_constraints else d.replace(qacc=d.qacc_smooth)
+    if plant.mx_advance is None:
+        return mjx.euler(mx, d)
+    h = mx.opt.timestep
+    m_damped = mjx.full_m(mx, d) + jnp.diag(h * mx.dof_damping)
+    qfrc = d.qfrc_smooth + d.qfrc_constraint if plant.has_constraints else d.qfrc_smooth
+    return mjx.euler(
+        plant.mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc))
+    )
 
 
 @jax.tree_util.register_dataclass
@@ -123,6 +144,23 @@ class Plant:
         self.d0 = mjx.put_data(model, data)
         # MJX sizes its constraint rows statically (every limited joint has one, active or not)
         self.has_constraints = self.d0._impl.efc_J.size > 0
+        # the implicit-damping solve of Euler done here, unrolled, for small arms (see
+        # `_physics_step`); BIOIMP_MJX_LIBRARY_SOLVE=1 keeps MJX's own (for A/B benchmarks)
+        self.mx_advance = None
+        implicit_damping = np.any(model.dof_damping > 0) and not (
+            model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+        )
+        if (
+            implicit_damping
+            and model.nv <= _linalg.UNROLL_MAX_N
+            and not os.environ.get(LIBRARY_SOLVE_ENV)
+        ):
+            opt = self.mx.opt
+            self.mx_advance = self.mx.replace(
+                opt=opt.replace(
+                    disableflags=opt.disableflags | mjx.DisableBit.EULERDAMP
+                )
+            )
 
 
 def rollout(
@@ -211,7 +249,7 @@ def rollout(
                 mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
             )
             xfrc = xfrc.at[plant.body].set(row)
-        d = _physics_step(mx, d, tau.astype(d.ctrl.dtype), xfrc, plant.has_constraints)
+        d = _physics_step(plant, d, tau.astype(d.ctrl.dtype), xfrc)
         physics = _PhysicsState.of(d, plant.has_constraints)
         acc = fold_metrics(
             acc,
