@@ -48,21 +48,21 @@ case "$what" in
     # 1. gradients at 4096 x 2000: the default nested blocks (100, 10) vs single blocks of 10
     bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": 10}]' \
       --json "$out/r1.json"
-    # 2. forward over batch sizes, with the unrolled damping solve
+    # 2. forward over batch sizes (with the unrolled damping solve); the same host's 16 cores;
+    #    compile cold and warm
     bench --suite --parts forward --steps 2000 --json "$out/r1.json"
+    CUDA_VISIBLE_DEVICES= JAX_PLATFORMS=cpu bench --suite --parts cpu --batch 1024 --steps 2000 \
+      --json "$out/r1_cpu.json"
+    bench --suite --parts compile --steps 2000 --json "$out/r1.json"
     # 3. where the time goes: kernels per step and device busy fraction, forward and gradient
     bench --suite --parts profile --grad-batch 4096 --profile-steps 200 --variants "$ck" \
       --profile-dir /tmp/prof --json "$out/r1.json"
     for f in $(find /tmp/prof -name perfetto_trace.json.gz -size -15M | head -2); do
       cp "$f" "$out/trace_$(basename "$(dirname "$f")").json.gz"; done
-    # 4. compile cold and warm; the same host's 16 cores
-    bench --suite --parts compile --steps 2000 --json "$out/r1.json"
-    CUDA_VISIBLE_DEVICES= JAX_PLATFORMS=cpu bench --suite --parts cpu --batch 1024 --steps 2000 \
-      --json "$out/r1_cpu.json"
-    # 5. A/B: MJX's own damping solve (library calls); whole loops as CUDA graphs
+    # 4. A/B: whole loops as CUDA graphs; MJX's own damping solve (library calls)
+    XLA_FLAGS="$cmdbuf" bench --suite --parts forward,gradient-variants --batches 4096 \
+      --steps 2000 --variants "$ck" --json "$out/r1.json"
     BIOIMP_MJX_LIBRARY_SOLVE=1 bench --suite --parts forward --batches 4096,32768 --steps 2000 \
-      --json "$out/r1.json"
-    XLA_FLAGS="$cmdbuf" bench --suite --parts forward --batches 4096 --steps 2000 \
       --json "$out/r1.json"
     ;;
 esac
