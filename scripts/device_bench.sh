@@ -48,11 +48,12 @@ case "$what" in
     # 1. gradients at 4096 x 2000: the default nested blocks (100, 10) vs single blocks of 10
     bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": 10}]' \
       --json "$out/r1.json"
-    # 2. forward over batch sizes (with the unrolled damping solve); the same host's 16 cores;
+    # 2. the same host's 16 cores; forward over batch sizes (with the unrolled damping solve);
     #    compile cold and warm
-    bench --suite --parts forward --steps 2000 --json "$out/r1.json"
     CUDA_VISIBLE_DEVICES= JAX_PLATFORMS=cpu bench --suite --parts cpu --batch 1024 --steps 2000 \
       --json "$out/r1_cpu.json"
+    bench --suite --parts forward --steps 2000 --batches 4096,32768,262144,1024,16384,65536,131072 \
+      --json "$out/r1.json"
     bench --suite --parts compile --steps 2000 --json "$out/r1.json"
     # 3. where the time goes: kernels per step and device busy fraction, forward and gradient
     bench --suite --parts profile --grad-batch 4096 --profile-steps 200 --variants "$ck" \
