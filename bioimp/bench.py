@@ -168,6 +168,7 @@ def write_json(result: dict, path: str) -> None:
 
 ROW_ENV = ("XLA_FLAGS", "BIOIMP_MJX_LIBRARY_SOLVE")
 SUITE_PARTS = (
+    "parity",
     "compile",
     "forward",
     "gradient",
@@ -304,6 +305,50 @@ def gradient_row(model, params, batch, steps, run: bool = True, **options) -> di
     return row
 
 
+PARITY_BATCH = 64
+PARITY_RTOL = (
+    1e-3  # float32 MJX against float64 C over 1 s: tests/test_sim.py's tolerance
+)
+
+
+def parity_row(model, params, batch, steps) -> dict:
+    """MJX on this device against the MuJoCo C oracle (float64) on the same configurations.
+
+    The test suite checks parity on the CPU; this row checks it where the numbers are made (a
+    GPU's arithmetic differs: fused multiply-adds, reduction order, library kernels). For each
+    metric, the largest difference over the batch relative to the metric's largest magnitude.
+    """
+    _, _, gains = workload(batch)
+    runs = {
+        backend: sim.simulate(
+            model, params, gains, n_steps=steps, backend=backend
+        ).metrics
+        for backend in ("mjx", "mujoco")
+    }
+    rel = {}
+    for name, ref in runs["mujoco"].items():
+        ref = np.asarray(ref, float)
+        got = np.asarray(runs["mjx"][name], float)
+        scale = np.abs(ref).max()
+        rel[name] = (
+            float(np.abs(got - ref).max() / scale)
+            if scale > 0
+            else float(np.abs(got).max())
+        )
+    worst = max(rel.values())
+    return dict(
+        backend="mjx",
+        mode="parity",
+        batch=batch,
+        steps=steps,
+        device=sim.mjx_backend.device_name(),
+        max_rel_error=worst,
+        rel_error=rel,
+        within_tolerance=bool(worst <= PARITY_RTOL),
+        tolerance=PARITY_RTOL,
+    )
+
+
 def profile_rows(model, params, batch, steps, log_dir, **options) -> list[dict]:
     """Kernel-level profiles (`bioimp.profiling`) of the forward and the gradient program."""
     from bioimp import profiling
@@ -370,6 +415,7 @@ def suite(
     variants=(),
     variant_batch: int = 32768,
     parts=(
+        "parity",
         "compile",
         "forward",
         "gradient",
@@ -405,6 +451,8 @@ def suite(
         log(row)
 
     cache_dir = cache_dir or tempfile.mkdtemp(prefix="bioimp-cache-")
+    if "parity" in parts:
+        add(parity_row(model, params, PARITY_BATCH, steps))
     if "compile" in parts:
         for row in compile_cache_rows(min(batches[0], 4096), steps, cache_dir):
             add(row)
@@ -447,6 +495,12 @@ def _row_line(r: dict) -> str:
     env = " ".join(f"{k}={v}" for k, v in (r.get("env") or {}).items())
     if env:
         return _row_line({k: v for k, v in r.items() if k != "env"}) + f"  [{env}]"
+    if r["mode"] == "parity":
+        verdict = "within" if r["within_tolerance"] else "OUTSIDE"
+        return (
+            f"parity   {r['batch']} x {r['steps']} on {r['device']}: max relative error "
+            f"{r['max_rel_error']:.2e} ({verdict} {r['tolerance']:g}) vs the C backend"
+        )
     if "profile" in r:
         from bioimp import profiling
 
@@ -476,8 +530,9 @@ def markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     profiles = [r for r in result["results"] if "profile" in r]
+    parity = [r for r in result["results"] if r["mode"] == "parity"]
     for r in result["results"]:
-        if "profile" in r:
+        if "profile" in r or r["mode"] == "parity":
             continue
         rate = r.get("steps_per_s")
         bpcs = r.get("bytes_per_config_step")
@@ -487,6 +542,8 @@ def markdown(result: dict) -> str:
             f"{r.get('compile_s', 0.0):.2f} | {'' if rate is None else f'{rate:,.0f}'} | "
             f"{'' if bpcs is None else f'{bpcs:,.1f}'} | {opts} |"
         )
+    for r in parity:
+        lines += ["", _row_line(r)]
     for r in profiles:
         opts = ", ".join(f"{k}={v}" for k, v in (r.get("options") or {}).items())
         lines += ["", f"{r['mode']}, {r['batch']:,} x {r['steps']} steps {opts}", "```"]

@@ -271,9 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--parts",
-        default="compile,forward,gradient,cpu",
+        default="parity,compile,forward,gradient,cpu",
         help="suite: which parts to run, comma-separated, from "
-        "compile,forward,gradient,cpu,forward-variants,gradient-variants,profile",
+        "parity,compile,forward,gradient,cpu,forward-variants,gradient-variants,profile",
     )
     bench.add_argument(
         "--profile-dir",

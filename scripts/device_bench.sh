@@ -4,8 +4,10 @@
 #   bash scripts/device_bench.sh "$OUT" suite      # compile cold/warm, forward 1k..256k, gradients,
 #                                                  # memory; then the C backend on the host's CPUs
 #   bash scripts/device_bench.sh "$OUT" variants   # the optimisation variants (unroll, checkpoints)
-#   bash scripts/device_bench.sh "$OUT" round1     # kernel profiles; unrolled vs library solve;
-#                                                  # CUDA command buffers for whole loops
+#   bash scripts/device_bench.sh "$OUT" round1     # one call, most needed first: parity on the
+#                                                  # device, gradient blocks A/B, C peers, forward,
+#                                                  # compile, kernel profiles, CUDA command buffers
+#                                                  # and MJX's library solve as A/Bs
 set -uo pipefail
 out=${1:-out}
 what=${2:-suite}
@@ -17,7 +19,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out
 bench() { python3 -m bioimp.cli bench "$@" 2>&1 | grep --line-buffered -v "import warp"; }
 case "$what" in
   suite)
-    bench --suite --parts compile,forward,gradient --steps 2000 \
+    bench --suite --parts parity,compile,forward,gradient --steps 2000 \
       --json "$out/gpu_suite.json" --markdown "$out/gpu_suite.md"
     # the same host's 16 cores, in the same call: MuJoCo C with the same controller, the naive
     # loop and the engine alone, with JAX kept off the GPU
@@ -45,6 +47,8 @@ case "$what" in
     # one call, most needed first; every run appends its rows to $out/r1.json.partial.jsonl
     ck='[{"checkpoint_every": 10}]'
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    # 0. the numbers are right on this device: MJX against the C oracle (seconds)
+    bench --suite --parts parity --steps 2000 --json "$out/r1.json"
     # 1. gradients at 4096 x 2000: the default nested blocks (100, 10) vs single blocks of 10
     bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": 10}]' \
       --json "$out/r1.json"

@@ -2,7 +2,7 @@
 
 import json
 
-from bioimp import cli
+from bioimp import bench, cli
 
 
 def test_demo_runs_stage_1_and_the_closed_loop(capsys):
@@ -112,3 +112,13 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path):
     assert "| mjx | forward | 4 | 20 |" in md.read_text()
     assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 4
     assert cli.main(["bench", "--suite", "--variants", "not json"]) == 2
+    assert cli.main(["bench", "--suite", "--parts", "forward,fast"]) == 2
+
+
+def test_bench_parity_row_compares_mjx_with_the_c_oracle():
+    """The suite's parity part: MJX against the C backend on this device, per metric."""
+    model, params, _ = bench.workload(1)
+    row = bench.parity_row(model, params, 2, 2000)  # 1 s, as the oracle tests
+    assert row["within_tolerance"] and 0 < row["max_rel_error"] < bench.PARITY_RTOL
+    assert set(row["rel_error"]) >= {"rmse", "effort"}
+    assert "within" in bench._row_line(row)

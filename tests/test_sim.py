@@ -458,3 +458,27 @@ def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp, monkeypatch)
     a = mjx_backend.rollout(unrolled, opts, gains, reach_dmp)[0]
     b = mjx_backend.rollout(library, opts, gains, reach_dmp)[0]
     _assert_metrics_close(a, b, rtol=1e-5)
+
+
+def test_every_matrix_product_runs_at_full_float32(baxter, reach_dmp):
+    """No TF32 on a GPU: each dot in the forward loop and in its gradient is traced HIGHEST."""
+    gains = _random_gains(2)
+
+    def loss(g):
+        m = bioimp.simulate(baxter, reach_dmp, g, n_steps=5, backend="mjx").metrics
+        return jnp.mean(m["rmse"])
+
+    def dots(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                yield eqn.params["precision"]
+            for p in eqn.params.values():
+                inner = getattr(p, "jaxpr", p)
+                if hasattr(inner, "eqns"):
+                    yield from dots(inner)
+
+    for fn in (loss, jax.grad(loss)):
+        found = list(dots(jax.make_jaxpr(fn)(gains).jaxpr))
+        assert len(found) > 10
+        highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+        assert all(p == highest for p in found), set(found)

@@ -39,6 +39,7 @@ from bioimp.sim._control import (
 )
 
 LIBRARY_SOLVE_ENV = "BIOIMP_MJX_LIBRARY_SOLVE"
+MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
 
 
 def _gravity_torque(mx, d):
@@ -168,6 +169,11 @@ def rollout(
 ):
     """One closed-loop run from rest at the reference's start. Pure; vmap it over ``gains``.
 
+    Every matrix product in the loop (MJX's kinematics and dynamics included, and their
+    transposes under `jax.grad`) is traced at ``MATMUL_PRECISION``: JAX's default lets a GPU
+    compute float32 products in TF32 (operands rounded to 10-bit mantissas, ~5e-4 relative),
+    an error that would enter the mass matrix and the end-effector pose at every step.
+
     Args:
       plant: the prepared model.
       opts: static options.
@@ -181,6 +187,11 @@ def rollout(
       ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
       a dict of (n_steps / trace_every, n) arrays named as `TRACE_FIELDS` (else None).
     """
+    with jax.default_matmul_precision(MATMUL_PRECISION):
+        return _rollout(plant, opts, gains, reference, force, force_weights)
+
+
+def _rollout(plant, opts, gains, reference, force, force_weights):
     mx, limits = plant.mx, jnp.asarray(plant.limits, gains.alpha.dtype)
     q_range = jnp.asarray(plant.q_range, gains.alpha.dtype)
     use_dmp = isinstance(reference, dmp.DMPParams)
