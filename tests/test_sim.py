@@ -482,3 +482,15 @@ def test_every_matrix_product_runs_at_full_float32(baxter, reach_dmp):
         assert len(found) > 10
         highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
         assert all(p == highest for p in found), set(found)
+
+
+def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
+    """The fused step is arithmetic only: no LAPACK/cuSOLVER/cuBLAS call left in the program."""
+    gains = _random_gains(2)
+    fn = jax.jit(
+        lambda g: (
+            bioimp.simulate(baxter, reach_dmp, g, n_steps=5, backend="mjx").metrics
+        )
+    )
+    hlo = fn.lower(gains).compile().as_text()
+    assert "custom-call" not in hlo and "triangular-solve" not in hlo
