@@ -215,6 +215,29 @@ def _peak_device_bytes():
     return stats.get("peak_bytes_in_use")
 
 
+WARM_RUNS = 3  # timed repeats of a compiled program; rows report their median
+WARM_BUDGET_S = 20.0  # ... fewer where one run is long
+
+
+def _warm_runs(fn, *args):
+    """``(output, compile_s, median_run_s, runs_s)`` of a jitted ``fn``.
+
+    The first call compiles, allocates and autotunes; up to `WARM_RUNS` more are timed (fewer
+    when they would take longer than `WARM_BUDGET_S`) and their median is the run time.
+    ``compile_s`` is the first call minus that median.
+    """
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    while len(runs) < WARM_RUNS and (not runs or sum(runs) + runs[-1] <= WARM_BUDGET_S):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    run_s = float(np.median(runs))
+    return out, max(first - run_s, 0.0), run_s, runs
+
+
 def _forward_fn(model, params, steps, **options):
     return jax.jit(
         lambda g: (
@@ -233,13 +256,7 @@ def forward_row(model, params, batch, steps, **options) -> dict:
     """MJX forward throughput, with the compiled program's memory (XLA's analysis)."""
     _, _, gains = workload(batch)
     fn = _forward_fn(model, params, steps, **options)
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(gains))  # compile and a first run (allocation, autotuning)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    metrics = jax.block_until_ready(fn(gains))
-    run_s = time.perf_counter() - t0
-    compile_s = max(first - run_s, 0.0)
+    metrics, compile_s, run_s, runs = _warm_runs(fn, gains)
     compiled = fn.lower(
         gains
     ).compile()  # for XLA's memory analysis (a persistent-cache hit)
@@ -253,6 +270,7 @@ def forward_row(model, params, batch, steps, **options) -> dict:
         options=options,
         compile_s=compile_s,
         run_s=run_s,
+        runs_s=runs,
         steps_per_s=batch * steps / run_s,
         bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
         memory=mem,
@@ -270,13 +288,7 @@ def gradient_row(model, params, batch, steps, run: bool = True, **options) -> di
     _, _, gains = workload(batch)
     grad = _gradient_fn(model, params, steps, **options)
     if run:
-        t0 = time.perf_counter()
-        g = jax.block_until_ready(grad(gains))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        jax.block_until_ready(grad(gains))
-        run_s = time.perf_counter() - t0
-        compile_s = max(first - run_s, 0.0)
+        g, compile_s, run_s, runs = _warm_runs(grad, gains)
     else:
         t0 = time.perf_counter()
         grad.lower(gains).compile()
@@ -298,6 +310,7 @@ def gradient_row(model, params, batch, steps, run: bool = True, **options) -> di
         )
         row.update(
             run_s=run_s,
+            runs_s=runs,
             steps_per_s=batch * steps / run_s,
             gradient_finite=bool(finite),
             peak_device_bytes=_peak_device_bytes(),
