@@ -180,9 +180,8 @@ SUITE_PARTS = (
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
 GRAD_BATCH = 4096
 LOSS_EFFORT_WEIGHT = 1e-3
-PROFILE_STEPS = (
-    200  # enough for every checkpoint level (blocks of 100 of 10), a small trace
-)
+# 20 checkpoint blocks of 10 (or 2 of the nested (100, 10)): every loop level, a small trace
+PROFILE_STEPS = 200
 
 
 def _loss(model, params, steps, **options):

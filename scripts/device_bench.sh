@@ -27,16 +27,15 @@ case "$what" in
       --json "$out/cpu_suite.json" --markdown "$out/cpu_suite.md"
     ;;
   gradient-blocks)
-    # single-level blocks of 10 steps at the issue's 4096, then the same at 16384 configurations
-    bench --suite --parts gradient-variants --steps 2000 --variants '[{"checkpoint_every": 10}]' \
+    # the default blocks (10 steps) at the issue's 4096, then at 16384 configurations
+    bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' \
       --json "$out/gpu_blocks_4096.json" --markdown "$out/gpu_blocks_4096.md"
-    bench --suite --parts gradient-variants --steps 2000 --grad-batch 16384 \
-      --variants '[{"checkpoint_every": 10}]' \
+    bench --suite --parts gradient-variants --steps 2000 --grad-batch 16384 --variants '[{}]' \
       --json "$out/gpu_blocks_16384.json" --markdown "$out/gpu_blocks_16384.md"
     ;;
   variants)
     bench --suite --parts forward-variants,gradient-variants --steps 2000 \
-      --variants '[{"checkpoint_every": 10}, {"checkpoint_every": 20}, {"checkpoint_every": 10, "unroll": 2}, {"unroll": 4}]' \
+      --variants '[{"checkpoint_every": 20}, {"unroll": 2}, {"unroll": 4}]' \
       --json "$out/gpu_variants.json" --markdown "$out/gpu_variants.md"
     # CUDA graphs for whole while loops: fewer launches per step where small batches are launch-bound
     XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL" \
@@ -45,12 +44,11 @@ case "$what" in
     ;;
   round1)
     # one call, most needed first; every run appends its rows to $out/r1.json.partial.jsonl
-    ck='[{"checkpoint_every": 10}]'
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
     # 0. the numbers are right on this device: MJX against the C oracle (seconds)
     bench --suite --parts parity --steps 2000 --json "$out/r1.json"
-    # 1. gradients at 4096 x 2000: the default nested blocks (100, 10) vs single blocks of 10
-    bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": 10}]' \
+    # 1. gradients at 4096 x 2000: the default single blocks of 10 vs the former nested (100, 10)
+    bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": [100, 10]}]' \
       --json "$out/r1.json"
     # 2. the same host's 16 cores; forward over batch sizes (with the unrolled damping solve);
     #    compile cold and warm
@@ -60,13 +58,13 @@ case "$what" in
       --json "$out/r1.json"
     bench --suite --parts compile --steps 2000 --json "$out/r1.json"
     # 3. where the time goes: kernels per step and device busy fraction, forward and gradient
-    bench --suite --parts profile --grad-batch 4096 --profile-steps 200 --variants "$ck" \
+    bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
       --profile-dir /tmp/prof --json "$out/r1.json"
     for f in $(find /tmp/prof -name perfetto_trace.json.gz -size -15M | head -2); do
       cp "$f" "$out/trace_$(basename "$(dirname "$f")").json.gz"; done
     # 4. A/B: whole loops as CUDA graphs; MJX's own damping solve (library calls)
     XLA_FLAGS="$cmdbuf" bench --suite --parts forward,gradient-variants --batches 4096 \
-      --steps 2000 --variants "$ck" --json "$out/r1.json"
+      --steps 2000 --variants '[{}]' --json "$out/r1.json"
     BIOIMP_MJX_LIBRARY_SOLVE=1 bench --suite --parts forward --batches 4096,32768 --steps 2000 \
       --json "$out/r1.json"
     ;;

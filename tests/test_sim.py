@@ -494,3 +494,20 @@ def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
     )
     hlo = fn.lower(gains).compile().as_text()
     assert "custom-call" not in hlo and "triangular-solve" not in hlo
+
+
+@pytest.mark.slow  # one gradient compile of a 2000-step loop: ~70 s on 2 cores
+def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
+    baxter, reach_dmp
+):
+    """Issue 6's memory goal for `jax.grad` through 2000 steps, by XLA's own memory analysis."""
+    gains = _random_gains(4)
+    steps = 2000
+
+    def loss(g):
+        m = bioimp.simulate(baxter, reach_dmp, g, n_steps=steps, backend="mjx").metrics
+        return jnp.mean(m["rmse"]) + 1e-3 * jnp.mean(m["effort"])
+
+    compiled = jax.jit(jax.grad(loss)).lower(gains).compile()
+    per_config_step = compiled.memory_analysis().temp_size_in_bytes / (4 * steps)
+    assert per_config_step <= 200, per_config_step
