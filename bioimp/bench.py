@@ -323,6 +323,28 @@ PARITY_RTOL = (
 )
 
 
+def relative_errors(got: dict, ref: dict) -> dict:
+    """Per metric: the largest |got - ref| over the batch over the largest |ref|.
+
+    Infinite where one side is non-finite and the other is not (one backend diverged alone),
+    and under ``"workload"`` when the reference diverged at all (a benchmark must not).
+    """
+    rel = {}
+    for name, r in ref.items():
+        r = np.asarray(r, float)
+        g = np.asarray(got[name], float)
+        if not np.array_equal(np.isfinite(r), np.isfinite(g)):
+            rel[name] = float("inf")
+            continue
+        ok = np.isfinite(r)
+        diff = np.abs(g[ok] - r[ok]).max(initial=0.0)
+        scale = np.abs(r[ok]).max(initial=0.0)
+        rel[name] = float(diff / scale) if scale > 0 else float(diff)
+    if "diverged" in ref and np.any(np.asarray(ref["diverged"])):
+        rel["workload"] = float("inf")
+    return rel
+
+
 def parity_row(model, params, batch, steps) -> dict:
     """MJX on this device against the MuJoCo C oracle (float64) on the same configurations.
 
@@ -337,16 +359,7 @@ def parity_row(model, params, batch, steps) -> dict:
         ).metrics
         for backend in ("mjx", "mujoco")
     }
-    rel = {}
-    for name, ref in runs["mujoco"].items():
-        ref = np.asarray(ref, float)
-        got = np.asarray(runs["mjx"][name], float)
-        scale = np.abs(ref).max()
-        rel[name] = (
-            float(np.abs(got - ref).max() / scale)
-            if scale > 0
-            else float(np.abs(got).max())
-        )
+    rel = relative_errors(runs["mjx"], runs["mujoco"])
     worst = max(rel.values())
     return dict(
         backend="mjx",

@@ -78,12 +78,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         for v in variants:  # JSON has no tuples: checkpoint block sizes come as lists
             if isinstance(v.get("checkpoint_every"), list):
                 v["checkpoint_every"] = tuple(v["checkpoint_every"])
-        parts = tuple(p.strip() for p in args.parts.split(","))
+        parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
         unknown = sorted(set(parts) - set(bench.SUITE_PARTS))
-        if unknown:
+        if unknown or not parts:
             raise BioimpError(
-                f"--parts: unknown {', '.join(unknown)}; "
+                f"--parts: unknown {', '.join(unknown) or '(none given)'}; "
                 f"choose from {', '.join(bench.SUITE_PARTS)}"
+            )
+        if args.profile_steps is None:
+            args.profile_steps = bench.PROFILE_STEPS
+        if args.profile_steps <= 0:
+            raise BioimpError(
+                f"--profile-steps: must be a positive number of steps, got {args.profile_steps}"
             )
 
         def log(
@@ -283,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--profile-steps",
         type=int,
-        default=200,
-        help="suite: steps of the profiled programs",
+        default=None,
+        help="suite: steps of the profiled programs (default 200)",
     )
     bench.add_argument(
         "--markdown", default=None, help="suite: also write a markdown table"

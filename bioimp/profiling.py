@@ -3,8 +3,9 @@
 `trace` runs a function under `jax.profiler.trace` and returns the Perfetto trace it wrote;
 `summarize` reads that trace and answers the questions a latency-bound loop raises: how many
 kernels each step launches, how long they run, and how much of the wall time the device is busy
-at all (kernel time over the span from the first kernel's start to the last one's end). A busy
-fraction far under 1 means the program waits on launches, not on arithmetic or memory.
+at all (the share of the span from the first kernel's start to the last one's end in which some
+kernel runs). A busy fraction far under 1 means the program waits on launches, not on arithmetic
+or memory.
 """
 
 from __future__ import annotations
@@ -14,24 +15,26 @@ import glob
 import gzip
 import json
 import os
+import tempfile
 
 import jax
 
 TOP_KERNELS = 30
+_COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not kernels
 
 
 def trace(fn, args, log_dir: str) -> str:
-    """Run ``fn(*args)`` (compiled and warmed up first) under the profiler; the trace's path."""
+    """Run ``fn(*args)`` (compiled and warmed up first) under the profiler; the trace's path.
+
+    Each trace goes to a new folder under ``log_dir``, so traces never overwrite each other.
+    """
     jax.block_until_ready(fn(*args))  # compile, allocate and autotune outside the trace
-    before = set(
-        glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
-    )
-    with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+    os.makedirs(log_dir, exist_ok=True)
+    folder = tempfile.mkdtemp(prefix="trace-", dir=log_dir)
+    with jax.profiler.trace(folder, create_perfetto_trace=True):
         jax.block_until_ready(fn(*args))
-    after = set(
-        glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
-    )
-    (path,) = after - before
+    pattern = os.path.join(folder, "**", "perfetto_trace.json.gz")
+    (path,) = glob.glob(pattern, recursive=True)
     return path
 
 
@@ -43,30 +46,60 @@ def _device_pids(meta) -> dict[int, str]:
     }
 
 
+def _covered(intervals) -> float:
+    """Length of the union of (start, end) intervals sorted by start."""
+    total, end = 0.0, float("-inf")
+    for a, b in intervals:
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
+def _device_events(events, meta, pids):
+    """The device processes' events on their stream lines (all their events if none is named
+    so): other lines of a device process (overheads, derived per-op views in some exporters)
+    would count the same time twice."""
+    on_device = [e for e in events if e.get("ph") == "X" and e.get("pid") in pids]
+    streams = {
+        (e["pid"], e.get("tid"))
+        for e in meta
+        if e.get("pid") in pids
+        and e.get("name") == "thread_name"
+        and e["args"]["name"].startswith("Stream")
+    }
+    if streams:
+        on_device = [e for e in on_device if (e["pid"], e.get("tid")) in streams]
+    return on_device
+
+
 def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     """Kernel counts and times on the device streams of a Perfetto trace of ``steps`` steps.
 
     Returns a dict with ``kernels`` (launches in all), ``kernels_per_step``, ``kernel_us``
-    (summed kernel time), ``span_us`` (first kernel start to last kernel end), ``busy`` (their
-    ratio; kernels on concurrent streams can push it over 1), ``us_per_step`` and ``top``: the
-    ``top`` kernel names by summed time, each with count, per-step count, total and mean time.
-    With no device in the trace (a CPU run) the counts are zero and ``devices`` is empty.
+    (summed kernel time), ``copies`` (memory copies and sets, not counted as kernels),
+    ``span_us`` (first kernel start to last kernel end), ``busy`` (the share of that span in
+    which some kernel runs), ``us_per_step`` and ``top``: the ``top`` kernel names by summed
+    time, each with count, per-step count, total and mean time. ``processes`` lists every
+    process in the trace; with no device in it (a CPU run) the counts are zero and ``devices``
+    is empty.
     """
+    if steps <= 0:
+        raise ValueError(f"steps: must be positive, got {steps}")
     with gzip.open(path, "rt") as f:
         events = json.load(f)["traceEvents"]
     meta = [e for e in events if e.get("ph") == "M"]
     pids = _device_pids(meta)
-    kernels = [e for e in events if e.get("ph") == "X" and e.get("pid") in pids]
+    on_device = _device_events(events, meta, pids)
+    is_copy = lambda e: e["name"].lower().startswith(_COPY_PREFIXES)
+    kernels = [e for e in on_device if not is_copy(e)]
     by_name: dict[str, list[float]] = collections.defaultdict(list)
     for e in kernels:
         by_name[e["name"]].append(float(e.get("dur", 0.0)))
-    kernel_us = sum(sum(d) for d in by_name.values())
-    if kernels:
-        start = min(float(e["ts"]) for e in kernels)
-        end = max(float(e["ts"]) + float(e.get("dur", 0.0)) for e in kernels)
-        span_us = end - start
-    else:
-        span_us = 0.0
+    intervals = sorted(
+        (float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))) for e in kernels
+    )
+    span_us = max(b for _, b in intervals) - intervals[0][0] if intervals else 0.0
     ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
     return dict(
         processes=sorted(
@@ -76,9 +109,10 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
         steps=steps,
         kernels=len(kernels),
         kernels_per_step=len(kernels) / steps,
-        kernel_us=kernel_us,
+        kernel_us=sum(sum(d) for d in by_name.values()),
+        copies=len(on_device) - len(kernels),
         span_us=span_us,
-        busy=kernel_us / span_us if span_us else 0.0,
+        busy=_covered(intervals) / span_us if span_us else 0.0,
         us_per_step=span_us / steps,
         top=[
             dict(

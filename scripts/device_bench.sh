@@ -43,12 +43,14 @@ case "$what" in
       --json "$out/gpu_cmdbuf.json" --markdown "$out/gpu_cmdbuf.md"
     ;;
   round1)
-    # one call, most needed first; every run appends its rows to $out/r1.json.partial.jsonl
+    # one call, most needed first; every run appends its rows to $out/r1.json.partial.jsonl,
+    # which is the record (r1.json itself holds only the last run's rows)
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
     # 0. the numbers are right on this device: MJX against the C oracle (seconds)
     bench --suite --parts parity --steps 2000 --json "$out/r1.json"
-    # 1. gradients at 4096 x 2000: the default single blocks of 10 vs the former nested (100, 10)
-    bench --suite --parts gradient-variants --steps 2000 --variants '[{}, {"checkpoint_every": [100, 10]}]' \
+    # 1. gradients at 4096 x 2000: the default blocks of 10 vs blocks of 20 vs the former (100, 10)
+    bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{}, {"checkpoint_every": 20}, {"checkpoint_every": [100, 10]}]' \
       --json "$out/r1.json"
     # 2. the same host's 16 cores; forward over batch sizes (with the unrolled damping solve);
     #    compile cold and warm

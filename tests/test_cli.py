@@ -113,6 +113,11 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path):
     assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 4
     assert cli.main(["bench", "--suite", "--variants", "not json"]) == 2
     assert cli.main(["bench", "--suite", "--parts", "forward,fast"]) == 2
+    assert cli.main(["bench", "--suite", "--parts", ","]) == 2
+    assert (
+        cli.main(["bench", "--suite", "--parts", "profile", "--profile-steps", "0"])
+        == 2
+    )
 
 
 def test_bench_parity_row_compares_mjx_with_the_c_oracle():
@@ -122,3 +127,16 @@ def test_bench_parity_row_compares_mjx_with_the_c_oracle():
     assert row["within_tolerance"] and 0 < row["max_rel_error"] < bench.PARITY_RTOL
     assert set(row["rel_error"]) >= {"rmse", "effort"}
     assert "within" in bench._row_line(row)
+
+
+def test_parity_errors_flag_divergence_on_one_side():
+    """A NaN on one backend only, or a diverged workload, can never read as parity."""
+    import numpy as np
+
+    ref = {"rmse": np.array([1.0, 2.0]), "diverged": np.array([False, False])}
+    close = {"rmse": np.array([1.0, 2.002]), "diverged": ref["diverged"]}
+    assert abs(bench.relative_errors(close, ref)["rmse"] - 0.001) < 1e-12
+    nan = {"rmse": np.array([1.0, np.nan]), "diverged": np.array([False, True])}
+    assert bench.relative_errors(nan, ref)["rmse"] == float("inf")
+    both = bench.relative_errors(nan, nan)
+    assert both["rmse"] == 0.0 and both["workload"] == float("inf")

@@ -5,6 +5,7 @@ import json
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from bioimp import profiling
 
@@ -15,6 +16,13 @@ def _write_trace(path, events):
 
 
 def test_summary_counts_device_kernels_only(tmp_path):
+    thread = lambda tid, name: {
+        "ph": "M",
+        "pid": 2,
+        "tid": tid,
+        "name": "thread_name",
+        "args": {"name": name},
+    }
     meta = [
         {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
         {
@@ -23,9 +31,20 @@ def test_summary_counts_device_kernels_only(tmp_path):
             "name": "process_name",
             "args": {"name": "/device:GPU:0"},
         },
+        thread(7, "Stream #7(Compute)"),
+        thread(8, "Stream #8(Compute)"),
+        thread(9, "XLA Ops"),
     ]
-    kernels = [  # two steps: a 3 us and a 1 us kernel each, with 1 us gaps
-        {"ph": "X", "pid": 2, "tid": 7, "ts": t, "dur": d, "name": n}
+    event = lambda tid, t, d, n: {
+        "ph": "X",
+        "pid": 2,
+        "tid": tid,
+        "ts": t,
+        "dur": d,
+        "name": n,
+    }
+    kernels = [  # two steps: a 3 us and a 1 us kernel each, with 1 us gaps, on stream 7
+        event(7, t, d, n)
         for t, d, n in [
             (0, 3, "fusion_a"),
             (4, 1, "cusolver"),
@@ -33,18 +52,29 @@ def test_summary_counts_device_kernels_only(tmp_path):
             (10, 1, "cusolver"),
         ]
     ]
-    host = [{"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 100, "name": "python"}]
+    others = [
+        event(
+            8, 1, 1.5, "fusion_b"
+        ),  # a kernel on another stream, overlapping fusion_a
+        event(8, 4.5, 0.5, "MemcpyDtoD"),  # a copy: not a kernel
+        event(9, 0, 11, "fusion_a"),  # a derived per-op line: not counted again
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 100, "name": "python"},
+    ]
     path = tmp_path / "perfetto_trace.json.gz"
-    _write_trace(path, meta + kernels + host)
+    _write_trace(path, meta + kernels + others)
     s = profiling.summarize(str(path), steps=2)
-    assert s["devices"] == ["/device:GPU:0"] and s["kernels"] == 4
-    assert s["kernels_per_step"] == 2 and s["kernel_us"] == 8 and s["span_us"] == 11
-    assert abs(s["busy"] - 8 / 11) < 1e-12 and s["us_per_step"] == 5.5
-    assert [k["name"] for k in s["top"]] == ["fusion_a", "cusolver"]
+    assert s["devices"] == ["/device:GPU:0"] and s["kernels"] == 5 and s["copies"] == 1
+    assert s["kernels_per_step"] == 2.5 and s["kernel_us"] == 9.5 and s["span_us"] == 11
+    assert (
+        abs(s["busy"] - 8 / 11) < 1e-12 and s["us_per_step"] == 5.5
+    )  # overlap counted once
+    assert [k["name"] for k in s["top"]] == ["fusion_a", "cusolver", "fusion_b"]
     assert s["top"][0] == dict(
         name="fusion_a", count=2, per_step=1, total_us=6, mean_us=3
     )
-    assert "4 kernels (2.0 per step)" in profiling.format_summary(s)
+    assert "5 kernels (2.5 per step)" in profiling.format_summary(s)
+    with pytest.raises(ValueError, match="steps"):
+        profiling.summarize(str(path), steps=0)
 
 
 def test_trace_of_a_real_program(tmp_path):

@@ -511,3 +511,37 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     compiled = jax.jit(jax.grad(loss)).lower(gains).compile()
     per_config_step = compiled.memory_analysis().temp_size_in_bytes / (4 * steps)
     assert per_config_step <= 200, per_config_step
+
+
+def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter, monkeypatch):
+    """One step past a joint limit (constraint rows active): state, qacc and warm start as MJX's."""
+    import mujoco
+
+    from bioimp.sim import _control
+
+    mjx = mjx_backend.mjx
+    unrolled = mjx_backend.Plant(baxter, joint_limits="on")
+    monkeypatch.setenv(mjx_backend.LIBRARY_SOLVE_ENV, "1")
+    library = mjx_backend.Plant(baxter, joint_limits="on")
+    assert unrolled.has_constraints and unrolled.mx_advance is not None
+    model = _control.physics_model(baxter, "on")
+    q = np.array(model.jnt_range[:, 1]) + 0.05  # every joint just past its upper limit
+    ctrl = jnp.asarray(np.linspace(-5, 5, model.nu), jnp.float32)
+    out = []
+    for plant in (unrolled, library):
+        d = plant.d0.replace(qpos=jnp.asarray(q, plant.d0.qpos.dtype))
+        d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
+        out.append(mjx_backend._physics_step(plant, d, ctrl, d.xfrc_applied))
+    a, b = out
+    assert float(jnp.abs(b.qacc).max()) > 1.0  # the limits push back
+    for name in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, name)),
+            np.asarray(getattr(b, name)),
+            rtol=1e-5,
+            atol=1e-6,
+            err_msg=name,
+        )
+    assert (
+        mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    )  # the switch the unrolled path relies on

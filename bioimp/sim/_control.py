@@ -20,8 +20,8 @@ COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
 # steps per rematerialised block of the MJX scan (reverse-mode memory; issue 6). One level of
 # blocks of 10 recomputes the forward once: ~104 B per configuration-step at 2000 steps, vs 94 B
-# for nested (100, 10), which recomputes it twice (1.44x slower, 25 s longer to compile on the CPU;
-# BENCHMARKS.md, third session). Blocks of 20 were no faster within noise at 167 B.
+# for nested (100, 10), which recomputes it twice (1.39x slower, 27 s longer to compile on the CPU;
+# BENCHMARKS.md, third session). Blocks of 20 keep 167 B, near the 200 B goal.
 DEFAULT_CHECKPOINT_EVERY = 10
 DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
 

@@ -55,8 +55,10 @@ def _physics_step(plant, d, ctrl, xfrc):
     ``(M + h diag(damping)) qacc = qfrc_smooth + qfrc_constraint``. For a small arm that solve is
     done here by `bioimp.sim._linalg.solve_spd` (the same Cholesky, unrolled) and `mjx.euler`
     then runs on a copy of the model with that step switched off, so it only advances the state.
-    The unused ``qacc_smooth`` solve (and the factorisation of M behind it) are then dead code
-    that XLA removes. Results equal `mjx.euler`'s up to float rounding (parity tests).
+    As in MuJoCo (and `mjx.euler`), the damped acceleration only advances the state: ``qacc`` and
+    the solver's next warm start stay the undamped (constrained) ``qacc``. Without constraints
+    nothing else reads ``qacc_smooth``, so its solve and the factorisation of M are dead code that
+    XLA removes. Results equal `mjx.euler`'s up to float rounding (tests).
     """
     mx = plant.mx
     d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
@@ -68,9 +70,8 @@ def _physics_step(plant, d, ctrl, xfrc):
     h = mx.opt.timestep
     m_damped = mjx.full_m(mx, d) + jnp.diag(h * mx.dof_damping)
     qfrc = d.qfrc_smooth + d.qfrc_constraint if plant.has_constraints else d.qfrc_smooth
-    return mjx.euler(
-        plant.mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc))
-    )
+    out = mjx.euler(plant.mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc)))
+    return out.replace(qacc=d.qacc, qacc_warmstart=d.qacc)
 
 
 @jax.tree_util.register_dataclass
