@@ -54,9 +54,9 @@ def _physics_step(plant, d, ctrl, xfrc):
     Where the model has joint damping, Euler integrates it implicitly: MuJoCo solves
     ``(M + h diag(damping)) qacc = qfrc_smooth + qfrc_constraint``. For a small arm that solve is
     done here by `bioimp.sim._linalg.solve_spd` (the same Cholesky, unrolled) and `mjx.euler`
-    then runs on a copy of the model with that step switched off, so it only advances the state.
-    As in MuJoCo (and `mjx.euler`), the damped acceleration only advances the state: ``qacc`` and
-    the solver's next warm start stay the undamped (constrained) ``qacc``. Without constraints
+    then runs on a copy of the model with that step switched off, so it only advances the state
+    with it. As in MuJoCo (and `mjx.euler`), ``qacc`` and the solver's next warm start stay the
+    undamped (constrained) acceleration. Without constraints
     nothing else reads ``qacc_smooth``, so its solve and the factorisation of M are dead code that
     XLA removes. Results equal `mjx.euler`'s up to float rounding (tests).
     """
