@@ -58,17 +58,13 @@ def workload(batch: int, seed: int = 0):
 
 
 def _time_simulate(model, params, gains, steps, backend):
-    run = lambda: jax.block_until_ready(
+    """(first call, one warm call) in seconds: the quick table's timing (`_warm_runs`)."""
+    run = lambda: (
         sim.simulate(model, params, gains, n_steps=steps, backend=backend).metrics
     )
-    t0 = time.perf_counter()
-    run()
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    metrics = run()
-    warm = time.perf_counter() - t0
+    metrics, compile_s, warm, _ = _warm_runs(run, reps=1)
     assert not np.any(np.asarray(metrics["diverged"])), "benchmark workload diverged"
-    return first, warm
+    return compile_s + warm, warm
 
 
 def _naive(model, params, gains, steps):
@@ -218,10 +214,10 @@ WARM_RUNS = 3  # timed repeats of a compiled program; rows report their median
 WARM_BUDGET_S = 20.0  # ... fewer where one run is long
 
 
-def _warm_runs(fn, *args):
+def _warm_runs(fn, *args, reps: int = WARM_RUNS):
     """``(output, compile_s, median_run_s, runs_s)`` of a jitted ``fn``.
 
-    The first call compiles, allocates and autotunes; up to `WARM_RUNS` more are timed (fewer
+    The first call compiles, allocates and autotunes; up to ``reps`` more are timed (fewer
     when they would take longer than `WARM_BUDGET_S`) and their median is the run time.
     ``compile_s`` is the first call minus that median.
     """
@@ -229,7 +225,7 @@ def _warm_runs(fn, *args):
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
     runs = []
-    while len(runs) < WARM_RUNS and (not runs or sum(runs) + runs[-1] <= WARM_BUDGET_S):
+    while len(runs) < reps and (not runs or sum(runs) + runs[-1] <= WARM_BUDGET_S):
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(*args))
         runs.append(time.perf_counter() - t0)

@@ -34,6 +34,7 @@ SCALAR_METRICS = (
     "effort_feedforward",
 )
 JOINT_METRICS = ("stiffness_mean", "stiffness_final")
+FLAG_METRICS = ("diverged", "out_of_range")
 
 
 @jax.tree_util.register_dataclass

@@ -27,6 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bioimp import _xla, provenance, sim
+from bioimp import metrics as loop_metrics
 from bioimp.errors import BioimpError
 from bioimp.sweep import plan as planning
 from bioimp.sweep.spec import SweepSpec
@@ -35,14 +36,8 @@ RESULTS = "results"
 HASH_KEY = b"bioimp.spec_hash"
 CHUNK_KEY = b"bioimp.chunk"
 SCALAR_METRICS = (
-    "rmse",
-    "max_abs_error",
-    "effort",
-    "effort_feedback",
-    "effort_feedforward",
-    "diverged",
-    "out_of_range",
-)
+    loop_metrics.SCALAR_METRICS + loop_metrics.FLAG_METRICS
+)  # a column each
 
 
 def chunk_path(out_dir: str, index: int) -> str:
