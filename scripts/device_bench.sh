@@ -8,6 +8,10 @@
 #                                                  # device, gradient blocks A/B, C peers, forward,
 #                                                  # compile, kernel profiles, CUDA command buffers
 #                                                  # and MJX's library solve as A/Bs
+#   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step recomputed inside
+#                                                  # its block (checkpoint_every (k, 1)) vs the
+#                                                  # default (a short call)
+#   bash scripts/device_bench.sh "$OUT" round3     # its kernel profile; CUDA graphs with it
 set -uo pipefail
 out=${1:-out}
 what=${2:-suite}
@@ -69,5 +73,25 @@ case "$what" in
       --steps 2000 --variants '[{}]' --json "$out/r1.json"
     BIOIMP_MJX_LIBRARY_SOLVE=1 bench --suite --parts forward --batches 4096,32768 --steps 2000 \
       --json "$out/r1.json"
+    ;;
+  round2)
+    # 1. each step under its own jax.checkpoint inside the blocks: the block's recomputation
+    #    stacks only the carry, not ~400 residual arrays a step (one dynamic-update-slice kernel
+    #    each), at the price of one more forward pass; the default blocks of 10 as the baseline
+    bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{"checkpoint_every": [10, 1]}, {}]' \
+      --json "$out/r2.json"
+    ;;
+  round3)
+    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    # 2. where the time of the per-step recomputation goes
+    bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
+      --variants '[{"checkpoint_every": [10, 1]}]' --profile-dir /tmp/prof --json "$out/r3.json"
+    f=$(find /tmp/prof -name perfetto_trace.json.gz -size -15M -printf '%s %p\n' | sort -n \
+      | tail -1 | cut -d' ' -f2)  # the gradient's trace is the larger
+    [ -n "$f" ] && cp "$f" "$out/trace_grad_remat.json.gz"
+    # 3. A/B: whole loops as CUDA graphs, with it
+    XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{"checkpoint_every": [10, 1]}]' --json "$out/r3.json"
     ;;
 esac
