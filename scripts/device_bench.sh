@@ -8,9 +8,9 @@
 #                                                  # device, gradient blocks A/B, C peers, forward,
 #                                                  # compile, kernel profiles, CUDA command buffers
 #                                                  # and MJX's library solve as A/Bs
-#   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step recomputed inside
-#                                                  # its block (checkpoint_every (k, 1)) vs the
-#                                                  # default (a short call)
+#   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step under its own
+#                                                  # checkpoint (checkpoint_every 1 and (10, 1))
+#                                                  # (a short call)
 #   bash scripts/device_bench.sh "$OUT" round3     # its kernel profile; CUDA graphs with it
 set -uo pipefail
 out=${1:-out}
@@ -75,11 +75,13 @@ case "$what" in
       --json "$out/r1.json"
     ;;
   round2)
-    # 1. each step under its own jax.checkpoint inside the blocks: the block's recomputation
-    #    stacks only the carry, not ~400 residual arrays a step (one dynamic-update-slice kernel
-    #    each), at the price of one more forward pass; the default blocks of 10 as the baseline
-    bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{"checkpoint_every": [10, 1]}, {}]' \
+    # each step under its own jax.checkpoint: reverse mode stacks only the carry, not ~400
+    # residual arrays a step (one dynamic-update-slice kernel each); blocks of 1 store the carry
+    # every step (one recomputation), (10, 1) every 10th (two); the default blocks of 10 as the
+    # baseline where round1's H100 rows are not comparable (another card)
+    variants='[{"checkpoint_every": 1}, {"checkpoint_every": [10, 1]}]'
+    grep -q "H100" "$out/gpu.txt" || variants='[{"checkpoint_every": 1}, {"checkpoint_every": [10, 1]}, {}]'
+    bench --suite --parts gradient-variants --steps 2000 --variants "$variants" \
       --json "$out/r2.json"
     ;;
   round3)
