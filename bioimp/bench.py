@@ -176,7 +176,7 @@ SUITE_PARTS = (
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
 GRAD_BATCH = 4096
 LOSS_EFFORT_WEIGHT = 1e-3
-# 20 checkpoint blocks of 10 (or 2 of the nested (100, 10)): every loop level, a small trace
+# 200 steps: every loop level of the program runs (blocks of 100 twice), a small trace
 PROFILE_STEPS = 200
 
 

@@ -15,12 +15,34 @@ import glob
 import gzip
 import json
 import os
+import re
 import tempfile
 
 import jax
 
 TOP_KERNELS = 30
 _COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not kernels
+# XLA:GPU names a fusion's kernel after its kind and root op: loop_add_gather_fusion_1,
+# input_scatter_fusion_19, wrapped_transpose_1
+_XLA_KERNEL = re.compile(
+    r"^(?:loop|input|wrapped)_(?P<root>.+?)(?:_fusion)?(?:[._]\d+)?$"
+)
+
+
+def kernel_kind(name: str) -> str:
+    """What a device kernel does, from its name: ``"copy"`` for memory copies and sets,
+    ``"dynamic-update-slice"`` and ``"scatter"`` wherever they appear in a fusion (they write
+    in place, one kernel per array), else the fusion's root ops (``"add_gather"`` for
+    ``loop_add_gather_fusion_1``) or, for library kernels, the name itself."""
+    lower = name.lower()
+    if lower.startswith(_COPY_PREFIXES):
+        return "copy"
+    if "dynamic_update_slice" in lower:
+        return "dynamic-update-slice"
+    if "scatter" in lower:
+        return "scatter"
+    m = _XLA_KERNEL.match(name)
+    return m.group("root") if m else name
 
 
 def trace(fn, args, log_dir: str) -> str:
@@ -79,8 +101,9 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     Returns a dict with ``kernels`` (launches in all), ``kernels_per_step``, ``kernel_us``
     (summed kernel time), ``copies`` (memory copies and sets, not counted as kernels),
     ``span_us`` (first kernel start to last kernel end), ``busy`` (the share of that span in
-    which some kernel runs), ``us_per_step`` and ``top``: the ``top`` kernel names by summed
-    time, each with count, per-step count, total and mean time. ``processes`` lists every
+    which some kernel runs), ``us_per_step``, ``top``: the ``top`` kernel names by summed
+    time, each with count, per-step count, total and mean time; ``kinds``: the same by
+    `kernel_kind` (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`. ``processes`` lists every
     process in the trace; with no device in it (a CPU run) the counts are zero and ``devices``
     is empty.
     """
@@ -101,6 +124,9 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     )
     span_us = max(b for _, b in intervals) - intervals[0][0] if intervals else 0.0
     ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
+    by_kind: dict[str, list[float]] = collections.defaultdict(list)
+    for e in on_device:
+        by_kind[kernel_kind(e["name"])].append(float(e.get("dur", 0.0)))
     return dict(
         processes=sorted(
             {e["args"]["name"] for e in meta if e.get("name") == "process_name"}
@@ -124,7 +150,41 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
             )
             for name, d in ranked
         ],
+        kinds=[
+            dict(kind=kind, per_step=len(d) / steps, us_per_step=sum(d) / steps)
+            for kind, d in sorted(by_kind.items(), key=lambda kv: -sum(kv[1]))
+        ],
+        graphs=_graphs(on_device, steps),
     )
+
+
+def _graphs(on_device, steps: int) -> list[dict]:
+    """Per CUDA graph (an XLA command buffer: a loop body or a run of kernels launched as
+    one), heaviest first: launches per step, kernels and span per launch, time per step.
+    A launch is one correlation id; events outside graphs are left out."""
+    launches = collections.defaultdict(lambda: collections.defaultdict(list))
+    for e in on_device:
+        args = e.get("args") or {}
+        if "cuda_graph_id" in args:
+            launches[args["cuda_graph_id"]][args.get("correlation_id")].append(e)
+    rows = []
+    for graph, by_launch in launches.items():
+        spans = [
+            max(float(e["ts"]) + float(e.get("dur", 0.0)) for e in es)
+            - min(float(e["ts"]) for e in es)
+            for es in by_launch.values()
+        ]
+        events = [e for es in by_launch.values() for e in es]
+        rows.append(
+            dict(
+                graph=str(graph),
+                launches_per_step=len(spans) / steps,
+                kernels_per_launch=len(events) / len(spans),
+                span_us_per_launch=sum(spans) / len(spans),
+                us_per_step=sum(float(e.get("dur", 0.0)) for e in events) / steps,
+            )
+        )
+    return sorted(rows, key=lambda r: -r["us_per_step"])
 
 
 def format_summary(s: dict) -> str:
@@ -137,5 +197,19 @@ def format_summary(s: dict) -> str:
         lines.append(
             f"  {k['total_us'] / max(s['kernel_us'], 1e-9):6.1%} {k['per_step']:7.2f}/step "
             f"{k['mean_us']:8.2f} us  {k['name'][:90]}"
+        )
+    if s.get("kinds"):
+        lines.append(
+            "by kind (per step): "
+            + ", ".join(
+                f"{k['kind']} {k['per_step']:.0f} x {k['us_per_step']:.0f} us"
+                for k in s["kinds"][:6]
+            )
+        )
+    for g in s.get("graphs", [])[:4]:
+        lines.append(
+            f"  graph {g['graph']}: {g['launches_per_step']:.2f} launches/step, "
+            f"{g['kernels_per_launch']:.0f} kernels and {g['span_us_per_launch']:.1f} us each, "
+            f"{g['us_per_step']:.1f} us/step"
         )
     return "\n".join(lines)

@@ -9,7 +9,7 @@
 #                                                  # compile, kernel profiles, CUDA command buffers
 #                                                  # and MJX's library solve as A/Bs
 #   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step under its own
-#                                                  # checkpoint (checkpoint_every 1 and (10, 1))
+#                                                  # checkpoint (checkpoint_every 1, the default)
 #                                                  # (a short call)
 #   bash scripts/device_bench.sh "$OUT" round3     # its kernel profile; CUDA graphs with it
 set -uo pipefail
@@ -77,10 +77,11 @@ case "$what" in
   round2)
     # each step under its own jax.checkpoint: reverse mode stacks only the carry, not ~400
     # residual arrays a step (one dynamic-update-slice kernel each); blocks of 1 store the carry
-    # every step (one recomputation), (10, 1) every 10th (two); the default blocks of 10 as the
-    # baseline where round1's H100 rows are not comparable (another card)
-    variants='[{"checkpoint_every": 1}, {"checkpoint_every": [10, 1]}]'
-    grep -q "H100" "$out/gpu.txt" || variants='[{"checkpoint_every": 1}, {"checkpoint_every": [10, 1]}, {}]'
+    # every step (one recomputation), the default since the fourth session; the former blocks
+    # of 10 as the baseline where round1's H100 rows are not comparable (another card)
+    variants='{}'
+    grep -q "H100" "$out/gpu.txt" || variants="$variants, {\"checkpoint_every\": 10}"
+    variants="[$variants]"
     bench --suite --parts gradient-variants --steps 2000 --variants "$variants" \
       --json "$out/r2.json"
     ;;

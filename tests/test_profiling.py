@@ -77,6 +77,59 @@ def test_summary_counts_device_kernels_only(tmp_path):
         profiling.summarize(str(path), steps=0)
 
 
+def test_kinds_and_cuda_graphs(tmp_path):
+    """Kernels grouped by what they do, and by the CUDA graph (command buffer) launching them."""
+    meta = [
+        {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}}
+    ]
+    event = lambda t, d, n, graph=None, launch=None: {
+        "ph": "X",
+        "pid": 2,
+        "tid": 7,
+        "ts": t,
+        "dur": d,
+        "name": n,
+        "args": {}
+        if graph is None
+        else {"cuda_graph_id": graph, "correlation_id": launch},
+    }
+    events = [  # two steps; graph "5" launched once a step with three kernels, one copy outside
+        event(0, 2, "loop_dynamic_update_slice_fusion_3", "5", "a"),
+        event(2, 1, "loop_dynamic_update_slice_fusion_4", "5", "a"),
+        event(4, 4, "input_scatter_fusion_19", "5", "a"),
+        event(10, 2, "loop_dynamic_update_slice_fusion_3", "5", "b"),
+        event(12, 1, "loop_dynamic_update_slice_fusion_4", "5", "b"),
+        event(13, 4, "input_scatter_fusion_19", "5", "b"),
+        event(18, 6, "loop_add_gather_fusion_1"),
+        event(24, 1, "memcpy32_post"),
+    ]
+    path = tmp_path / "perfetto_trace.json.gz"
+    _write_trace(path, meta + events)
+    s = profiling.summarize(str(path), steps=2)
+    assert s["kinds"] == [
+        dict(kind="scatter", per_step=1, us_per_step=4),
+        dict(kind="dynamic-update-slice", per_step=2, us_per_step=3),
+        dict(kind="add_gather", per_step=0.5, us_per_step=3),
+        dict(kind="copy", per_step=0.5, us_per_step=0.5),
+    ]
+    assert s["graphs"] == [
+        dict(
+            graph="5",
+            launches_per_step=1,
+            kernels_per_launch=3,
+            span_us_per_launch=7.5,  # 0..8 and 10..17
+            us_per_step=7,
+        )
+    ]
+    text = profiling.format_summary(s)
+    assert (
+        "dynamic-update-slice 2 x 3 us" in text
+        and "graph 5: 1.00 launches/step" in text
+    )
+    assert profiling.kernel_kind("wrapped_transpose_1") == "transpose"
+    assert profiling.kernel_kind("cusolver_potrf") == "cusolver_potrf"
+
+
 def test_trace_of_a_real_program(tmp_path):
     """On the CPU there is no device process: the summary says so instead of failing."""
     f = jax.jit(lambda x: jnp.sin(x) @ x)

@@ -389,7 +389,7 @@ def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
     )
 
 
-@pytest.mark.slow  # ~4 min of gradient compiles on 2 cores; the FD test covers the default blocks
+@pytest.mark.slow  # ~6 min of gradient compiles on 2 cores; the FD test covers the default blocks
 def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_dmp):
     """The rematerialised scan (issue 6) only trades memory for recomputation."""
     gains = _random_gains(2, seed=7)
@@ -401,14 +401,18 @@ def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_d
         return jnp.mean(m["rmse"]) + 1e-3 * jnp.mean(m["effort"])
 
     plain = jax.value_and_grad(lambda g: loss(g, None))(gains)
-    nested = jax.value_and_grad(lambda g: loss(g, (20, 6)))(gains)
-    np.testing.assert_allclose(float(plain[0]), float(nested[0]), rtol=1e-6)
-    for a, b in zip(
-        jax.tree_util.tree_leaves(plain[1]),
-        jax.tree_util.tree_leaves(nested[1]),
-        strict=True,
-    ):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-9)
+    # nested blocks; each step alone; each step alone inside blocks
+    for every in ((20, 6), 1, (20, 1)):
+        blocked = jax.value_and_grad(lambda g, every=every: loss(g, every))(gains)
+        np.testing.assert_allclose(float(plain[0]), float(blocked[0]), rtol=1e-6)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(plain[1]),
+            jax.tree_util.tree_leaves(blocked[1]),
+            strict=True,
+        ):
+            np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-9, err_msg=str(every)
+            )
     with pytest.raises(BioimpError, match="checkpoint_every"):
         bioimp.simulate(baxter, reach_dmp, gains, n_steps=10, checkpoint_every=(10, 0))
 
@@ -500,7 +504,8 @@ def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
 def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     baxter, reach_dmp
 ):
-    """Issue 6's memory goal for `jax.grad` through 2000 steps, by XLA's own memory analysis."""
+    """Issue 6's memory goal for `jax.grad` through 2000 steps, by XLA's own memory analysis,
+    and the default blocks' point: the reverse pass stacks no per-step residuals."""
     gains = _random_gains(4)
     steps = 2000
 
@@ -511,6 +516,10 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     compiled = jax.jit(jax.grad(loss)).lower(gains).compile()
     per_config_step = compiled.memory_analysis().temp_size_in_bytes / (4 * steps)
     assert per_config_step <= 200, per_config_step
+    # each step recomputed alone: no per-step stacks of its ~400 residual arrays, which cost the
+    # blocks of 10 923 dynamic-update-slices in this program (70 with blocks of 1; BENCHMARKS.md)
+    stores = compiled.as_text().count(" dynamic-update-slice(")
+    assert stores < 200, stores
 
 
 def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter, monkeypatch):

@@ -18,11 +18,12 @@ from bioimp.errors import BioimpError
 
 COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
-# steps per rematerialised block of the MJX scan (reverse-mode memory; issue 6). One level of
-# blocks of 10 recomputes the forward once: ~104 B per configuration-step at 2000 steps, vs 94 B
-# for nested (100, 10), which recomputes it twice (1.39x slower, 27 s longer to compile on the CPU;
-# BENCHMARKS.md, third session). Blocks of 20 keep 167 B, near the 200 B goal.
-DEFAULT_CHECKPOINT_EVERY = 10
+# steps per rematerialised block of the MJX scan (reverse-mode memory; issue 6). Each step under
+# its own checkpoint: the state is stored every step (~139 B per configuration-step by XLA:CPU's
+# analysis, goal 200 B) and each step is recomputed once in reverse without stacking its ~400
+# residual arrays, which bound the blocks of 10 (the former default, 104 B) on the GPU
+# (BENCHMARKS.md, fourth session: the H100 profile; 1.27x on the 2-core CPU).
+DEFAULT_CHECKPOINT_EVERY = 1
 DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
 
 
@@ -45,7 +46,9 @@ class SimOptions:
         differentiate. The paper's movements stay inside the limits, where both agree exactly.
       checkpoint_every: MJX only, without traces: run the scan in `jax.checkpoint`ed blocks of this
         many steps (a tuple nests blocks, outer to inner), so `jax.grad` stores the loop state once
-        per block instead of every step's residuals; None stores all. Forward values unchanged.
+        per block instead of every step's residuals; None stores all. A block of 1 stores the
+        state every step and recomputes each step alone, without stacking its residuals (see
+        `bioimp.sim.mjx_backend._checkpointed_scan`). Forward values unchanged.
       unroll: MJX only: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
     """
 
