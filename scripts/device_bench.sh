@@ -11,7 +11,8 @@
 #   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step under its own
 #                                                  # checkpoint (checkpoint_every 1, the default)
 #                                                  # (a short call)
-#   bash scripts/device_bench.sh "$OUT" round3     # its kernel profile; CUDA graphs with it
+#   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
+#                                                  # graphs for whole loops with it
 set -uo pipefail
 out=${1:-out}
 what=${2:-suite}
@@ -87,14 +88,14 @@ case "$what" in
     ;;
   round3)
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
-    # 2. where the time of the per-step recomputation goes
+    # where the default gradient's time goes now (kernels by kind and by CUDA graph)
     bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
-      --variants '[{"checkpoint_every": [10, 1]}]' --profile-dir /tmp/prof --json "$out/r3.json"
+      --profile-dir /tmp/prof --json "$out/r3.json"
     f=$(find /tmp/prof -name perfetto_trace.json.gz -size -15M -printf '%s %p\n' | sort -n \
       | tail -1 | cut -d' ' -f2)  # the gradient's trace is the larger
-    [ -n "$f" ] && cp "$f" "$out/trace_grad_remat.json.gz"
-    # 3. A/B: whole loops as CUDA graphs, with it
+    [ -n "$f" ] && cp "$f" "$out/trace_gradient.json.gz"
+    # A/B: whole loops as CUDA graphs (WHILE, CONDITIONAL added to XLA's default set)
     XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{"checkpoint_every": [10, 1]}]' --json "$out/r3.json"
+      --variants '[{}]' --json "$out/r3.json"
     ;;
 esac
