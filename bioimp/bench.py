@@ -176,7 +176,7 @@ SUITE_PARTS = (
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
 GRAD_BATCH = 4096
 LOSS_EFFORT_WEIGHT = 1e-3
-# 200 steps: every loop level of the program runs (blocks of 100 twice), a small trace
+# 200 steps: a small trace in which every loop level of the programs runs
 PROFILE_STEPS = 200
 
 

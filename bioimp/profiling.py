@@ -25,7 +25,7 @@ _COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not k
 # XLA:GPU names a fusion's kernel after its kind and root op: loop_add_gather_fusion_1,
 # input_scatter_fusion_19, wrapped_transpose_1
 _XLA_KERNEL = re.compile(
-    r"^(?:loop|input|wrapped)_(?P<root>.+?)(?:_fusion)?(?:[._]\d+)?$"
+    r"^(?:loop|input|wrapped)_(?P<root>.+?)(?:_fusion)?(?:[._]\d+)*$"
 )
 
 
@@ -159,9 +159,11 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
 
 
 def _graphs(on_device, steps: int) -> list[dict]:
-    """Per CUDA graph (an XLA command buffer: a loop body or a run of kernels launched as
-    one), heaviest first: launches per step, kernels and span per launch, time per step.
-    A launch is one correlation id; events outside graphs are left out."""
+    """Per CUDA graph (an XLA command buffer: with XLA's default settings one loop body, or a
+    run of kernels, launched as one), heaviest first: launches per step, kernels and copies and
+    span per launch, time per step. A launch is one correlation id; events outside graphs are
+    left out. Where whole loops are graphs (``--xla_gpu_enable_command_buffer`` with ``WHILE``)
+    one launch runs many steps, and ``launches_per_step`` falls below 1 accordingly."""
     launches = collections.defaultdict(lambda: collections.defaultdict(list))
     for e in on_device:
         args = e.get("args") or {}
@@ -175,11 +177,13 @@ def _graphs(on_device, steps: int) -> list[dict]:
             for es in by_launch.values()
         ]
         events = [e for es in by_launch.values() for e in es]
+        copies = sum(kernel_kind(e["name"]) == "copy" for e in events)
         rows.append(
             dict(
                 graph=str(graph),
                 launches_per_step=len(spans) / steps,
-                kernels_per_launch=len(events) / len(spans),
+                kernels_per_launch=(len(events) - copies) / len(spans),
+                copies_per_launch=copies / len(spans),
                 span_us_per_launch=sum(spans) / len(spans),
                 us_per_step=sum(float(e.get("dur", 0.0)) for e in events) / steps,
             )
@@ -200,16 +204,16 @@ def format_summary(s: dict) -> str:
         )
     if s.get("kinds"):
         lines.append(
-            "by kind (per step): "
+            "by kind: "
             + ", ".join(
-                f"{k['kind']} {k['per_step']:.0f} x {k['us_per_step']:.0f} us"
+                f"{k['kind']} {k['per_step']:.1f}/step {k['us_per_step']:.1f} us/step"
                 for k in s["kinds"][:6]
             )
         )
     for g in s.get("graphs", [])[:4]:
         lines.append(
-            f"  graph {g['graph']}: {g['launches_per_step']:.2f} launches/step, "
-            f"{g['kernels_per_launch']:.0f} kernels and {g['span_us_per_launch']:.1f} us each, "
-            f"{g['us_per_step']:.1f} us/step"
+            f"  graph {g['graph']}: {g['launches_per_step']:.2f} launches/step, each "
+            f"{g['kernels_per_launch']:.0f} kernels + {g['copies_per_launch']:.0f} copies "
+            f"in {g['span_us_per_launch']:.1f} us; {g['us_per_step']:.1f} us/step"
         )
     return "\n".join(lines)

@@ -8,9 +8,9 @@
 #                                                  # device, gradient blocks A/B, C peers, forward,
 #                                                  # compile, kernel profiles, CUDA command buffers
 #                                                  # and MJX's library solve as A/Bs
-#   bash scripts/device_bench.sh "$OUT" round2     # gradients with each step under its own
-#                                                  # checkpoint (checkpoint_every 1, the default)
-#                                                  # (a short call)
+#   bash scripts/device_bench.sh "$OUT" round2     # gradients: each step under its own
+#                                                  # checkpoint (the default) vs blocks of 10 and
+#                                                  # (50, 1), in one short call
 #   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 set -uo pipefail
@@ -77,13 +77,11 @@ case "$what" in
     ;;
   round2)
     # each step under its own jax.checkpoint: reverse mode stacks only the carry, not ~400
-    # residual arrays a step (one dynamic-update-slice kernel each); blocks of 1 store the carry
-    # every step (one recomputation), the default since the fourth session; the former blocks
-    # of 10 as the baseline where round1's H100 rows are not comparable (another card)
-    variants='{}'
-    grep -q "H100" "$out/gpu.txt" || variants="$variants, {\"checkpoint_every\": 10}"
-    variants="[$variants]"
-    bench --suite --parts gradient-variants --steps 2000 --variants "$variants" \
+    # residual arrays a step (one dynamic-update-slice kernel each). The default (blocks of 1:
+    # the carry stored every step, one recomputation), the former blocks of 10 in the same call,
+    # and blocks of 50 with each step alone inside (two recomputations, 29 B on the CPU)
+    bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{}, {"checkpoint_every": 10}, {"checkpoint_every": [50, 1]}]' \
       --json "$out/r2.json"
     ;;
   round3)

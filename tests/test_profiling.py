@@ -93,15 +93,17 @@ def test_kinds_and_cuda_graphs(tmp_path):
         if graph is None
         else {"cuda_graph_id": graph, "correlation_id": launch},
     }
-    events = [  # two steps; graph "5" launched once a step with three kernels, one copy outside
+    events = [  # two steps; graph "5" once a step (three kernels, a copy), graph "9" once
         event(0, 2, "loop_dynamic_update_slice_fusion_3", "5", "a"),
         event(2, 1, "loop_dynamic_update_slice_fusion_4", "5", "a"),
+        event(3, 1, "memcpy32_post", "5", "a"),
         event(4, 4, "input_scatter_fusion_19", "5", "a"),
         event(10, 2, "loop_dynamic_update_slice_fusion_3", "5", "b"),
         event(12, 1, "loop_dynamic_update_slice_fusion_4", "5", "b"),
-        event(13, 4, "input_scatter_fusion_19", "5", "b"),
-        event(18, 6, "loop_add_gather_fusion_1"),
-        event(24, 1, "memcpy32_post"),
+        event(13, 1, "memcpy32_post", "5", "b"),
+        event(14, 4, "input_scatter_fusion_19", "5", "b"),
+        event(18, 5, "loop_add_gather_fusion_1.2", "9", "c"),
+        event(24, 0.5, "memcpy32_post"),
     ]
     path = tmp_path / "perfetto_trace.json.gz"
     _write_trace(path, meta + events)
@@ -109,23 +111,30 @@ def test_kinds_and_cuda_graphs(tmp_path):
     assert s["kinds"] == [
         dict(kind="scatter", per_step=1, us_per_step=4),
         dict(kind="dynamic-update-slice", per_step=2, us_per_step=3),
-        dict(kind="add_gather", per_step=0.5, us_per_step=3),
-        dict(kind="copy", per_step=0.5, us_per_step=0.5),
+        dict(kind="add_gather", per_step=0.5, us_per_step=2.5),
+        dict(kind="copy", per_step=1.5, us_per_step=1.25),
     ]
     assert s["graphs"] == [
         dict(
             graph="5",
             launches_per_step=1,
             kernels_per_launch=3,
-            span_us_per_launch=7.5,  # 0..8 and 10..17
-            us_per_step=7,
-        )
+            copies_per_launch=1,
+            span_us_per_launch=8,  # 0..8 and 10..18
+            us_per_step=8,
+        ),
+        dict(
+            graph="9",
+            launches_per_step=0.5,
+            kernels_per_launch=1,
+            copies_per_launch=0,
+            span_us_per_launch=5,
+            us_per_step=2.5,
+        ),
     ]
     text = profiling.format_summary(s)
-    assert (
-        "dynamic-update-slice 2 x 3 us" in text
-        and "graph 5: 1.00 launches/step" in text
-    )
+    assert "dynamic-update-slice 2.0/step 3.0 us/step" in text
+    assert "graph 5: 1.00 launches/step, each 3 kernels + 1 copies in 8.0 us" in text
     assert profiling.kernel_kind("wrapped_transpose_1") == "transpose"
     assert profiling.kernel_kind("cusolver_potrf") == "cusolver_potrf"
 

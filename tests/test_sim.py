@@ -389,6 +389,40 @@ def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
     )
 
 
+@pytest.mark.parametrize(
+    "every, n_steps, unroll",
+    [
+        (1, 7, 1),
+        ((1,), 7, 3),
+        ((1, 5), 7, 1),  # levels inside a block of 1 are moot
+        ((5, 1), 23, 1),  # blocks of 5, each step alone inside, a tail of 3
+        ((3, 2, 1), 20, 1),
+        (10, 23, 2),
+        ((10, 3), 23, 1),
+        ((20, 1), 10, 1),  # a block longer than the run is dropped
+        (1, 1, 1),
+    ],
+)
+@pytest.mark.parametrize("with_xs", [False, True])
+def test_checkpointed_scan_equals_a_plain_scan(every, n_steps, unroll, with_xs):
+    """Every block layout gives the plain scan's carry and gradient (a toy body, in seconds)."""
+    xs = {"x": jnp.linspace(0.0, 1.0, n_steps)} if with_xs else {}
+
+    def body(c, x):
+        drive = x["x"] if x else 0.5
+        return jnp.sin(c) * c[::-1] + drive
+
+    def final(c0, every, unroll=1):
+        out = mjx_backend._checkpointed_scan(body, c0, xs, n_steps, every, unroll)
+        return jnp.sum(out**2)
+
+    c0 = jnp.array([0.3, -0.2, 0.9])
+    want = jax.value_and_grad(lambda c: final(c, None))(c0)
+    got = jax.value_and_grad(lambda c: final(c, every, unroll))(c0)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-6)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-5)
+
+
 @pytest.mark.slow  # ~6 min of gradient compiles on 2 cores; the FD test covers the default blocks
 def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_dmp):
     """The rematerialised scan (issue 6) only trades memory for recomputation."""
@@ -517,7 +551,7 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     per_config_step = compiled.memory_analysis().temp_size_in_bytes / (4 * steps)
     assert per_config_step <= 200, per_config_step
     # each step recomputed alone: no per-step stacks of its ~400 residual arrays, which cost the
-    # blocks of 10 923 dynamic-update-slices in this program (70 with blocks of 1; BENCHMARKS.md)
+    # blocks of 10 921 dynamic-update-slices in this program (68 with blocks of 1; BENCHMARKS.md)
     stores = compiled.as_text().count(" dynamic-update-slice(")
     assert stores < 200, stores
 

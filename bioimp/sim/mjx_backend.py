@@ -97,10 +97,13 @@ def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
     (a few hundred bytes per configuration) and recomputes a block while differentiating it; with
     a nested level the recomputation is itself blocked, so only one inner block's per-step
     residuals (~14 kB a step for the Baxter arm) are live at a time. A block of 1 (at any level;
-    levels inside it are moot) puts each step under its own checkpoint: the recomputation then
-    stores only the carry of each step, not the ~400 residual arrays a block's recomputation
-    stacks for the reverse pass (one dynamic-update-slice each per step), and each step's
-    residuals live only inside its own reverse step. The values are unchanged.
+    levels inside it are moot) puts each step under its own checkpoint: the carry of every step
+    is stored (by the forward pass at the top level, by the recomputation inside outer blocks),
+    not the ~400 residual arrays a block's recomputation stacks for the reverse pass (one
+    dynamic-update-slice each per step), and each step's residuals live only inside its own
+    reverse step. Every checkpoint sits inside a `jax.lax.scan`, whose loop already keeps XLA
+    from merging the recomputation with the forward pass, so ``prevent_cse`` is off (it would
+    only add barriers that cost fusions). The values are unchanged.
     """
     sizes = () if not every else ((every,) if isinstance(every, int) else tuple(every))
     sizes = tuple(k for k in sizes if k < n_steps)
@@ -117,13 +120,15 @@ def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
         size, inner = levels[0], levels[1:]
         # each step its own block: the scan over the steps is then the innermost loop
         if size == 1:
-            step = jax.checkpoint(lambda c_, x: (body(c_, x), None))
+            step = jax.checkpoint(lambda c_, x: (body(c_, x), None), prevent_cse=False)
             return jax.lax.scan(step, c, xs_ or None, length=n, unroll=unroll)[0]
         n_blocks, rest = divmod(n, size)
         head = jax.tree_util.tree_map(
             lambda a: a[: n_blocks * size].reshape((n_blocks, size) + a.shape[1:]), xs_
         )
-        block = jax.checkpoint(lambda c_, xb: (run(c_, xb, size, inner), None))
+        block = jax.checkpoint(
+            lambda c_, xb: (run(c_, xb, size, inner), None), prevent_cse=False
+        )
         c, _ = jax.lax.scan(block, c, head or None, length=n_blocks)
         if rest:
             tail = jax.tree_util.tree_map(lambda a: a[n_blocks * size :], xs_)

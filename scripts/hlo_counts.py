@@ -1,0 +1,69 @@
+"""Operation counts of the compiled gradient program, per `simulate` option set (XLA:CPU).
+
+    python scripts/hlo_counts.py '[{"checkpoint_every": 10}, {"checkpoint_every": 1}]' \\
+        --batch 16 --steps 2000 --json out.json
+
+The counts (dynamic-update-slices, copies, fusions, gathers) come from the optimised HLO text of
+`jax.grad` of the benchmark loss (`bioimp.bench`), with XLA's temporary memory per
+configuration-step and the compile time: how a reverse-mode layout changes the program, on a
+machine without a GPU. XLA:GPU fuses differently, so these are proxies for kernel counts, not
+kernel counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+
+from bioimp import bench, provenance  # bioimp sets the XLA:CPU flags before jax starts
+
+OPS = ("dynamic-update-slice", "copy", "fusion", "gather", "scatter")
+
+
+def counts(options: dict, batch: int, steps: int) -> dict:
+    model, params, gains = bench.workload(batch)
+    fn = bench._gradient_fn(model, params, steps, **options)
+    t0 = time.perf_counter()
+    compiled = fn.lower(gains).compile()
+    compile_s = time.perf_counter() - t0
+    ops = re.findall(r"= \S+ ([a-z\-]+)\(", compiled.as_text())
+    return dict(
+        options=options,
+        compile_s=compile_s,
+        bytes_per_config_step=compiled.memory_analysis().temp_size_in_bytes
+        / (batch * steps),
+        ops={op: ops.count(op) for op in OPS},
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("variants", help="JSON list of simulate options")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--json", help="write the rows here")
+    args = ap.parse_args(argv)
+    rows = []
+    for options in json.loads(args.variants):
+        options = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
+        }
+        rows.append(counts(options, args.batch, args.steps))
+        r = rows[-1]
+        print(
+            f"{r['options']}: compile {r['compile_s']:.1f} s, "
+            f"{r['bytes_per_config_step']:.1f} B/config-step, {r['ops']}",
+            flush=True,
+        )
+    if args.json:
+        env = provenance.environment()
+        provenance.write_json(
+            args.json,
+            dict(environment=env, batch=args.batch, steps=args.steps, rows=rows),
+        )
+
+
+if __name__ == "__main__":
+    main()
