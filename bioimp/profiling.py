@@ -103,9 +103,9 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     ``span_us`` (first kernel start to last kernel end), ``busy`` (the share of that span in
     which some kernel runs), ``us_per_step``, ``top``: the ``top`` kernel names by summed
     time, each with count, per-step count, total and mean time; ``kinds``: the same by
-    `kernel_kind` (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`. ``processes`` lists every
-    process in the trace; with no device in it (a CPU run) the counts are zero and ``devices``
-    is empty.
+    `kernel_kind` (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`.
+    ``processes`` lists every process in the trace; with no device in it (a CPU run) the counts
+    are zero and ``devices`` is empty.
     """
     if steps <= 0:
         raise ValueError(f"steps: must be positive, got {steps}")
@@ -114,8 +114,7 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     meta = [e for e in events if e.get("ph") == "M"]
     pids = _device_pids(meta)
     on_device = _device_events(events, meta, pids)
-    is_copy = lambda e: e["name"].lower().startswith(_COPY_PREFIXES)
-    kernels = [e for e in on_device if not is_copy(e)]
+    kernels = [e for e in on_device if kernel_kind(e["name"]) != "copy"]
     by_name: dict[str, list[float]] = collections.defaultdict(list)
     for e in kernels:
         by_name[e["name"]].append(float(e.get("dur", 0.0)))
