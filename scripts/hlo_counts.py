@@ -32,7 +32,7 @@ def counts(options: dict, batch: int, steps: int) -> dict:
     return dict(
         options=options,
         compile_s=compile_s,
-        bytes_per_config_step=compiled.memory_analysis().temp_size_in_bytes
+        bytes_per_config_step=bench._memory(compiled).get("temp_bytes", 0)
         / (batch * steps),
         ops={op: ops.count(op) for op in OPS},
     )

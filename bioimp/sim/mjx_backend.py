@@ -109,18 +109,14 @@ def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
     sizes = tuple(k for k in sizes if k < n_steps)
 
     def run(c, xs_, n, levels):
-        if not levels:
-            return jax.lax.scan(
-                lambda c_, x: (body(c_, x), None),
-                c,
-                xs_ or None,
-                length=n,
-                unroll=unroll,
-            )[0]
-        size, inner = levels[0], levels[1:]
-        # each step its own block: the scan over the steps is then the innermost loop
-        if size == 1:
-            step = jax.checkpoint(lambda c_, x: (body(c_, x), None), prevent_cse=False)
+        size, inner = (levels[0], levels[1:]) if levels else (None, ())
+        if size in (
+            None,
+            1,
+        ):  # the scan over single steps, each its own block at size 1
+            step = lambda c_, x: (body(c_, x), None)
+            if size == 1:
+                step = jax.checkpoint(step, prevent_cse=False)
             return jax.lax.scan(step, c, xs_ or None, length=n, unroll=unroll)[0]
         n_blocks, rest = divmod(n, size)
         head = jax.tree_util.tree_map(
