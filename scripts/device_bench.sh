@@ -8,9 +8,10 @@
 #                                                  # device, gradient blocks A/B, C peers, forward,
 #                                                  # compile, kernel profiles, CUDA command buffers
 #                                                  # and MJX's library solve as A/Bs
-#   bash scripts/device_bench.sh "$OUT" round2     # gradients: each step under its own
-#                                                  # checkpoint (the default) vs blocks of 10 and
-#                                                  # (50, 1), in one short call
+#   bash scripts/device_bench.sh "$OUT" round2     # gradients: the default (each step under its
+#                                                  # own checkpoint, MJX's static indexing as
+#                                                  # slices) vs blocks of 10, MJX's gathers, CUDA
+#                                                  # graphs for whole loops, (50, 1); forward A/B
 #   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 set -uo pipefail
@@ -76,13 +77,25 @@ case "$what" in
       --json "$out/r1.json"
     ;;
   round2)
-    # each step under its own jax.checkpoint: reverse mode stacks only the carry, not ~400
-    # residual arrays a step (one dynamic-update-slice kernel each). The default (blocks of 1:
-    # the carry stored every step, one recomputation), the former blocks of 10 in the same call,
-    # and blocks of 50 with each step alone inside (two recomputations, 29 B on the CPU)
+    # each step under its own jax.checkpoint (the default: the carry stored every step, one
+    # recomputation) and MJX's static indexing as slices (`bioimp.sim._mjx_static_index`), against
+    # blocks of 10 and MJX's own gathers in the same call; most needed first: rows reach
+    # $out/r2.json.partial.jsonl as they finish
+    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    bench --suite --parts parity --steps 2000 --json "$out/r2.json"
     bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{}, {"checkpoint_every": 10}, {"checkpoint_every": [50, 1]}]' \
+      --variants '[{}, {"checkpoint_every": 10}]' --json "$out/r2.json"
+    BIOIMP_MJX_GATHERS=1 bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{}]' --json "$out/r2.json"
+    # A/B: the default with whole loops as CUDA graphs (WHILE, CONDITIONAL added to XLA's default
+    # set): round1's gradient profile was 29 % idle between launches
+    XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' \
       --json "$out/r2.json"
+    bench --suite --parts forward --batches 4096,32768 --steps 2000 --json "$out/r2.json"
+    BIOIMP_MJX_GATHERS=1 bench --suite --parts forward --batches 32768 --steps 2000 \
+      --json "$out/r2.json"
+    bench --suite --parts gradient-variants --steps 2000 \
+      --variants '[{"checkpoint_every": [50, 1]}]' --json "$out/r2.json"
     ;;
   round3)
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"

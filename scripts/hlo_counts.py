@@ -3,7 +3,7 @@
     python scripts/hlo_counts.py '[{"checkpoint_every": 10}, {"checkpoint_every": 1}]' \\
         --batch 16 --steps 2000 --json out.json
 
-The counts (dynamic-update-slices, copies, fusions, gathers) come from the optimised HLO text of
+The counts (dynamic-update-slices, copies, fusions, gathers, loops) come from the optimised HLO text of
 `jax.grad` of the benchmark loss (`bioimp.bench`), with XLA's temporary memory per
 configuration-step and the compile time: how a reverse-mode layout changes the program, on a
 machine without a GPU. XLA:GPU fuses differently, so these are proxies for kernel counts, not
@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import time
 
 from bioimp import bench, provenance  # bioimp sets the XLA:CPU flags before jax starts
 
-OPS = ("dynamic-update-slice", "copy", "fusion", "gather", "scatter")
+OPS = ("dynamic-update-slice", "copy", "fusion", "gather", "scatter", "while")
 
 
 def counts(options: dict, batch: int, steps: int) -> dict:
@@ -28,9 +29,13 @@ def counts(options: dict, batch: int, steps: int) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(gains).compile()
     compile_s = time.perf_counter() - t0
-    ops = re.findall(r"= \S+ ([a-z\-]+)\(", compiled.as_text())
+    text = compiled.as_text()
+    ops = re.findall(r"= \S+ ([a-z\-]+)\(", text)
+    # loops have tuple shapes (with spaces); on the CPU each scatter is one such loop
+    ops += ["while"] * len(re.findall(r"\) while\(", text))
     return dict(
         options=options,
+        env={k: os.environ[k] for k in bench.ROW_ENV if k in os.environ},
         compile_s=compile_s,
         bytes_per_config_step=bench._memory(compiled).get("temp_bytes", 0)
         / (batch * steps),

@@ -27,7 +27,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from bioimp import adaptation, dmp, metrics, robots
 from bioimp.errors import BioimpError
-from bioimp.sim import _linalg
+from bioimp.sim import _linalg, _mjx_static_index
 from bioimp.sim._control import (
     SimOptions,
     control,
@@ -182,7 +182,9 @@ def rollout(
     Every matrix product in the loop (MJX's kinematics and dynamics included, and their
     transposes under `jax.grad`) is traced at ``MATMUL_PRECISION``: JAX's default lets a GPU
     compute float32 products in TF32 (operands rounded to 10-bit mantissas, ~5e-4 relative),
-    an error that would enter the mass matrix and the end-effector pose at every step.
+    an error that would enter the mass matrix and the end-effector pose at every step. MJX's
+    static tree indexing is traced as slices rather than gathers (`_mjx_static_index`: the same
+    values, far fewer scatter kernels in the reverse pass).
 
     Args:
       plant: the prepared model.
@@ -197,7 +199,10 @@ def rollout(
       ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
       a dict of (n_steps / trace_every, n) arrays named as `TRACE_FIELDS` (else None).
     """
-    with jax.default_matmul_precision(MATMUL_PRECISION):
+    with (
+        jax.default_matmul_precision(MATMUL_PRECISION),
+        _mjx_static_index.patched(),
+    ):
         return _rollout(plant, opts, gains, reference, force, force_weights)
 
 
