@@ -162,7 +162,7 @@ def write_json(result: dict, path: str) -> None:
 
 # --- the issue-6 suite: forward over batch sizes, gradients, memory, compile cold/warm, C peers ---
 
-ROW_ENV = ("XLA_FLAGS", "BIOIMP_MJX_LIBRARY_SOLVE", "BIOIMP_MJX_GATHERS")
+ROW_ENV = ("XLA_FLAGS", "BIOIMP_MJX_LIBRARY_SOLVE", "BIOIMP_MJX_INDEXING")
 SUITE_PARTS = (
     "parity",
     "compile",

@@ -12,6 +12,9 @@
 #                                                  # own checkpoint, MJX's static indexing as
 #                                                  # slices) vs blocks of 10, MJX's gathers, CUDA
 #                                                  # graphs for whole loops, (50, 1); forward A/B
+#   bash scripts/device_bench.sh "$OUT" headline   # README's rows: forward 32768, gradient 4096,
+#                                                  # the host's CPUs, compile (what the fifth
+#                                                  # session ran inline after round2)
 #   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 set -uo pipefail
@@ -85,17 +88,26 @@ case "$what" in
     bench --suite --parts parity --steps 2000 --json "$out/r2.json"
     bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{}, {"checkpoint_every": 10}]' --json "$out/r2.json"
-    BIOIMP_MJX_GATHERS=1 bench --suite --parts gradient-variants --steps 2000 \
+    BIOIMP_MJX_INDEXING=gathers bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{}]' --json "$out/r2.json"
     # A/B: the default with whole loops as CUDA graphs (WHILE, CONDITIONAL added to XLA's default
     # set): round1's gradient profile was 29 % idle between launches
     XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' \
       --json "$out/r2.json"
     bench --suite --parts forward --batches 4096,32768 --steps 2000 --json "$out/r2.json"
-    BIOIMP_MJX_GATHERS=1 bench --suite --parts forward --batches 32768 --steps 2000 \
+    BIOIMP_MJX_INDEXING=gathers bench --suite --parts forward --batches 32768 --steps 2000 \
       --json "$out/r2.json"
     bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{"checkpoint_every": [50, 1]}]' --json "$out/r2.json"
+    ;;
+  headline)
+    # the README's headline rows in one short call: forward at the best batch, the default
+    # gradient at 4096, the same host's 16 cores (C backend, naive loop, engine alone), compile
+    bench --suite --parts forward --batches 32768 --steps 2000 --json "$out/r4.json"
+    bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' --json "$out/r4.json"
+    CUDA_VISIBLE_DEVICES= JAX_PLATFORMS=cpu bench --suite --parts cpu --batch 1024 --steps 2000 \
+      --json "$out/r4_cpu.json"
+    bench --suite --parts compile --steps 2000 --json "$out/r4.json"
     ;;
   round3)
     cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"

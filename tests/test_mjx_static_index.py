@@ -10,6 +10,7 @@ from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import scan as mjx_scan
 
 from bioimp import bench
+from bioimp.errors import BioimpError
 from bioimp.sim import _mjx_static_index as msi
 from bioimp.sim import mjx_backend
 from bioimp.sim._control import SimOptions
@@ -65,7 +66,24 @@ def test_axis_angle_to_quat_and_segment_sum_equal_mjx():
         )
 
 
-def test_patched_installs_only_inside_the_block():
+def test_where_the_slices_are_used(monkeypatch):
+    monkeypatch.delenv(msi.INDEXING_ENV, raising=False)
+    assert msi.wanted() == (jax.default_backend() != "cpu")  # auto: not on the CPU
+    for mode, want in (("slices", True), ("gathers", False)):
+        monkeypatch.setenv(msi.INDEXING_ENV, mode)
+        assert msi.wanted() is want
+    monkeypatch.setenv(msi.INDEXING_ENV, "scatter")
+    with pytest.raises(
+        BioimpError, match="BIOIMP_MJX_INDEXING='scatter'.*auto, slices, gathers"
+    ):
+        msi.wanted()
+    monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
+    with msi.patched():
+        assert mjx_scan._take is msi._originals["take"]
+
+
+def test_patched_installs_only_inside_the_block(monkeypatch):
+    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
     before = (mjx_scan._take, mjx_math.axis_angle_to_quat, jax.ops.segment_sum)
     with pytest.raises(RuntimeError), msi.patched():
         assert mjx_scan._take is msi._take
@@ -118,8 +136,9 @@ def test_rollout_values_unchanged_with_far_fewer_gathers_under_grad(monkeypatch)
         n = sum(counts[p] for p in ("gather", "scatter-add", "scatter"))
         return jax.jit(metrics)(gains), n
 
+    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
     m, n = run()
-    monkeypatch.setenv(msi.KEEP_GATHERS_ENV, "1")
+    monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
     m0, n0 = run()
     for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
         np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)

@@ -20,8 +20,13 @@ Each replacement returns exactly what MJX's own code returns (the same elements,
 order; the identity sum skips only adding zeros) and hands every other input to MJX's code.
 `patched` installs them for the duration of a trace (`bioimp.sim.mjx_backend.rollout`) and
 restores MJX's functions after it, so MJX used elsewhere in the process is unchanged.
-``BIOIMP_MJX_GATHERS=1`` keeps MJX's own indexing (for A/B benchmarks). Written against
-mujoco-mjx 3.17.0 (pinned); `patched` raises if the functions it replaces are not there.
+
+Where (``BIOIMP_MJX_INDEXING``): ``auto`` (default) uses the slices where JAX's default backend is
+a GPU or TPU and MJX's own gathers on the CPU; ``slices`` and ``gathers`` force one. Measured
+(BENCHMARKS.md, fifth session): on an H100 1.17x on the gradient and 1.11x on the forward; on a
+2-core CPU 0.71-0.95x over four A/Bs, where a scatter is a short loop, not a kernel launch.
+Written against mujoco-mjx 3.17.0 (pinned); `patched` raises if the functions it replaces are
+not there.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from mujoco.mjx._src import scan as mjx_scan
 
 from bioimp.errors import BioimpError
 
-KEEP_GATHERS_ENV = "BIOIMP_MJX_GATHERS"
+INDEXING_ENV = "BIOIMP_MJX_INDEXING"
+INDEXING = ("auto", "slices", "gathers")
 MAX_RUNS = (
     4  # more contiguous runs than this: one gather is cheaper than the concatenation
 )
@@ -124,16 +130,31 @@ def _install(on: bool) -> None:
     jax.ops.segment_sum = _segment_sum if on else _originals["segment_sum"]
 
 
+def wanted() -> bool:
+    """Whether `patched` installs the slices: ``BIOIMP_MJX_INDEXING`` and the default backend."""
+    mode = os.environ.get(INDEXING_ENV, "auto")
+    if mode not in INDEXING:
+        raise BioimpError(
+            f"{INDEXING_ENV}={mode!r}: must be one of {', '.join(INDEXING)}"
+        )
+    if mode == "auto":
+        return jax.default_backend() != "cpu"
+    return mode == "slices"
+
+
 @contextlib.contextmanager
 def patched():
-    """MJX with the static-index replacements above, for the code run inside the block."""
-    if os.environ.get(KEEP_GATHERS_ENV):
+    """MJX with the static-index replacements above, for the code run inside the block.
+
+    A no-op where `wanted` says MJX's own gathers (on the CPU by default).
+    """
+    if not wanted():
         yield
         return
     if _originals["take"] is None or _originals["axis_angle_to_quat"] is None:
         raise BioimpError(
             "mujoco-mjx: scan._take / math.axis_angle_to_quat not found; bioimp is written "
-            f"against mujoco-mjx 3.17.0 (set {KEEP_GATHERS_ENV}=1 to run MJX's own indexing)"
+            f"against mujoco-mjx 3.17.0 (set {INDEXING_ENV}=gathers to run MJX's own indexing)"
         )
     global _depth
     with _lock:

@@ -182,9 +182,9 @@ def rollout(
     Every matrix product in the loop (MJX's kinematics and dynamics included, and their
     transposes under `jax.grad`) is traced at ``MATMUL_PRECISION``: JAX's default lets a GPU
     compute float32 products in TF32 (operands rounded to 10-bit mantissas, ~5e-4 relative),
-    an error that would enter the mass matrix and the end-effector pose at every step. MJX's
-    static tree indexing is traced as slices rather than gathers (`_mjx_static_index`: the same
-    values, far fewer scatter kernels in the reverse pass).
+    an error that would enter the mass matrix and the end-effector pose at every step. On a GPU
+    MJX's static tree indexing is traced as slices rather than gathers (`_mjx_static_index`: the
+    same values, far fewer scatter kernels in the reverse pass).
 
     Args:
       plant: the prepared model.
