@@ -468,6 +468,8 @@ def suite(
         flags = {k: os.environ[k] for k in ROW_ENV if k in os.environ}
         if flags:
             row["env"] = flags
+        if row.get("backend") == "mjx":  # what BIOIMP_MJX_INDEXING resolved to here
+            row["mjx_indexing"] = sim.mjx_backend.static_indexing()
         rows.append(row)
         log(row)
 

@@ -19,6 +19,7 @@ import re
 import time
 
 from bioimp import bench, provenance  # bioimp sets the XLA:CPU flags before jax starts
+from bioimp.sim import mjx_backend
 
 OPS = ("dynamic-update-slice", "copy", "fusion", "gather", "scatter", "while")
 
@@ -36,6 +37,7 @@ def counts(options: dict, batch: int, steps: int) -> dict:
     return dict(
         options=options,
         env={k: os.environ[k] for k in bench.ROW_ENV if k in os.environ},
+        mjx_indexing=mjx_backend.static_indexing(),
         compile_s=compile_s,
         bytes_per_config_step=bench._memory(compiled).get("temp_bytes", 0)
         / (batch * steps),

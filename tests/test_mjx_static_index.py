@@ -17,29 +17,46 @@ from bioimp.sim._control import SimOptions
 
 
 @pytest.mark.parametrize(
-    "idx",
+    "idx, as_slices",
     [
-        [0],
-        [3],
-        [0, 1, 2],
-        [2, 3, 4],
-        [0, 0, 1],
-        [4, 5, 0, 1],
-        [[0, 1], [2, 3]],
-        [[1], [1]],
-        [5, 4, 3, 2, 1, 0],  # six runs: more than MAX_RUNS
-        [0, -1],  # MJX's _index marks a missing id -1, which its take wraps
+        ([0], True),  # MJX's own shortcut skips runs from 0: every level of a chain
+        ([3], True),
+        ([0, 1, 2], True),
+        ([2, 3, 4], True),
+        ([0, 0, 1], True),
+        ([4, 5, 0, 1], True),
+        ([[0, 1], [2, 3]], True),
+        ([[1], [1]], True),
+        (0, True),  # 0-d
+        ([5, 4, 3, 2, 1, 0], False),  # six runs: more than MAX_RUNS
+        ([0, -1], False),  # MJX's _index marks a missing id -1, which its take wraps
+        ([4, 5, 6], False),  # out of range (6 rows)
+        ([], False),
     ],
 )
-def test_take_equals_mjx_take(idx):
+def test_take_equals_mjx_take(idx, as_slices):
     idx = np.asarray(idx, np.int32)
     x = jnp.asarray(np.random.default_rng(0).normal(size=(6, 3, 2)), jnp.float32)
-    got = msi._take({"a": x, "b": x[:, 0]}, idx)
-    want = msi._originals["take"]({"a": x, "b": x[:, 0]}, idx)
-    for k in got:
+    tree = {"a": x, "b": x[:, 0]}
+    if np.all(
+        idx < 6
+    ):  # a numpy leaf (numpy refuses out-of-range indices in MJX's take too)
+        tree["c"] = np.asarray(x)
+    got, want = msi._take(tree, idx), msi._originals["take"](tree, idx)
+    for k in tree:
+        assert type(got[k]) is type(want[k]) and got[k].dtype == want[k].dtype
         np.testing.assert_array_equal(got[k], want[k])
-    fallback = len(msi.runs(idx.ravel())) > msi.MAX_RUNS or idx.min() < 0
-    assert (msi.take_rows(x, idx) is None) == fallback
+    assert (msi.take_rows(x, idx) is not None) == as_slices
+
+
+def test_take_hands_odd_inputs_to_mjx():
+    empty = jnp.zeros((0, 3))
+    assert (
+        msi._take(empty, np.array([0])) is empty
+    )  # MJX returns an empty leaf as it is
+    x = jnp.arange(6.0)
+    with pytest.raises(TypeError):  # MJX's take refuses float indices; so does this one
+        msi._take(x, np.array([1.0, 2.0]))
 
 
 def test_runs():
@@ -47,23 +64,36 @@ def test_runs():
     assert msi.runs(np.array([1, 1])) == [(1, 2), (1, 2)]
 
 
-def test_axis_angle_to_quat_and_segment_sum_equal_mjx():
+def _primitives(fn, *args) -> set[str]:
+    return {e.primitive.name for e in jax.make_jaxpr(fn)(*args).jaxpr.eqns}
+
+
+def test_axis_angle_to_quat_and_segment_sum_equal_mjx_without_scatters():
     rng = np.random.default_rng(1)
     for _ in range(5):
         axis, angle = jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal())
-        np.testing.assert_array_equal(
-            msi._axis_angle_to_quat(axis, angle),
-            msi._originals["axis_angle_to_quat"](axis, angle),
-        )
-    data = jnp.asarray(rng.normal(size=(4, 3)))
+        got = msi._axis_angle_to_quat(axis, angle)
+        want = msi._originals["axis_angle_to_quat"](axis, angle)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    assert not {"scatter", "gather"} & _primitives(msi._axis_angle_to_quat, axis, angle)
+    data = jnp.asarray(rng.normal(size=(4, 3)), jnp.float32)
     for ids, n in (
-        (np.arange(4), 4),
+        (np.arange(4), 4),  # the identity: no scatter-add
         (np.array([0, 0, 1, 3]), 4),
         (np.array([1, 0, 2, 3]), 4),
+        (np.arange(4), 5),
     ):
-        np.testing.assert_array_equal(
-            msi._segment_sum(data, ids, n), msi._originals["segment_sum"](data, ids, n)
-        )
+        got = msi._segment_sum(data, ids, n)
+        want = msi._originals["segment_sum"](data, ids, n)
+        assert got.dtype == want.dtype and got.weak_type == want.weak_type
+        np.testing.assert_array_equal(got, want)
+    identity = lambda d: msi._segment_sum(d, np.arange(4), 4)
+    assert "scatter-add" not in _primitives(identity, data)
+    weak = msi._segment_sum(
+        jnp.asarray([1.0, 2.0]), np.arange(2), 2
+    )  # a weakly typed input
+    assert not weak.weak_type  # typed like JAX's sum
 
 
 def test_where_the_slices_are_used(monkeypatch):
@@ -80,11 +110,26 @@ def test_where_the_slices_are_used(monkeypatch):
     monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
     with msi.patched():
         assert mjx_scan._take is msi._originals["take"]
+    monkeypatch.setenv("BIOIMP_MJX_GATHERS", "1")  # the first name, no longer read
+    with pytest.raises(BioimpError, match="BIOIMP_MJX_INDEXING=gathers"):
+        msi.wanted()
+
+
+def test_patched_puts_back_what_it_found(monkeypatch):
+    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
+    spy = lambda obj, idx: obj
+    monkeypatch.setattr(mjx_scan, "_take", spy)
+    with msi.patched():
+        assert mjx_scan._take is msi._take
+    assert mjx_scan._take is spy
 
 
 def test_patched_installs_only_inside_the_block(monkeypatch):
     monkeypatch.setenv(msi.INDEXING_ENV, "slices")
     before = (mjx_scan._take, mjx_math.axis_angle_to_quat, jax.ops.segment_sum)
+    assert before == tuple(
+        msi._originals.values()
+    )  # nothing left installed by earlier tests
     with pytest.raises(RuntimeError), msi.patched():
         assert mjx_scan._take is msi._take
         assert mjx_math.axis_angle_to_quat is msi._axis_angle_to_quat
@@ -111,11 +156,8 @@ def _primitive_counts(jaxpr, counts):
     return counts
 
 
-def test_rollout_values_unchanged_with_far_fewer_gathers_under_grad(monkeypatch):
-    """The loop's values with and without the replacements, and the indexing left under grad.
-
-    (The MJX-vs-C parity and finite-difference tests of tests/test_sim.py run with them too.)
-    """
+def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers(monkeypatch):
+    """Slices against MJX's gathers: the loop's values and gradients, and the indexing left."""
     model, params, gains = bench.workload(2)
     plant = mjx_backend.Plant(model)
     opts = SimOptions(n_steps=20)
@@ -128,18 +170,29 @@ def test_rollout_values_unchanged_with_far_fewer_gathers_under_grad(monkeypatch)
 
         def loss(g):
             m = metrics(g)
-            return jnp.sum(m["rmse"]) + 1e-3 * jnp.sum(m["effort"])
+            return jnp.sum(m["rmse"]) + 1e-3 * jnp.sum(m["effort"]), m
 
+        grad = jax.grad(loss, has_aux=True)
         counts = _primitive_counts(
-            jax.make_jaxpr(jax.grad(loss))(gains).jaxpr, collections.Counter()
+            jax.make_jaxpr(grad)(gains).jaxpr, collections.Counter()
         )
         n = sum(counts[p] for p in ("gather", "scatter-add", "scatter"))
-        return jax.jit(metrics)(gains), n
+        g, m = jax.jit(grad)(gains)
+        return m, g, n
 
     monkeypatch.setenv(msi.INDEXING_ENV, "slices")
-    m, n = run()
+    m, g, n = run()
     monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
-    m0, n0 = run()
+    m0, g0, n0 = run()
     for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
         np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)
+    for name in ("pi", "delta", "alpha", "beta", "a", "b"):
+        a, b = getattr(g, name), getattr(g0, name)
+        # (K stays at K_min over these 20 steps, so beta, a and b have no effect yet)
+        assert np.all(np.isfinite(a)) and (
+            name not in ("pi", "delta", "alpha") or np.all(b != 0)
+        )
+        np.testing.assert_allclose(
+            a, b, rtol=1e-4, atol=1e-6 * np.abs(b).max(), err_msg=name
+        )
     assert n < n0 / 5, (n, n0)  # 50 against 638 when written

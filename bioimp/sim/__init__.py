@@ -250,6 +250,7 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
         None if wrench is None else wrench.shape[1],
         weights is None,
         per_config_mix,
+        mjx_backend.static_indexing(),  # read while tracing: a changed setting retraces
     )
     if key not in compiled:
         compiled[key] = jax.jit(

@@ -16,10 +16,13 @@ these indexings is a slice or the identity:
   static segment ids are ``0..n-1`` over ``n`` rows, i.e. the identity (every body of a chain has
   one child); here that case returns its input.
 
-Each replacement returns exactly what MJX's own code returns (the same elements, in the same
-order; the identity sum skips only adding zeros) and hands every other input to MJX's code.
-`patched` installs them for the duration of a trace (`bioimp.sim.mjx_backend.rollout`) and
-restores MJX's functions after it, so MJX used elsewhere in the process is unchanged.
+Each replacement returns the same elements as MJX's own code, in the same order, with the same
+dtype (the identity sum skips only adding zeros, so a -0.0 stays -0.0 where MJX's scatter-add
+gives +0.0), and hands every other input to MJX's code. `patched` installs them for the duration
+of a trace (`bioimp.sim.mjx_backend.rollout`) and then puts back what it found. While installed
+they are module attributes, so another thread tracing MJX at that moment sees them too (and any
+caller of ``jax.ops.segment_sum``, which falls through to JAX's for every other input); traces
+through `patched` take a lock, so they run one at a time.
 
 Where (``BIOIMP_MJX_INDEXING``): ``auto`` (default) uses the slices where JAX's default backend is
 a GPU or TPU and MJX's own gathers on the CPU; ``slices`` and ``gathers`` force one. Measured
@@ -87,13 +90,20 @@ def take_rows(x: jax.Array, idx: np.ndarray) -> jax.Array | None:
 
 
 def _take(obj, idx: np.ndarray):
-    """`mujoco.mjx._src.scan._take` with static indices taken as slices where they allow."""
-    if isinstance(obj, np.ndarray) or not isinstance(idx, np.ndarray):
+    """`mujoco.mjx._src.scan._take` with static indices taken as slices where they allow.
+
+    Numpy leaves and non-integer indices go to MJX's take (which keeps numpy numpy).
+    """
+    if (
+        isinstance(obj, np.ndarray)
+        or not isinstance(idx, np.ndarray)
+        or not np.issubdtype(idx.dtype, np.integer)
+    ):
         return _originals["take"](obj, idx)
 
     def take(x):
-        if not x.shape[0]:
-            return x
+        if isinstance(x, np.ndarray) or not x.shape[0]:
+            return _originals["take"](x, idx)
         out = take_rows(x, idx)
         return _originals["take"](x, idx) if out is None else out
 
@@ -115,23 +125,35 @@ def _segment_sum(data, segment_ids, num_segments=None, *args, **kwargs):
         and not kwargs
         and isinstance(segment_ids, np.ndarray)
         and segment_ids.ndim == 1
+        and isinstance(data, jax.Array | np.ndarray)
+        and np.ndim(data) >= 1
         and num_segments == segment_ids.size == np.shape(data)[0]
         and np.array_equal(segment_ids, np.arange(num_segments))
     ):
-        return jnp.asarray(data)
+        data = jnp.asarray(data)
+        return jax.lax.convert_element_type(
+            data, data.dtype
+        )  # strongly typed, like a sum
     return _originals["segment_sum"](data, segment_ids, num_segments, *args, **kwargs)
 
 
-def _install(on: bool) -> None:
-    mjx_scan._take = _take if on else _originals["take"]
-    mjx_math.axis_angle_to_quat = (
-        _axis_angle_to_quat if on else _originals["axis_angle_to_quat"]
-    )
-    jax.ops.segment_sum = _segment_sum if on else _originals["segment_sum"]
+_SLOTS = (
+    (mjx_scan, "_take", _take),
+    (mjx_math, "axis_angle_to_quat", _axis_angle_to_quat),
+    (jax.ops, "segment_sum", _segment_sum),
+)
+_found: list = []  # what `patched` replaced, put back when the outermost block ends
 
 
 def wanted() -> bool:
-    """Whether `patched` installs the slices: ``BIOIMP_MJX_INDEXING`` and the default backend."""
+    """Whether `patched` installs the slices: ``BIOIMP_MJX_INDEXING`` and the default backend.
+
+    ``auto`` asks `jax.default_backend`, not the device a computation is later placed on.
+    """
+    if "BIOIMP_MJX_GATHERS" in os.environ:  # this module's first name for it
+        raise BioimpError(
+            f"BIOIMP_MJX_GATHERS is no longer read: set {INDEXING_ENV}=gathers (or slices, auto)"
+        )
     mode = os.environ.get(INDEXING_ENV, "auto")
     if mode not in INDEXING:
         raise BioimpError(
@@ -159,11 +181,14 @@ def patched():
     global _depth
     with _lock:
         if _depth == 0:
-            _install(True)
+            _found[:] = [getattr(module, name) for module, name, _ in _SLOTS]
+            for module, name, ours in _SLOTS:
+                setattr(module, name, ours)
         _depth += 1
         try:
             yield
         finally:
             _depth -= 1
             if _depth == 0:
-                _install(False)
+                for (module, name, _), theirs in zip(_SLOTS, _found, strict=True):
+                    setattr(module, name, theirs)

@@ -352,6 +352,11 @@ def batched(
     return fn
 
 
+def static_indexing() -> str:
+    """``"slices"`` or ``"gathers"``: how a rollout traced now indexes MJX's tree (`_mjx_static_index`)."""
+    return "slices" if _mjx_static_index.wanted() else "gathers"
+
+
 def device_name() -> str:
     dev = jax.devices()[0]
     return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
