@@ -48,9 +48,8 @@ from bioimp.errors import BioimpError
 
 INDEXING_ENV = "BIOIMP_MJX_INDEXING"
 INDEXING = ("auto", "slices", "gathers")
-MAX_RUNS = (
-    4  # more contiguous runs than this: one gather is cheaper than the concatenation
-)
+# more contiguous runs than this keep the gather (a choice, not measured: a chain needs 1 or 2)
+MAX_RUNS = 4
 
 _originals = {
     "take": getattr(mjx_scan, "_take", None),
