@@ -65,7 +65,9 @@ def test_runs():
 
 
 def _primitives(fn, *args) -> set[str]:
-    return {e.primitive.name for e in jax.make_jaxpr(fn)(*args).jaxpr.eqns}
+    return set(
+        _primitive_counts(jax.make_jaxpr(fn)(*args).jaxpr, collections.Counter())
+    )
 
 
 def test_axis_angle_to_quat_and_segment_sum_equal_mjx_without_scatters():

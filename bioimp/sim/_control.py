@@ -22,7 +22,8 @@ JOINT_LIMITS = ("off", "on")
 # its own checkpoint: the state is stored every step (~139 B per configuration-step by XLA:CPU's
 # analysis, goal 200 B) and each step is recomputed once in reverse without stacking its ~400
 # residual arrays, which bound the blocks of 10 (the former default, 104 B) on the GPU
-# (BENCHMARKS.md, fourth session: the H100 profile; 1.13-1.27x on the 2-core CPU).
+# (BENCHMARKS.md: the fourth session's H100 profile; the fifth session measured 1.85x over
+# blocks of 10 on an H100, 115 B per configuration-step there; 1.13-1.27x on the 2-core CPU).
 DEFAULT_CHECKPOINT_EVERY = 1
 DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
 

@@ -110,10 +110,8 @@ def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
 
     def run(c, xs_, n, levels):
         size, inner = (levels[0], levels[1:]) if levels else (None, ())
-        if size in (
-            None,
-            1,
-        ):  # the scan over single steps, each its own block at size 1
+        # a scan over single steps, each its own block at size 1
+        if size is None or size == 1:
             step = lambda c_, x: (body(c_, x), None)
             if size == 1:
                 step = jax.checkpoint(step, prevent_cse=False)
