@@ -85,6 +85,65 @@ PAPER_GAINS = {
 }
 
 
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """The values a gain field may take: ``lo`` and ``hi`` with open or closed ends."""
+
+    lo: float = -np.inf
+    hi: float = np.inf
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def holds(self, value) -> np.ndarray:
+        """Element-wise: does ``value`` lie in the bound (and is it finite)?"""
+        v = np.asarray(value, float)
+        ok = np.isfinite(v)
+        ok &= (v > self.lo) if self.lo_open else (v >= self.lo)
+        ok &= (v < self.hi) if self.hi_open else (v <= self.hi)
+        return ok
+
+    def describe(self) -> str:
+        """The rule as the end of "must ...": "be > 0", "lie in (0, 1)", "be finite"."""
+        if self.lo == -np.inf and self.hi == np.inf:
+            return "be finite"
+        if self.hi == np.inf:
+            return f"be {'>' if self.lo_open else '>='} {self.lo:g}"
+        left, right = "(" if self.lo_open else "[", ")" if self.hi_open else "]"
+        return f"lie in {left}{self.lo:g}, {self.hi:g}{right}"
+
+
+# Each field's own range (Sec. 3.3.2: positive coefficients, mu in (0, 1), stiffness >= 0);
+# the cross-field rules K_min <= K_max and K_min <= k_init <= K_max are checked by `find_invalid`.
+BOUNDS = {
+    "pi": Bound(0.0, lo_open=True),
+    "delta": Bound(0.0),
+    "a": Bound(0.0),
+    "b": Bound(0.0),
+    "gamma": Bound(0.0),
+    "mu": Bound(0.0, 1.0, lo_open=True, hi_open=True),
+    "alpha": Bound(0.0),
+    "beta": Bound(0.0),
+    "k_min": Bound(0.0),
+    "k_max": Bound(0.0),
+    "k_init": Bound(0.0),
+    "u_init": Bound(),
+}
+UNITS = {
+    "pi": "",
+    "delta": "s",
+    "a": "N m/rad",
+    "b": "",
+    "gamma": "N m/rad",
+    "mu": "",
+    "alpha": "N m/rad",
+    "beta": "N m/rad",
+    "k_min": "N m/rad",
+    "k_max": "N m/rad",
+    "k_init": "N m/rad",
+    "u_init": "N m",
+}
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Gains:
@@ -163,7 +222,7 @@ def make(
     arrays = {}
     batch_shapes = [] if batch_shape is None else [tuple(batch_shape)]
     for name, value in values.items():
-        arr = np.asarray(value, dtype=float)
+        arr = as_numbers(value, f"gains.{name}")
         if not np.all(np.isfinite(arr)):
             raise BioimpError(f"gains.{name}: must be finite, got {value!r}")
         if name in JOINT_FIELDS:
@@ -187,7 +246,10 @@ def make(
             arrays[name] = np.broadcast_to(arr, batch + (n_joints,))
         else:
             arrays[name] = np.broadcast_to(arr, batch)
-    _check_ranges(arrays)
+    problem = find_invalid(arrays)
+    if problem is not None:
+        name, index, rule = problem
+        raise BioimpError(f"gains.{name}: must {rule}, got {arrays[name][index]:g}")
     if (
         xp is np
     ):  # numpy leaves, float64 by default: for the C backend, exact whatever JAX's x64
@@ -197,22 +259,53 @@ def make(
     return Gains(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
 
 
-def _check_ranges(g: dict) -> None:
-    if np.any(g["pi"] <= 0):
-        raise BioimpError(f"gains.pi: must be > 0, got {np.min(g['pi'])}")
-    for name in ("delta", "a", "b", "gamma", "alpha", "beta"):
-        if np.any(g[name] < 0):
-            raise BioimpError(f"gains.{name}: must be >= 0, got {np.min(g[name])}")
-    if np.any(g["k_min"] < 0):
+def as_numbers(value, where: str) -> np.ndarray:
+    """``value`` as a float array; strings, booleans and other non-numbers are refused by name."""
+
+    def bad(v) -> bool:
+        if isinstance(v, list | tuple):
+            return any(bad(x) for x in v)
+        return isinstance(v, str | bytes | bool | np.bool_ | dict | None.__class__)
+
+    if bad(value):
         raise BioimpError(
-            f"gains.k_min: must be >= 0 N m/rad, got {np.min(g['k_min'])}"
+            f"{where}: must be a number or a list of numbers, got {value!r}"
         )
-    if np.any(g["k_min"] > g["k_max"]):
-        raise BioimpError("gains.k_min: must be <= gains.k_max for every joint")
-    if np.any(g["k_init"] < g["k_min"]) or np.any(g["k_init"] > g["k_max"]):
-        raise BioimpError("gains.k_init: must lie in [k_min, k_max] for every joint")
-    if np.any(g["mu"] <= 0) or np.any(g["mu"] >= 1):
-        raise BioimpError(f"gains.mu: must lie in (0, 1), got {g['mu']!r}")
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise BioimpError(
+            f"{where}: must be a number or a list of numbers, got {value!r}"
+        ) from None
+
+
+def find_invalid(fields: dict):
+    """The first rule broken by broadcast gain ``fields`` (name -> array, batch first), or None.
+
+    Returns ``(field, index, rule)``: the field, the index of an offending element (into the
+    field's array) and the rule as the end of a "must ..." sentence. Checks `BOUNDS`, then K_min <= K_max, then
+    K_min <= k_init <= K_max.
+    """
+    for name, bound in BOUNDS.items():
+        if name in fields:
+            bad = ~bound.holds(fields[name])
+            if bad.any():
+                return name, tuple(np.argwhere(bad)[0]), bound.describe()
+    k_min, k_max = fields.get("k_min"), fields.get("k_max")
+    if k_min is not None and k_max is not None:
+        bad = np.asarray(k_min > k_max)
+        if bad.any():
+            return (
+                "k_min",
+                tuple(np.argwhere(bad)[0]),
+                "be <= gains.k_max for every joint",
+            )
+        k_init = fields.get("k_init")
+        if k_init is not None:
+            bad = np.asarray((k_init < k_min) | (k_init > k_max))
+            if bad.any():
+                return "k_init", tuple(np.argwhere(bad)[0]), "lie in [k_min, k_max]"
+    return None
 
 
 def paper(name: str, n_joints: int = 7, **overrides) -> Gains:

@@ -7,6 +7,8 @@ prints or writes what came back. Bad input ends with a one-line ``error: ...`` a
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 
 from bioimp import __version__
@@ -143,6 +145,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     from bioimp import reproduce, tasks
 
+    _check_out_dir(args.out)
     task = tasks.get(args.task)
     print(
         f"task {task.name} ({task.source}): {task.duration:g} s at {task.control_rate:g} Hz, "
@@ -167,42 +170,79 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out_dir(path: str) -> None:
+    """Refuse an output path that is a file, or whose nearest existing parent is not a
+    writable directory, before any work is done."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise BioimpError(f"--out: {path} exists and is not a directory")
+    parent = os.path.abspath(path)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+        raise BioimpError(
+            f"--out: cannot create or write {path} ({parent} is not a writable directory)"
+        )
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     """Run (or resume) a sweep spec; print the best configurations and the paths written."""
-    import os
-
     from bioimp import sweep
 
     spec = sweep.load_spec(args.spec)
+    out = args.out or os.path.join("runs", spec.name)
+    _check_out_dir(out)
     ray_address = False
-    if args.ray is not None:
-        ray_address = None if args.ray == "local" else args.ray
+    if args.ray or args.ray_address is not None:
+        ray_address = args.ray_address  # None: a local Ray instance
     meta = sweep.run(
         spec,
-        args.out or os.path.join("runs", spec.name),
+        out,
         backend=args.backend,
         chunk_size=args.chunk_size,
         overwrite=args.overwrite,
         progress=not args.no_progress,
         ray_address=ray_address,
     )
-    out = args.out or os.path.join("runs", spec.name)
     table = sweep.results.load(out)
-    rate = meta["steps_per_s"]
-    print(
-        f"{spec.name}: {meta['n_configs']} configurations x {meta['n_steps']} steps on "
-        f"{meta['backend']} ({meta['environment']['device']}), {meta['chunks_computed']} chunks "
-        f"computed, {meta['chunks_resumed']} resumed, {meta['wall_s']:.1f} s"
-        + (f", {rate:,.0f} steps/s" if rate else "")
-    )
+    event = meta["events"][-1]
+    env = event["environment"]
+    if event["configs_computed"]:
+        rate = event["steps_per_s"]
+        print(
+            f"{spec.name}: {meta['n_configs']} configurations x {meta['n_steps']} steps on "
+            f"{meta['backend']} ({env['device']}): {event['configs_computed']} computed in "
+            f"{event['chunks_computed']} chunks, {event['configs_verified']} verified from "
+            f"before, {event['wall_s']:.1f} s"
+            + (f", {rate:,.0f} steps/s" if rate else "")
+        )
+    else:
+        print(
+            f"{spec.name}: already complete, all {meta['n_configs']} configurations verified "
+            f"({meta['wall_s']:.1f} s of compute recorded in {out}/sweep.json); nothing computed"
+        )
+    for path in event["chunks_recomputed_corrupt"]:
+        print(f"recomputed the corrupt {path}")
+    n_failed = int(sum(table["failed"].to_pylist()))
     n_div = int(sum(table["diverged"].to_pylist()))
-    if n_div:
-        print(f"{n_div} configurations diverged (score inf)")
-    print(
-        f"best by score = {spec.score['tracking']:g} * rmse + {spec.score['effort']:g} * effort:"
-    )
-    print(sweep.results.format_best(table, [a.name for a in spec.axes], k=args.top))
-    print(f"wrote {os.path.join(out, 'results')}/ ({meta['n_chunks']} Parquet files)")
+    if n_failed == table.num_rows:
+        print(
+            f"all {n_failed} configurations failed ({n_div} diverged, the others saturated "
+            f"their motors in more than {spec.score['max_saturation']:g} of the steps): no "
+            "best configuration"
+        )
+    else:
+        if n_failed:
+            print(
+                f"{n_failed} configurations failed (score inf): {n_div} diverged, "
+                f"{n_failed - n_div} saturated their motors"
+            )
+        print(
+            f"best by score = {spec.score['tracking']:g} * rmse + "
+            f"{spec.score['effort']:g} * effort:"
+        )
+        print(sweep.results.format_best(table, [a.name for a in spec.axes], k=args.top))
+    n_files = len(sweep.store.chunk_files(out))
+    print(f"wrote {os.path.join(out, 'results')}/ ({n_files} Parquet files)")
     print(f"wrote {os.path.join(out, 'sweep.json')}")
     if not args.no_plots:
         for path in sweep.plots.plot_all(out):
@@ -213,9 +253,25 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from bioimp import sweep
 
+    table = sweep.results.load(args.out)
+    partial = sweep.results.completeness(table, sweep.results.metadata(args.out))
+    if partial:
+        print(f"{partial}: the sweep did not finish; run it again to compute the rest")
     for path in sweep.plots.plot_all(args.out):
         print(f"wrote {path}")
     return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be a positive integer, got {text!r}"
+        ) from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -331,21 +387,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="physics backend (default: the spec's, else mjx with a GPU, else mujoco)",
     )
     sw.add_argument(
-        "--chunk-size", type=int, default=None, help="configurations per call"
+        "--chunk-size",
+        type=_positive_int,
+        default=None,
+        help="configurations per call (a resume may use another)",
     )
     sw.add_argument(
         "--ray",
-        nargs="?",
-        const="local",
+        action="store_true",
+        help="run the chunks as Ray tasks on a local Ray instance (or --ray-address)",
+    )
+    sw.add_argument(
+        "--ray-address",
         default=None,
         metavar="ADDRESS",
-        help="run the chunks as Ray tasks: a cluster address, or none for a local Ray",
+        help="run the chunks on the Ray cluster at host:port, ray://host:port or auto",
     )
     sw.add_argument(
-        "--overwrite", action="store_true", help="discard earlier results in --out"
+        "--overwrite",
+        action="store_true",
+        help="replace the earlier results of a sweep directory (only the files a sweep wrote)",
     )
     sw.add_argument(
-        "--top", type=int, default=5, help="how many best configurations to print"
+        "--top",
+        type=_positive_int,
+        default=5,
+        help="how many best configurations to print",
     )
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.add_argument("--no-plots", action="store_true", help="do not write the plots")
@@ -358,13 +425,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM (a scheduler, kill) ends a run as Ctrl-C does
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; exit status 0, 2 for bad input, 130 when interrupted."""
     args = build_parser().parse_args(argv)
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread: leave SIGTERM alone
+        previous = None
     try:
         return args.func(args)
     except BioimpError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        print(f"interrupted{': ' + str(err) if str(err) else ''}", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # `bioimp ... | head`: stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

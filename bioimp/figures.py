@@ -10,6 +10,19 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save(fig, path, dpi: int = 110) -> str:
+    """Write ``fig`` as a PNG atomically (a reader never sees half a file) and close it."""
+    import io
+
+    from bioimp import provenance
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    close(fig)
+    provenance.write_bytes(path, buffer.getvalue())
+    return path
+
+
 def close(fig) -> None:
     plt.close(fig)
 

@@ -13,6 +13,9 @@ Metrics (per configuration; time means are over control steps):
   (Eq. 8, without the dynamics compensation).
 - ``effort_feedback``, ``effort_feedforward``: the same for v and for u.
 - ``stiffness_mean``, ``stiffness_final``: per joint, N m/rad.
+- ``saturation``: the fraction of control steps at which some motor's torque was clipped at its
+  limit (the controller then no longer acts as Eqs. 8-9 say; a run that saturates most of the time
+  is bang-bang control, however small its effort looks). Sweeps use it in their failure rule.
 - ``diverged``: a non-finite state or |q_dot| above the bound at any step. A diverged configuration's
   other metrics are NaN, so that it is reported, never averaged in.
 - ``out_of_range``: some joint left its range [lower, upper] at some step (a flag, not a failure:
@@ -32,6 +35,7 @@ SCALAR_METRICS = (
     "effort",
     "effort_feedback",
     "effort_feedforward",
+    "saturation",
 )
 JOINT_METRICS = ("stiffness_mean", "stiffness_final")
 FLAG_METRICS = ("diverged", "out_of_range")
@@ -47,6 +51,7 @@ class MetricsAcc:
     sq_tau: Float[Array, "*batch"]
     sq_feedback: Float[Array, "*batch"]
     sq_feedforward: Float[Array, "*batch"]
+    saturated: Float[Array, "*batch"]
     stiffness_sum: Float[Array, "*batch n_joints"]
     stiffness_last: Float[Array, "*batch n_joints"]
     diverged: Bool[Array, "*batch"]
@@ -63,6 +68,7 @@ def init(like, xp) -> MetricsAcc:
         sq_tau=zeros,
         sq_feedback=zeros,
         sq_feedforward=zeros,
+        saturated=zeros,
         stiffness_sum=xp.zeros_like(like),
         stiffness_last=xp.zeros_like(like),
         diverged=xp.zeros(like.shape[:-1], bool),
@@ -72,9 +78,22 @@ def init(like, xp) -> MetricsAcc:
 
 
 def accumulate(
-    acc: MetricsAcc, *, e, tau_c, v, u, k, q, q_dot, max_qvel, q_range, xp
+    acc: MetricsAcc,
+    *,
+    e,
+    tau_c,
+    v,
+    u,
+    k,
+    q,
+    q_dot,
+    max_qvel,
+    q_range,
+    saturated,
+    xp,
 ) -> MetricsAcc:
-    """Fold one control step into the sums. Inputs are (..., n_joints); q_range is (n_joints, 2)."""
+    """Fold one control step into the sums. Inputs are (..., n_joints); q_range is (n_joints, 2);
+    ``saturated`` is (...,), true where some motor's torque was clipped at its limit."""
     # NaN compares false and propagates through a sum, so one reduction per test suffices.
     bad = ~(xp.max(xp.abs(q_dot), axis=-1) <= max_qvel) | ~xp.isfinite(
         xp.sum(q, axis=-1)
@@ -86,6 +105,7 @@ def accumulate(
         sq_tau=acc.sq_tau + xp.sum(tau_c**2, axis=-1),
         sq_feedback=acc.sq_feedback + xp.sum(v**2, axis=-1),
         sq_feedforward=acc.sq_feedforward + xp.sum(u**2, axis=-1),
+        saturated=acc.saturated + saturated,
         stiffness_sum=acc.stiffness_sum + k,
         stiffness_last=k,
         diverged=acc.diverged | bad,
@@ -103,6 +123,7 @@ def finalize(acc: MetricsAcc, xp) -> dict:
         "effort": acc.sq_tau / n,
         "effort_feedback": acc.sq_feedback / n,
         "effort_feedforward": acc.sq_feedforward / n,
+        "saturation": acc.saturated / n,
         "stiffness_mean": acc.stiffness_sum / n[..., None],
         "stiffness_final": acc.stiffness_last,
     }

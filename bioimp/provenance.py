@@ -52,13 +52,32 @@ def environment() -> dict:
     }
 
 
-def write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file, so readers never see half of it."""
+def write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to disk
+    and renamed, so readers see the old file or the whole new one, never half of it."""
+    import tempfile
+
     path = os.fspath(path)
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{os.path.basename(path)}.",
+        suffix=".tmp",
+        dir=os.path.dirname(path) or ".",
+    )
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_text(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (`write_bytes`)."""
+    write_bytes(path, text.encode("utf-8"))
 
 
 def write_json(path, obj) -> None:
@@ -71,3 +90,14 @@ def _jsonable(value):
 
     arr = np.asarray(value)
     return arr.item() if arr.ndim == 0 else arr.tolist()
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes, hex."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(os.fspath(path), "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -13,7 +13,7 @@ import pytest
 
 from bioimp import adaptation, cli, tasks
 from bioimp.errors import BioimpError
-from bioimp.sweep import design, execute, plan, results, spec
+from bioimp.sweep import design, execute, plan, results, spec, store
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -93,7 +93,7 @@ def _metric_columns(table):
         ),
         (
             "task = 'pouring'\n[fixed]\nk_min = -1\n[axes]\npi = { values = [1] }",
-            "gains.k_min",
+            "fixed.k_min",
         ),
         (
             "task = 'pouring'\n[axes]\n'task.force_scale' = { values = [1] }",
@@ -174,7 +174,7 @@ def test_chunk_inputs_apply_each_axis_kind(tmp_path):
         "'task.tau' = { values = [1.0, 1.5] }\n'task.payload_mass' = { values = [2.0] }",
     )
     p = plan.make(s, backend="mujoco")
-    ids, g, goal, tau, w = plan.chunk_inputs(p, 0, pad=False)
+    ids, g, goal, tau, w = plan.chunk_inputs(p, p.chunks()[0], pad=False)
     assert len(ids) == 4 and g.batch_shape == (4,)
     paper = adaptation.PAPER_GAINS["handover"]
     np.testing.assert_allclose(
@@ -196,8 +196,8 @@ def test_chunk_inputs_apply_each_axis_kind(tmp_path):
 def test_padding_keeps_chunk_shapes_equal(tmp_path):
     s = _spec(tmp_path, SMALL.replace("samples = 12", "samples = 10"))
     p = plan.make(s, backend="mjx")
-    assert p.n_chunks == 3
-    ids, g, *_ = plan.chunk_inputs(p, 2, pad=True)
+    assert len(p.chunks()) == 3
+    ids, g, *_ = plan.chunk_inputs(p, p.chunks()[2], pad=True)
     assert list(ids) == [8, 9] and g.batch_shape == (4,)
 
 
@@ -208,10 +208,11 @@ def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):
     s = _spec(tmp_path, SMALL)
     out = tmp_path / "out"
     meta = execute.run(s, out, backend="mujoco", progress=False, stop_after=1)
-    assert meta["status"] == "partial" and meta["chunks_computed"] == 1
+    assert meta["status"] == "partial" and meta["events"][-1]["chunks_computed"] == 1
     meta = execute.run(s, out, backend="mujoco", progress=False)
     assert meta["status"] == "complete"
-    assert (meta["chunks_computed"], meta["chunks_resumed"]) == (2, 1)
+    last = meta["events"][-1]
+    assert (last["chunks_computed"], last["chunks_verified"]) == (2, 1)
     table = results.load(out)
     assert table.num_rows == 12 and table["config_id"].to_pylist() == list(range(12))
     for column in (
@@ -224,13 +225,15 @@ def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):
         "stiffness_final.W2",
         "score",
         "chunk_id",
+        "saturation",
+        "failed",
     ):
         assert column in table.column_names
     score = table["score"].to_numpy()
     np.testing.assert_allclose(
         score, table["rmse"].to_numpy() + 0.001 * table["effort"].to_numpy()
     )
-    file_meta = pq.read_schema(execute.chunk_path(str(out), 0)).metadata
+    file_meta = pq.read_schema(store.chunk_path(str(out), 0)).metadata
     assert file_meta[b"bioimp.spec_hash"].decode() == meta["spec_hash"]
     saved = json.loads((out / "sweep.json").read_text())
     assert saved["seed"] == 3 and saved["environment"]["versions"]["mujoco"] == "4.0.1"
@@ -305,7 +308,7 @@ def test_killed_then_resumed_equals_fresh_bitwise(tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    first = killed / "results" / "chunk-00000.parquet"
+    first = killed / "results" / store.chunk_name(0)
     deadline = time.time() + 120
     while not first.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)
@@ -320,7 +323,8 @@ def test_killed_then_resumed_equals_fresh_bitwise(tmp_path):
         capture_output=True,
     )
     meta = json.loads((killed / "sweep.json").read_text())
-    assert meta["chunks_resumed"] == n_before and meta["status"] == "complete"
+    last = meta["events"][-1]
+    assert last["chunks_verified"] == n_before and meta["status"] == "complete"
     fresh = tmp_path / "fresh"
     execute.run(spec.load(path), fresh, backend="mujoco", progress=False)
     a, b = _metric_columns(results.load(fresh)), _metric_columns(results.load(killed))
@@ -383,7 +387,7 @@ def test_ray_run_equals_local_run(tmp_path):
     execute.run(s, local, backend="mujoco", progress=False)
     via_ray = tmp_path / "ray"
     meta = execute.run(s, via_ray, backend="mujoco", progress=False, ray_address=None)
-    assert meta["runner"] == "ray" and meta["status"] == "complete"
+    assert meta["events"][-1]["runner"] == "ray" and meta["status"] == "complete"
     a, b = _metric_columns(results.load(local)), _metric_columns(results.load(via_ray))
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)

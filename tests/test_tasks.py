@@ -204,7 +204,7 @@ base = "sawing"
         (
             "[demonstration]\nfile = 'demo.csv'\nrate = 100",
             {"cols": 6},
-            r"shape \(201, 6\)",
+            r"line 2 has 6 cells, expected 7 \(as the header\)",
         ),
         (
             "[demonstration]\nfile = 'demo.csv'\nrate = 100",

@@ -23,6 +23,12 @@ def _builtin_path(name: str) -> str:
     return str(resources.files(__package__).joinpath(BUILTIN[name]))
 
 
+def source_file(name_or_path: str | os.PathLike) -> str:
+    """The MJCF file a robot is read from: the package's file for a built-in, else the path."""
+    key = os.fspath(name_or_path)
+    return _builtin_path(key) if key in BUILTIN else os.path.abspath(key)
+
+
 def load(
     name_or_path: str | os.PathLike = "baxter_left", *, s1_effort: float | None = None
 ):

@@ -176,6 +176,12 @@ def simulate(
     n = model.nu
     _check_gains(gains, n)
     dt = float(model.opt.timestep)
+    if n_steps is not None and (
+        isinstance(n_steps, bool)
+        or not isinstance(n_steps, int | np.integer)
+        or n_steps < 1
+    ):
+        raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
     if isinstance(reference, dmp.DMPParams):
         check_dmp_reference(reference, n)
         if n_steps is None:
@@ -219,10 +225,12 @@ def _with_conditions(ref, goal, tau, batch_shape, n):
     t = ref.tau if tau is None else jax.numpy.asarray(tau, dtype)
     if g.shape not in ((n,), tuple(batch_shape) + (n,)):
         raise BioimpError(
-            f"goal: expected ({n},) or {tuple(batch_shape) + (n,)}, got {g.shape}"
+            f"goal: expected {_shapes((n,), tuple(batch_shape) + (n,))}, got {g.shape}"
         )
     if t.shape not in ((), tuple(batch_shape)):
-        raise BioimpError(f"tau: expected () or {tuple(batch_shape)}, got {t.shape}")
+        raise BioimpError(
+            f"tau: expected {_shapes((), tuple(batch_shape))}, got {t.shape}"
+        )
     if not (np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(t) > 0)):
         raise BioimpError("goal, tau: must be finite, with tau > 0")
     batched = g.ndim > 1 or t.ndim > 0
@@ -230,6 +238,11 @@ def _with_conditions(ref, goal, tau, batch_shape, n):
         g = jax.numpy.broadcast_to(g, tuple(batch_shape) + (n,))
         t = jax.numpy.broadcast_to(t, tuple(batch_shape))
     return dataclasses.replace(ref, goal=g, tau=t), batched
+
+
+def _shapes(*allowed) -> str:
+    """``(7,) or (4, 7)``, each allowed shape once."""
+    return " or ".join(str(s) for s in dict.fromkeys(allowed))
 
 
 def _dmp_batch_axes():

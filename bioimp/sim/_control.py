@@ -228,9 +228,13 @@ def check_force_weights(weights, n_profiles: int | None, batch_shape):
         raise BioimpError("force_weights: given without a force")
     w = np.asarray(weights, float)
     if w.shape not in ((n_profiles,), tuple(batch_shape) + (n_profiles,)):
+        allowed = " or ".join(
+            str(s)
+            for s in dict.fromkeys([(n_profiles,), tuple(batch_shape) + (n_profiles,)])
+        )
         raise BioimpError(
-            f"force_weights: expected ({n_profiles},) or {tuple(batch_shape) + (n_profiles,)} "
-            f"for {n_profiles} force profile(s), got {w.shape}"
+            f"force_weights: expected {allowed} for {n_profiles} force profile(s), "
+            f"got {w.shape}"
         )
     if not np.all(np.isfinite(w)):
         raise BioimpError("force_weights: contains NaN or inf")
@@ -247,8 +251,10 @@ def wrench_at_site(wrench, site_pos, body_com, xp):
     return xp.concatenate([f, torque], axis=-1)
 
 
-def fold_metrics(acc, *, e, tau_c, v, adapt, q, q_dot, opts, q_range, xp):
-    """Fold a step into the metric sums; q and q_dot are the state after the physics step."""
+def fold_metrics(acc, *, e, tau_c, v, adapt, q, q_dot, tau, limits, opts, q_range, xp):
+    """Fold a step into the metric sums; q and q_dot are the state after the physics step, tau
+    the (clipped) motor torque of the step and limits the motors' (n, 2) range."""
+    at_limit = (tau <= limits[:, 0]) | (tau >= limits[:, 1])
     return metrics.accumulate(
         acc,
         e=e,
@@ -260,6 +266,7 @@ def fold_metrics(acc, *, e, tau_c, v, adapt, q, q_dot, opts, q_range, xp):
         q_dot=q_dot,
         max_qvel=opts.max_qvel,
         q_range=q_range,
+        saturated=xp.any(at_limit, axis=-1).astype(acc.saturated.dtype),
         xp=xp,
     )
 

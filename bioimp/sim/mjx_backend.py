@@ -283,6 +283,8 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
             adapt=adapt,
             q=d.qpos,
             q_dot=d.qvel,
+            tau=tau,
+            limits=limits,
             opts=opts,
             q_range=q_range,
             xp=jnp,

@@ -112,6 +112,8 @@ def rollout(
             adapt=adapt,
             q=qpos,
             q_dot=qvel,
+            tau=tau,
+            limits=limits,
             opts=opts,
             q_range=q_range,
             xp=np,

@@ -5,12 +5,23 @@
     table = bioimp.sweep.results.load("runs/quickstart")     # a pyarrow Table, one row per config
 
 Modules, in the order data flow through them: `spec` (parse and check), `design` (axes to
-configurations), `plan` (configurations to batched chunk inputs), `execute` (chunks to Parquet,
-locally or through `distributed` on Ray), `results` and `plots` (reading back).
+configurations), `plan` (configurations to batched chunk inputs), `store` (the output directory:
+what it may hold, its lock, verified chunk files), `execute` (chunks to Parquet, locally or
+through `distributed` on Ray), `results` and `plots` (reading back).
 """
 
-from bioimp.sweep import design, execute, plan, plots, results, spec
+from bioimp.sweep import design, execute, plan, plots, results, spec, store
 from bioimp.sweep.execute import run
 from bioimp.sweep.spec import load as load_spec
 
-__all__ = ["design", "execute", "load_spec", "plan", "plots", "results", "run", "spec"]
+__all__ = [
+    "design",
+    "execute",
+    "load_spec",
+    "plan",
+    "plots",
+    "results",
+    "run",
+    "spec",
+    "store",
+]

@@ -8,12 +8,10 @@ result is deterministic in (spec, seed).
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 from scipy.stats import qmc
 
-from bioimp.sweep.spec import Axis, SweepSpec
+from bioimp.sweep.spec import Axis, SweepSpec, design_size
 
 
 def grid_values(axis: Axis) -> np.ndarray:
@@ -48,11 +46,10 @@ def unit_samples(design: str, n: int, dims: int, seed: int) -> np.ndarray:
 
 def expand(spec: SweepSpec) -> dict[str, np.ndarray]:
     """{axis name: (N,) values}, one entry per configuration, in config-id order."""
-    if spec.design == "grid":
+    if spec.design == "grid":  # the Cartesian product, the last axis varying fastest
         columns = [grid_values(a) for a in spec.axes]
-        points = np.array(list(itertools.product(*columns)), float).reshape(
-            -1, len(spec.axes)
-        )
+        mesh = np.meshgrid(*columns, indexing="ij")
+        points = np.stack([m.reshape(-1) for m in mesh], axis=1)
     else:
         u = unit_samples(spec.design, spec.samples, len(spec.axes), spec.seed)
         points = np.stack(
@@ -62,6 +59,4 @@ def expand(spec: SweepSpec) -> dict[str, np.ndarray]:
 
 
 def n_configs(spec: SweepSpec) -> int:
-    if spec.design == "grid":
-        return int(np.prod([len(grid_values(a)) for a in spec.axes]))
-    return spec.samples
+    return design_size(spec.axes, spec.design, spec.samples)

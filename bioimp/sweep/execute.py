@@ -1,47 +1,35 @@
-"""Running a plan: one compiled, vmapped call per chunk, one Parquet file per chunk, resumable.
+"""Running a plan: one compiled, vmapped call per chunk, one verified Parquet file per chunk.
 
-Layout of an output directory::
-
-    OUT/spec.toml             the spec as given (a copy)
-    OUT/sweep.json            resolved spec, spec hash, seed, versions, backend, device, timings
-    OUT/results/chunk-00000.parquet ...   one row per configuration
-
-Chunk files are written to a temporary name and renamed, and carry the spec hash in their Parquet
-metadata; a rerun skips every chunk whose file is there with the same hash (resume), and refuses a
-directory that holds another spec's results. On the MJX backend every chunk has the same shape
-(the last is padded), so the program compiles once; JAX's persistent compilation cache is on, so a
-second run does not compile at all; and with several local devices each chunk's configuration axis
-is sharded over all of them (`jax.sharding`).
+The output directory's layout and rules are `bioimp.sweep.store`'s. A run, in order: plan the
+sweep and check every value of the design (`bioimp.sweep.plan`); ask the directory whether it may
+be used (nothing is written before it is accepted); take its lock; verify the chunks already
+there; compute the configurations that no verified chunk holds; record the invocation as an event
+in sweep.json. On the MJX backend every chunk has the same shape (the last is padded), so the
+program compiles once; JAX's persistent compilation cache is on, so a second run does not compile
+at all; and with several local devices each chunk's configuration axis is sharded over all of them.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
+import socket
 import sys
 import time
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from bioimp import _xla, provenance, sim
 from bioimp import metrics as loop_metrics
-from bioimp.errors import BioimpError
+from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
+from bioimp.sweep import store
 from bioimp.sweep.spec import SweepSpec
 
-RESULTS = "results"
-HASH_KEY = b"bioimp.spec_hash"
-CHUNK_KEY = b"bioimp.chunk"
 SCALAR_METRICS = (
     loop_metrics.SCALAR_METRICS + loop_metrics.FLAG_METRICS
 )  # a column each
-
-
-def chunk_path(out_dir: str, index: int) -> str:
-    return os.path.join(out_dir, RESULTS, f"chunk-{index:05d}.parquet")
+MANIFEST_FORMAT = 2
 
 
 def _shard(tree):
@@ -57,10 +45,10 @@ def _shard(tree):
     return jax.tree_util.tree_map(lambda a: jax.device_put(a, sharding), tree)
 
 
-def evaluate_chunk(plan: planning.Plan, index: int) -> pa.Table:
-    """Simulate chunk ``index`` and return its rows (real configurations only)."""
+def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
+    """Simulate ``chunk`` and return its rows (real configurations only)."""
     pad = plan.backend == "mjx"
-    ids, gains, goal, tau, weights = planning.chunk_inputs(plan, index, pad=pad)
+    ids, gains, goal, tau, weights = planning.chunk_inputs(plan, chunk, pad=pad)
     if plan.backend == "mjx":
         gains, goal, tau, weights = _shard((gains, goal, tau, weights))
     result = sim.simulate(
@@ -75,13 +63,23 @@ def evaluate_chunk(plan: planning.Plan, index: int) -> pa.Table:
         tau=tau,
     )
     metrics = {k: np.asarray(v)[: len(ids)] for k, v in result.metrics.items()}
-    return rows(plan, index, ids, metrics)
+    return rows(plan, chunk, metrics)
 
 
-def rows(plan: planning.Plan, index: int, ids: np.ndarray, metrics: dict) -> pa.Table:
+def failed(metrics: dict, max_saturation: float) -> np.ndarray:
+    """The sweeps' failure rule: diverged, or a motor at its torque limit in more than
+    ``max_saturation`` of the steps (`bioimp.metrics`' ``saturation``). A failed configuration
+    scores inf."""
+    return np.asarray(metrics["diverged"]) | ~(
+        np.asarray(metrics["saturation"]) <= max_saturation
+    )
+
+
+def rows(plan: planning.Plan, chunk: planning.Chunk, metrics: dict) -> pa.Table:
+    ids = chunk.ids
     cols = {
         "config_id": pa.array(ids, pa.int64()),
-        "chunk_id": pa.array(np.full(len(ids), index), pa.int32()),
+        "chunk_id": pa.array(np.full(len(ids), chunk.start), pa.int64()),
     }
     for name, values in plan.values.items():
         cols[name] = pa.array(values[ids], pa.float64())
@@ -92,75 +90,37 @@ def rows(plan: planning.Plan, index: int, ids: np.ndarray, metrics: dict) -> pa.
         for j, joint in enumerate(plan.joint_names):
             cols[f"{name}.{joint}"] = pa.array(metrics[name][:, j], pa.float64())
     w = plan.spec.score
+    bad = failed(metrics, w["max_saturation"])
     score = w["tracking"] * metrics["rmse"].astype(float) + w["effort"] * metrics[
         "effort"
     ].astype(float)
-    score = np.where(metrics["diverged"] | ~np.isfinite(score), np.inf, score)
+    score = np.where(bad | ~np.isfinite(score), np.inf, score)
+    cols["failed"] = pa.array(bad, pa.bool_())
     cols["score"] = pa.array(score, pa.float64())
-    table = pa.table(cols)
-    return table.replace_schema_metadata(
-        {HASH_KEY: plan.spec_hash.encode(), CHUNK_KEY: str(index).encode()}
-    )
+    return pa.table(cols)
 
 
-def write_chunk(out_dir: str, index: int, table: pa.Table) -> str:
-    path = chunk_path(out_dir, index)
-    tmp = f"{path}.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)  # atomic: a chunk file is complete or absent
-    return path
+def _spec_copy(spec: SweepSpec) -> str | None:
+    """The text of OUT/spec.toml: the spec as given, its task line made absolute where the task
+    is a file named relative to the spec (so the copy resumes from wherever it lies)."""
+    import re
+    import tomllib
 
-
-def chunk_done(out_dir: str, index: int, spec_hash: str) -> bool:
-    path = chunk_path(out_dir, index)
-    if not os.path.exists(path):
-        return False
+    if not spec.text:
+        return None
+    raw = tomllib.loads(spec.text)
+    if raw.get("task") == spec.task:
+        return spec.text
+    line = re.compile(r"^(\s*task\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M)
+    quoted = '"' + spec.task.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    text, n = line.subn(lambda m: m.group(1) + quoted + m.group(3), spec.text, count=1)
     try:
-        meta = pq.read_schema(path).metadata or {}
-    except (pa.ArrowInvalid, OSError):
-        return False  # unreadable: compute it again
-    if meta.get(HASH_KEY, b"").decode() != spec_hash:
-        raise BioimpError(
-            f"out: {path} belongs to another sweep spec (hash {meta.get(HASH_KEY, b'?').decode()}"
-            f", this one is {spec_hash}); use another --out or --overwrite"
-        )
-    return True
-
-
-def prepare_dir(
-    out_dir: str, spec: SweepSpec, plan: planning.Plan, overwrite: bool
-) -> None:
-    meta_path = os.path.join(out_dir, "sweep.json")
-    if overwrite and os.path.isdir(out_dir):
-        shutil.rmtree(out_dir)
-    if os.path.exists(meta_path):
-        with open(meta_path) as fh:
-            old = json.load(fh).get("spec_hash")
-        if old != plan.spec_hash:
-            raise BioimpError(
-                f"out: {out_dir} holds the results of another sweep spec (hash {old}, this one "
-                f"is {plan.spec_hash}); use another --out or --overwrite"
-            )
-    os.makedirs(os.path.join(out_dir, RESULTS), exist_ok=True)
-    if spec.source:
-        shutil.copyfile(spec.source, os.path.join(out_dir, "spec.toml"))
-
-
-def metadata(plan: planning.Plan, status: str, **extra) -> dict:
-    return {
-        "status": status,
-        "spec_hash": plan.spec_hash,
-        "spec": plan.spec.to_json(),
-        "seed": plan.spec.seed,
-        "task": plan.task.settings(),
-        "backend": plan.backend,
-        "n_configs": plan.n_configs,
-        "n_steps": plan.n_steps,
-        "chunk_size": plan.chunk_size,
-        "n_chunks": plan.n_chunks,
-        "environment": provenance.environment(),
-        **extra,
-    }
+        ok = n == 1 and tomllib.loads(text) == {**raw, "task": spec.task}
+    except tomllib.TOMLDecodeError:
+        ok = False
+    if ok:
+        return text
+    return f"# task resolved to {quoted}\n" + spec.text
 
 
 def run(
@@ -173,97 +133,248 @@ def run(
     progress: bool = True,
     ray_address: str | None | bool = False,
     stop_after: int | None = None,
+    log=None,
 ) -> dict:
-    """Run (or resume) a sweep into ``out_dir``; returns the metadata written to sweep.json.
+    """Run (or resume) a sweep into ``out_dir``; returns the manifest written to sweep.json.
 
     Args:
       spec: a loaded spec (`bioimp.sweep.spec.load`).
-      out_dir: the output directory.
-      backend, chunk_size: override the spec's.
-      overwrite: delete ``out_dir`` first instead of resuming.
-      progress: show a progress bar (on stderr).
-      ray_address: False for a local run; None or ``"auto"``/an address to run the chunks as Ray
-        tasks (None starts a local Ray instance).
+      out_dir: the output directory (see `bioimp.sweep.store` for what it may hold).
+      backend, chunk_size: override the spec's. The chunking may differ between a run and its
+        resume: rows are keyed by config id.
+      overwrite: replace this directory's earlier sweep results (only files a sweep wrote).
+      progress: show progress on stderr (a bar on a terminal, else a line per chunk).
+      ray_address: False for a local run; None to start a local Ray instance, or ``"auto"`` / an
+        address of a running cluster, to run the chunks as Ray tasks.
       stop_after: stop after computing this many chunks (used to test resuming).
+      log: where messages go (default: a line on stderr).
+
+    Returns:
+      The manifest; ``manifest["events"][-1]`` is this invocation.
+
+    Raises:
+      BioimpError: a refused directory or bad input, before anything is written.
+      Interrupted: on Ctrl-C / SIGTERM, after recording what finished.
     """
-    out_dir = os.fspath(out_dir)
-    plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
-    if plan.backend == "mjx":
-        _xla.enable_compilation_cache()
-    prepare_dir(out_dir, spec, plan, overwrite)
-    todo = [
-        i for i in range(plan.n_chunks) if not chunk_done(out_dir, i, plan.spec_hash)
-    ]
-    done_before = plan.n_chunks - len(todo)
-    provenance.write_json(
-        os.path.join(out_dir, "sweep.json"), metadata(plan, "running")
-    )
-    bar = _progress_bar(plan, done_before, progress)
-    t0 = time.perf_counter()
-    timings = []
-    if ray_address is False:
-        for count, index in enumerate(todo):
-            if stop_after is not None and count >= stop_after:
-                break
-            t = time.perf_counter()
-            write_chunk(out_dir, index, evaluate_chunk(plan, index))
-            timings.append(time.perf_counter() - t)
-            _advance(bar, plan, index, timings)
-    else:
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    log = log or (lambda message: print(message, file=sys.stderr, flush=True))
+    cluster = None
+    if ray_address is not False:
         from bioimp.sweep import distributed
 
-        for index, wall in distributed.run_chunks(
-            spec, plan, out_dir, todo, ray_address, stop_after
-        ):
-            timings.append(wall)
-            _advance(bar, plan, index, timings)
-    if bar is not None:
+        # before JAX starts its threads: a local Ray forks its processes from this one
+        cluster = distributed.connect(ray_address)
+    try:
+        plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
+        identity = spec.identity(plan.backend)
+        store.inspect(out_dir, plan.spec_hash, identity, overwrite)  # refuses early
+        created = not os.path.exists(out_dir)
+        os.makedirs(out_dir, exist_ok=True)
+        try:
+            with store.Lock(out_dir):
+                return _run_locked(
+                    plan,
+                    identity,
+                    out_dir,
+                    overwrite,
+                    progress,
+                    cluster,
+                    stop_after,
+                    log,
+                )
+        except BioimpError:
+            if created and not os.listdir(out_dir):
+                os.rmdir(out_dir)  # refused under the lock: leave no trace
+            raise
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def _run_locked(plan, identity, out_dir, overwrite, progress, cluster, stop_after, log):
+    if plan.backend == "mjx":
+        _xla.enable_compilation_cache()
+    # again under the lock: another process may have written here since the first look
+    state = store.inspect(out_dir, plan.spec_hash, identity, overwrite)
+    manifest = store.read_manifest(out_dir) if state == "resume" else None
+    if state == "overwrite":
+        gone = store.clear(out_dir)
+        log(f"--overwrite: deleted {len(gone)} files of the earlier sweep in {out_dir}")
+    os.makedirs(os.path.join(out_dir, store.RESULTS), exist_ok=True)
+    good, corrupt = store.scan(out_dir, plan.spec_hash, plan.n_configs)
+    for bad in corrupt:
+        log(f"{bad}; computing its configurations again")
+        os.unlink(bad.path)
+    done = store.covered_ids(good, plan.n_configs)
+    todo = plan.chunks(np.flatnonzero(~done))
+    copy = _spec_copy(plan.spec)
+    copy_path = os.path.join(out_dir, store.SPEC_COPY)
+    if copy is not None and not _same_text(copy_path, copy):
+        provenance.write_text(copy_path, copy)
+    event = {
+        "started": store.now(),
+        "ended": None,
+        "status": "running",
+        "runner": "ray" if cluster is not None else "local",
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "chunk_size": plan.chunk_size,
+        "chunks_verified": len(good),
+        "configs_verified": int(done.sum()),
+        "chunks_recomputed_corrupt": [
+            os.path.relpath(b.path, out_dir) for b in corrupt
+        ],
+        "chunks_computed": 0,
+        "configs_computed": 0,
+        "environment": provenance.environment(),
+    }
+    if manifest is None:
+        manifest = _new_manifest(plan, identity, event["environment"])
+    manifest["events"] = [*manifest.get("events", []), event]
+    manifest["status"] = "running"
+    store.write_manifest(out_dir, manifest)
+
+    bar = _Progress(plan, int(done.sum()), progress)
+    timings, computed = [], []
+    t0 = time.perf_counter()
+    try:
+        if cluster is None:
+            for count, chunk in enumerate(todo):
+                if stop_after is not None and count >= stop_after:
+                    break
+                t = time.perf_counter()
+                table = evaluate_chunk(plan, chunk)
+                store.write_chunk(out_dir, chunk.start, table, plan.spec_hash)
+                timings.append(time.perf_counter() - t)
+                computed.append(chunk)
+                bar.advance(chunk, timings[-1])
+        else:
+            chunks = todo if stop_after is None else todo[:stop_after]
+            for chunk, wall in cluster.run_chunks(plan, out_dir, chunks):
+                timings.append(wall)
+                computed.append(chunk)
+                bar.advance(chunk, wall)
+        status = None
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except BaseException as err:
+        event["error"] = f"{type(err).__name__}: {err}"
+        status = "failed"
+        raise
+    finally:
         bar.close()
-    wall = time.perf_counter() - t0
-    complete = all(os.path.exists(chunk_path(out_dir, i)) for i in range(plan.n_chunks))
-    computed = sum(len(plan.chunk_ids(i)) for i in todo[: len(timings)])
-    steps = computed * plan.n_steps
-    meta = metadata(
-        plan,
-        "complete" if complete else "partial",
-        chunks_computed=len(timings),
-        chunks_resumed=done_before,
-        wall_s=wall,
-        first_chunk_s=timings[0] if timings else None,
-        steps_per_s=steps / wall if wall > 0 and steps else None,
-        steps_per_s_after_first=(
-            (steps - len(plan.chunk_ids(todo[0])) * plan.n_steps) / sum(timings[1:])
-            if len(timings) > 1
-            else None
-        ),
-        runner="ray" if ray_address is not False else "local",
+        wall = time.perf_counter() - t0
+        n_done = int(done.sum()) + sum(c.size for c in computed)
+        complete = n_done == plan.n_configs
+        event.update(_timings(plan, computed, timings, wall))
+        event.update(status=status or ("complete" if complete else "partial"))
+        event["ended"] = store.now()
+        manifest["status"] = "complete" if complete else "partial"
+        manifest["configs_done"] = n_done
+        manifest.update(_totals(manifest["events"]))
+        store.write_manifest(out_dir, manifest)
+    if status == "interrupted":
+        raise Interrupted(
+            f"{n_done} of {plan.n_configs} configurations are in {out_dir}; run the same "
+            "command again to compute the rest"
+        )
+    return manifest
+
+
+def _same_text(path: str, text: str) -> bool:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return fh.read() == text
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def _new_manifest(plan, identity, environment) -> dict:
+    return {
+        "format": MANIFEST_FORMAT,
+        "status": "running",
+        "spec_hash": plan.spec_hash,
+        "identity": identity,
+        "spec": plan.spec.to_json(),
+        "inputs": plan.spec.inputs,
+        "spec_source": plan.spec.source,
+        "seed": plan.spec.seed,
+        "task": plan.task.settings(),
+        "backend": plan.backend,
+        "n_configs": plan.n_configs,
+        "n_steps": plan.n_steps,
+        "configs_done": 0,
+        "created": store.now(),
+        "environment": environment,
+        "events": [],
+    }
+
+
+def _timings(plan, computed, timings, wall) -> dict:
+    steps = sum(c.size for c in computed) * plan.n_steps
+    after_first = (
+        (steps - computed[0].size * plan.n_steps) / sum(timings[1:])
+        if len(timings) > 1 and sum(timings[1:]) > 0
+        else None
     )
-    provenance.write_json(os.path.join(out_dir, "sweep.json"), meta)
-    return meta
+    return {
+        "chunks_computed": len(computed),
+        "configs_computed": sum(c.size for c in computed),
+        "steps": steps,
+        "wall_s": wall,
+        "first_chunk_s": timings[0] if timings else None,
+        "steps_per_s": steps / wall if wall > 0 and steps else None,
+        "steps_per_s_after_first": after_first,
+    }
 
 
-def _progress_bar(plan, done_before: int, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
+def _totals(events: list) -> dict:
+    """Compute totals over every invocation that computed something: a rerun of a finished sweep
+    adds its event and leaves these as they were."""
+    busy = [e for e in events if e.get("configs_computed")]
+    wall = sum(e["wall_s"] for e in busy)
+    configs = sum(e["configs_computed"] for e in busy)
+    steps = sum(e["steps"] for e in busy)
+    return {
+        "wall_s": wall,
+        "configs_computed": configs,
+        "steps_per_s": steps / wall if wall > 0 else None,
+        "first_chunk_s": busy[0]["first_chunk_s"] if busy else None,
+    }
 
-    initial = sum(len(plan.chunk_ids(i)) for i in range(done_before))
-    return tqdm(
-        total=plan.n_configs,
-        initial=initial,
-        unit="cfg",
-        desc=f"{plan.spec.name} [{plan.backend}, {plan.n_chunks} chunks]",
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
 
+class _Progress:
+    """A tqdm bar on a terminal; elsewhere (a log file, CI) one line per chunk."""
 
-def _advance(bar, plan, index: int, timings: list) -> None:
-    if bar is None:
-        return
-    n = len(plan.chunk_ids(index))
-    bar.update(n)
-    bar.set_postfix_str(
-        f"chunk {index + 1}/{plan.n_chunks}, "
-        f"{n * plan.n_steps / timings[-1] / 1e3:,.0f}k steps/s"
-    )
+    def __init__(self, plan, done_before: int, enabled: bool):
+        self.plan, self.done, self.bar, self.enabled = plan, done_before, None, enabled
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=plan.n_configs,
+                initial=done_before,
+                unit="cfg",
+                desc=f"{plan.spec.name} [{plan.backend}]",
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
+
+    def advance(self, chunk, wall: float) -> None:
+        self.done += chunk.size
+        rate = chunk.size * self.plan.n_steps / wall if wall > 0 else float("inf")
+        if self.bar is not None:
+            self.bar.update(chunk.size)
+            self.bar.set_postfix_str(f"{rate / 1e3:,.0f}k steps/s")
+        elif self.enabled:
+            print(
+                f"{self.plan.spec.name}: {self.done}/{self.plan.n_configs} configurations "
+                f"(configs {chunk.start}-{chunk.stop - 1} in {wall:.1f} s, "
+                f"{rate / 1e3:,.0f}k steps/s)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

@@ -14,47 +14,61 @@ from bioimp.sweep import results
 plt = figures.plt
 
 
+def _title(meta, table, what: str) -> str:
+    partial = results.completeness(table, meta)
+    return f"{meta['spec']['name']}: {what}" + (f"\n({partial})" if partial else "")
+
+
 def pareto(table, meta, path) -> str:
     rmse = table["rmse"].to_numpy()
     effort = table["effort"].to_numpy()
-    diverged = table["diverged"].to_numpy(zero_copy_only=False)
-    front = results.pareto_front(rmse, effort)
+    score = table["score"].to_numpy()
+    ok = np.isfinite(score)  # neither diverged nor saturated (`execute.failed`)
+    front = results.pareto_front(np.where(ok, rmse, np.inf), effort)
     fig, ax = plt.subplots(figsize=(6.5, 4.8))
-    ok = ~diverged
     ax.scatter(
         rmse[ok], effort[ok], s=10, c="0.6", label=f"configurations ({ok.sum()})"
     )
-    ax.plot(
-        rmse[front],
-        effort[front],
-        "C3o-",
-        ms=5,
-        lw=1.2,
-        label=f"Pareto front ({len(front)})",
-    )
-    best = int(np.argmin(table["score"].to_numpy()))
-    ax.scatter(
-        rmse[best],
-        effort[best],
-        marker="*",
-        s=180,
-        c="C0",
-        zorder=5,
-        label="best score",
-    )
+    if ok.any():
+        ax.plot(
+            rmse[front],
+            effort[front],
+            "C3o-",
+            ms=5,
+            lw=1.2,
+            label=f"Pareto front ({len(front)})",
+        )
+        best = int(np.argmin(score))
+        ax.scatter(
+            rmse[best],
+            effort[best],
+            marker="*",
+            s=180,
+            c="C0",
+            zorder=5,
+            label="best score",
+        )
+        ax.legend(fontsize=8)
+        if np.all(effort[ok] > 0) and effort[ok].max() / effort[ok].min() > 50:
+            ax.set_yscale("log")
+    else:
+        ax.text(
+            0.5,
+            0.5,
+            f"all {len(score)} configurations failed\n(diverged or saturated)",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
     ax.set_xlabel("tracking RMSE (rad)")
     ax.set_ylabel("effort, mean ||tau_c||^2 ((N m)^2)")
-    if np.all(effort[ok] > 0) and effort[ok].max() / max(effort[ok].min(), 1e-300) > 50:
-        ax.set_yscale("log")
     ax.set_title(
-        f"{meta['spec']['name']}: tracking vs effort ({int(diverged.sum())} diverged)"
+        _title(meta, table, f"tracking vs effort ({int((~ok).sum())} failed)"),
+        fontsize=10,
     )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    figures.close(fig)
-    return path
+    return figures.save(fig, path, dpi=120)
 
 
 def responses(table, meta, path) -> str:
@@ -90,6 +104,8 @@ def responses(table, meta, path) -> str:
                 ax.plot(levels, mean, "C0o-", ms=4)
             else:
                 ax.scatter(x[finite], y[finite], s=6, c="0.6")
+                if not finite.any():
+                    continue
                 edges = (
                     np.geomspace(x.min(), x.max(), 9)
                     if log_x
@@ -117,13 +133,9 @@ def responses(table, meta, path) -> str:
                 ax.set_ylabel(label)
             if r == 2:
                 ax.set_xlabel(name)
-    fig.suptitle(
-        f"{meta['spec']['name']}: response to each axis (mean over the others)"
-    )
+    fig.suptitle(_title(meta, table, "response to each axis (mean over the others)"))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    figures.close(fig)
-    return path
+    return figures.save(fig, path)
 
 
 def heatmaps(table, meta, out_dir) -> list[str]:
@@ -150,12 +162,9 @@ def heatmaps(table, meta, out_dir) -> list[str]:
         ax.set_xlabel(a)
         ax.set_ylabel(b)
         fig.colorbar(im, ax=ax, label="mean score (lower is better)")
-        ax.set_title(f"{meta['spec']['name']}: score over {a} x {b}", fontsize=10)
+        ax.set_title(_title(meta, table, f"score over {a} x {b}"), fontsize=10)
         fig.tight_layout()
-        path = os.path.join(out_dir, f"heatmap-{a}-{b}.png")
-        fig.savefig(path, dpi=110)
-        figures.close(fig)
-        paths.append(path)
+        paths.append(figures.save(fig, os.path.join(out_dir, f"heatmap-{a}-{b}.png")))
     return paths
 
 

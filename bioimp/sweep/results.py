@@ -2,41 +2,70 @@
 
 from __future__ import annotations
 
-import glob
-import json
 import os
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from bioimp.errors import BioimpError
-from bioimp.sweep.execute import RESULTS
+from bioimp.sweep import store
 
 
 def load(out_dir) -> pa.Table:
-    """Every chunk's rows, in config-id order."""
-    files = sorted(
-        glob.glob(os.path.join(os.fspath(out_dir), RESULTS, "chunk-*.parquet"))
-    )
+    """Every chunk's rows, in config-id order, each chunk verified against its checksum.
+
+    Raises:
+      BioimpError: no results, a corrupt chunk (rerun the sweep to recompute it), or two chunks
+        holding the same configuration.
+    """
+    out_dir = os.fspath(out_dir)
+    files = store.chunk_files(out_dir)
     if not files:
-        raise BioimpError(f"out: no results under {os.path.join(out_dir, RESULTS)}")
-    table = pa.concat_tables([pq.read_table(f) for f in files])
-    return table.sort_by("config_id")
+        raise BioimpError(
+            f"out: no results under {os.path.join(out_dir, store.RESULTS)}"
+        )
+    meta = store.read_manifest(out_dir)
+    spec_hash = None if meta is None else meta["spec_hash"]
+    tables = []
+    for path in files:
+        try:
+            tables.append(store.read_chunk(path, spec_hash))
+        except store.CorruptChunk as err:
+            raise BioimpError(f"{err}; run the sweep again to recompute it") from None
+    table = pa.concat_tables([t.replace_schema_metadata(None) for t in tables]).sort_by(
+        "config_id"
+    )
+    ids = table["config_id"].to_numpy()
+    if len(ids) > 1 and np.any(ids[1:] == ids[:-1]):
+        dup = int(ids[1:][ids[1:] == ids[:-1]][0])
+        raise BioimpError(f"out: configuration {dup} is in more than one chunk file")
+    return table
 
 
 def metadata(out_dir) -> dict:
-    path = os.path.join(os.fspath(out_dir), "sweep.json")
-    if not os.path.exists(path):
+    """The sweep's manifest (sweep.json)."""
+    meta = store.read_manifest(os.fspath(out_dir))
+    if meta is None:
+        path = os.path.join(os.fspath(out_dir), store.MANIFEST)
         raise BioimpError(
             f"out: {path} not found; is {out_dir} a sweep output directory?"
         )
-    with open(path) as fh:
-        return json.load(fh)
+    return meta
+
+
+def completeness(table: pa.Table, meta: dict) -> str | None:
+    """None for a complete sweep, else e.g. ``"partial results: 24 of 64 configurations"``."""
+    total = meta.get("n_configs")
+    if total is None or table.num_rows >= total:
+        return None
+    return f"partial results: {table.num_rows} of {total} configurations"
 
 
 def best(table: pa.Table, k: int = 5) -> pa.Table:
-    order = np.argsort(table["score"].to_numpy(), kind="stable")[:k]
+    """The ``k`` configurations of lowest score, failed ones (score inf) left out."""
+    score = table["score"].to_numpy()
+    order = np.argsort(score, kind="stable")
+    order = order[np.isfinite(score[order])][:k]
     return table.take(order)
 
 

@@ -35,9 +35,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
+import re
 
-from bioimp import _toml, adaptation
+import numpy as np
+
+from bioimp import _toml, adaptation, provenance
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
@@ -60,6 +64,24 @@ TOP_KEYS = {
     "score",
 }
 AXIS_KEYS = {"values", "range", "num", "scale"}
+SCORE_KEYS = ("tracking", "effort", "max_saturation")
+# A configuration whose motors sit at their torque limit in more than this fraction of the steps
+# counts as failed (score inf), as a diverged one does: its small effort is not the controller's.
+DEFAULT_MAX_SATURATION = 0.05
+# Designs above this many configurations are refused before anything is expanded: the design's
+# values alone take 80 MB per axis at the limit, and a sweep that large is a cluster's job run as
+# several specs.
+MAX_CONFIGS = 10_000_000
+MAX_SEED = 2**63 - 1
+# What a task condition's values may be: tau > 0 (Eq. 3's temporal constant), a mass >= 0 kg.
+CONDITION_BOUNDS = {
+    "goal_offset": adaptation.Bound(),
+    "tau": adaptation.Bound(0.0, lo_open=True),
+    "force_scale": adaptation.Bound(),
+    "payload_mass": adaptation.Bound(0.0),
+}
+# A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +119,8 @@ class SweepSpec:
     axes: tuple[Axis, ...]
     score: dict
     source: str = ""
+    text: str = ""  # the spec file as given (what OUT/spec.toml holds)
+    inputs: dict = dataclasses.field(default_factory=dict)  # role -> {path, sha256}
 
     def to_json(self) -> dict:
         """The resolved spec as plain JSON (what the hash is taken of)."""
@@ -113,24 +137,73 @@ class SweepSpec:
             "score": self.score,
         }
 
-    def hash(self, backend: str) -> str:
-        """SHA-256 of the resolved spec, the backend and bioimp's version: what makes two runs'
-        chunks exchangeable (a new bioimp release may compute other numbers)."""
+    def identity(self, backend: str) -> dict:
+        """What makes two runs' results exchangeable: the resolved spec, the content of every file
+        the task reads (not their paths), the backend and bioimp's version (a new release may
+        compute other numbers). The chunking is not part of it: rows are keyed by config id."""
         from bioimp import __version__
 
-        blob = json.dumps(
-            {**self.to_json(), "backend": backend, "bioimp": __version__},
-            sort_keys=True,
-        ).encode()
+        resolved = self.to_json()
+        if self.inputs.get("task file"):
+            resolved["task"] = "<task file>"
+        return {
+            **resolved,
+            "inputs": {role: f["sha256"] for role, f in sorted(self.inputs.items())},
+            "backend": backend,
+            "bioimp": __version__,
+        }
+
+    def hash(self, backend: str) -> str:
+        """SHA-256 of `identity`, 16 hex digits."""
+        blob = json.dumps(self.identity(backend), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def _num(value, where: str, integer: bool = False):
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise BioimpError(f"{where}: must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise BioimpError(f"{where}: must be finite, got {value!r}")
     if integer and int(value) != value:
         raise BioimpError(f"{where}: must be an integer, got {value!r}")
     return int(value) if integer else float(value)
+
+
+def _string(raw: dict, key: str, default=None, allowed=None) -> str | None:
+    value = raw.get(key, default)
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise BioimpError(f"{key}: must be a string, got {value!r}")
+    if allowed is not None and value not in allowed:
+        raise BioimpError(f"{key}: {value!r} is not one of {', '.join(allowed)}")
+    return value
+
+
+def _table(raw: dict, key: str, example: str) -> dict:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise BioimpError(
+            f"{key}: must be a [{key}] table such as {example}, got {value!r}"
+        )
+    return value
+
+
+def _axis_bound(axis_kind: str, target: str, scale_base: bool):
+    """The bound an axis's own values must keep: a factor >= 0, a gain's or condition's range."""
+    if axis_kind == "condition":
+        return CONDITION_BOUNDS[target]
+    if scale_base:
+        return adaptation.Bound(0.0)
+    return adaptation.BOUNDS[target]
+
+
+def _check_in_bound(where: str, values, bound) -> None:
+    for v in values:
+        if not bound.holds(v):
+            raise BioimpError(
+                f"{where}: {v:g} is not allowed; the values must {bound.describe()}"
+            )
 
 
 def parse_axis(name: str, table, joint_names) -> Axis:
@@ -209,14 +282,21 @@ def parse_axis(name: str, table, joint_names) -> Axis:
             num = _num(table["num"], f"{where}.num", integer=True)
             if num < 2:
                 raise BioimpError(f"{where}.num: must be >= 2, got {num}")
+    bound = _axis_bound(kind, target, scale_base)
+    _check_in_bound(f"{where}.{'values' if values else 'range'}", values or rng, bound)
     return Axis(name, kind, target, joint, scale_base, values, rng, num, scale)
 
 
 def load(path) -> SweepSpec:
-    """Read and check a sweep spec; raises `BioimpError` naming the field for anything wrong."""
+    """Read and check a sweep spec; raises `BioimpError` naming the field for anything wrong.
+
+    The file is read once: the spec keeps its text, so the copy written beside the results never
+    needs the file again (a spec may be resumed from that very copy)."""
     path = os.fspath(path)
-    raw = _toml.read(path, "spec", "sweep spec")
-    return from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
+    text = _toml.read_text(path, "spec", "sweep spec")
+    raw = _toml.parse(text, path, "spec")
+    spec = from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
+    return dataclasses.replace(spec, text=text)
 
 
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
@@ -231,17 +311,14 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         raise BioimpError(
             f"task: required, a built-in task ({', '.join(tasks.names())}) or a task file"
         )
-    task_name = raw["task"]
-    if not isinstance(task_name, str):
-        raise BioimpError(f"task: must be a string, got {task_name!r}")
+    task_name = _string(raw, "task")
     if task_name not in tasks.names():
         task_name = os.path.abspath(os.path.join(base_dir, task_name))
     task = tasks.get(task_name)
+    inputs = digests(task)
     joint_names = robots.joint_names(task.model())
 
-    design = raw.get("design", "grid")
-    if design not in DESIGNS:
-        raise BioimpError(f"design: {design!r} is not one of {', '.join(DESIGNS)}")
+    design = _string(raw, "design", "grid", DESIGNS)
     samples = raw.get("samples")
     if design == "grid":
         if samples is not None:
@@ -254,36 +331,46 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         samples = _num(samples, "samples", integer=True)
         if samples < 1:
             raise BioimpError(f"samples: must be >= 1, got {samples}")
+        if samples > MAX_CONFIGS:
+            raise BioimpError(
+                f"samples: {samples:,} configurations is more than the {MAX_CONFIGS:,} "
+                "one sweep may hold; split the design into several specs"
+            )
     seed = _num(raw.get("seed", 0), "seed", integer=True)
+    if not 0 <= seed <= MAX_SEED:
+        raise BioimpError(f"seed: must be an integer in [0, 2^63 - 1], got {seed}")
     duration = raw.get("duration")
     if duration is not None:
         duration = _num(duration, "duration")
         if not duration > 0:
             raise BioimpError(f"duration: must be positive (s), got {duration}")
+        if round(duration * task.control_rate) < 1:
+            raise BioimpError(
+                f"duration: {duration:g} s is shorter than one control step "
+                f"({task.dt:g} s at {task.control_rate:g} Hz)"
+            )
     chunk = raw.get("chunk_size")
     if chunk is not None:
         chunk = _num(chunk, "chunk_size", integer=True)
         if chunk < 1:
             raise BioimpError(f"chunk_size: must be >= 1, got {chunk}")
-    backend = raw.get("backend")
-    if backend is not None and backend not in BACKENDS:
-        raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    backend = _string(raw, "backend", None, BACKENDS)
 
-    fixed = raw.get("fixed", {})
-    if not isinstance(fixed, dict):
-        raise BioimpError("fixed: must be a [fixed] table of gain values")
+    fixed = _table(raw, "fixed", "a = 0.05")
     unknown = sorted(set(fixed) - set(SCALAR_GAINS + JOINT_GAINS))
     if unknown:
         raise BioimpError(
             f"fixed: unknown gain(s) {', '.join(unknown)}; one of "
             f"{', '.join(SCALAR_GAINS + JOINT_GAINS)}"
         )
-    adaptation.make(
-        len(joint_names), **{**task.gains, **fixed}
-    )  # named range/shape errors
+    fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
+    try:
+        adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)
+    except BioimpError as err:  # name the table the value came from
+        raise BioimpError(str(err).replace("gains.", "fixed.", 1)) from None
 
-    axes_raw = raw.get("axes", {})
-    if not isinstance(axes_raw, dict) or not axes_raw:
+    axes_raw = _table(raw, "axes", "pi = { range = [1, 1.5] }")
+    if not axes_raw:
         raise BioimpError(
             "axes: at least one axis is needed, e.g. pi = { range = [1, 1.5] }"
         )
@@ -306,18 +393,42 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
                 f"axes.{a.name}: task {task.name!r} has no external force"
             )
 
-    score = {"tracking": 1.0, "effort": 0.0, **raw.get("score", {})}
-    extra = sorted(set(score) - {"tracking", "effort"})
+    score = {
+        "tracking": 1.0,
+        "effort": 0.0,
+        "max_saturation": DEFAULT_MAX_SATURATION,
+        **_table(raw, "score", "tracking = 1.0"),
+    }
+    extra = sorted(set(score) - set(SCORE_KEYS))
     if extra:
         raise BioimpError(
-            f"score: unknown key(s) {', '.join(extra)}; allowed: effort, tracking"
+            f"score: unknown key(s) {', '.join(extra)}; allowed: {', '.join(SCORE_KEYS)}"
         )
     score = {k: _num(v, f"score.{k}") for k, v in score.items()}
-    if min(score.values()) < 0 or max(score.values()) == 0:
+    if min(score["tracking"], score["effort"]) < 0 or not (
+        score["tracking"] or score["effort"]
+    ):
         raise BioimpError("score: weights must be >= 0 and not all zero")
-    name = raw.get("name") or (
+    if not 0 <= score["max_saturation"] <= 1:
+        raise BioimpError(
+            "score.max_saturation: must be a fraction of the steps in [0, 1], got "
+            f"{score['max_saturation']:g}"
+        )
+    name = _string(raw, "name") or (
         os.path.splitext(os.path.basename(source))[0] if source else "sweep"
     )
+    if not NAME_PATTERN.match(name) or ".." in name:
+        raise BioimpError(
+            f"name: {name!r} must be one plain file name (letters, digits, _ . + -; no path "
+            "separators, not starting with a dot): it names the output directory runs/<name>"
+        )
+    if design == "grid":
+        size = design_size(axes, design, samples)
+        if size > MAX_CONFIGS:
+            raise BioimpError(
+                f"axes: the grid has {size:,} configurations, more than the {MAX_CONFIGS:,} "
+                "one sweep may hold; use fewer points per axis or a sampled design"
+            )
     return SweepSpec(
         name=str(name),
         task=task_name,
@@ -327,14 +438,39 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         duration=duration,
         chunk_size=chunk,
         backend=backend,
-        fixed={k: _plain(v) for k, v in fixed.items()},
+        fixed=fixed,
         axes=axes,
         score=score,
         source=os.path.abspath(source) if source else "",
+        inputs=inputs,
     )
 
 
-def _plain(value):
-    if isinstance(value, list):
-        return [float(v) for v in value]
-    return float(value)
+def design_size(axes, design: str, samples: int | None) -> int:
+    """The design's size, computed without expanding it (exact integers, no overflow)."""
+    if design == "grid":
+        return math.prod(len(a.values) if a.values is not None else a.num for a in axes)
+    return samples
+
+
+def digests(task) -> dict:
+    """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`)."""
+    return {
+        role: {"path": path, "sha256": provenance.file_sha256(path)}
+        for role, path in task.input_files().items()
+    }
+
+
+def _fixed_value(name: str, value, n_joints: int):
+    """A [fixed] gain as plain floats: a number, or for per-joint gains a list of one per joint."""
+    where = f"fixed.{name}"
+    arr = adaptation.as_numbers(value, where)
+    if name in SCALAR_GAINS and arr.ndim:
+        raise BioimpError(
+            f"{where}: {name} is a scalar gain; give one number, got {value!r}"
+        )
+    if arr.ndim > 1 or (arr.ndim == 1 and len(arr) != n_joints):
+        raise BioimpError(
+            f"{where}: give one number or {n_joints} (one per joint), got {value!r}"
+        )
+    return arr.tolist() if arr.ndim else float(arr)

@@ -48,10 +48,14 @@ SAW_DURATION_S = SAW_PERIOD_S * len(SAW_STROKES_N)
 SAW_LEVER_M = 0.15
 
 
+def _demo_path(name: str) -> str:
+    return str(resources.files("bioimp.tasks").joinpath("data", f"{name}.csv"))
+
+
 def _demo(name: str) -> np.ndarray:
-    path = resources.files("bioimp.tasks").joinpath("data", f"{name}.csv")
-    with resources.as_file(path) as file:
-        values, _ = read_table(file, f"{name} demonstration", (7,), BAXTER_JOINTS)
+    values, _ = read_table(
+        _demo_path(name), f"{name} demonstration", (7,), BAXTER_JOINTS
+    )
     return resample(values, DEMO_RATE_HZ, DEFAULT_RATE_HZ, smooth=True)
 
 
@@ -91,6 +95,7 @@ def pouring() -> Task:
         dmp=DMPSettings(n_basis=300, k=100.0, alpha_s=1.0, tau=1.0),
         gains=adaptation.PAPER_GAINS["pouring"],
         source="Sec. 4.1",
+        inputs=(("demonstration", _demo_path("pouring")),),
     )
 
 
@@ -110,6 +115,7 @@ def handover() -> Task:
         payload=Payload(mass=0.5, release=2.5, ramp=0.1),
         gains=adaptation.PAPER_GAINS["handover"],
         source="Sec. 4.2",
+        inputs=(("demonstration", _demo_path("handover")),),
     )
 
 

@@ -103,6 +103,7 @@ def load(path) -> Task:
     names = robots.joint_names(model)
     rate = _number(spec, "control_rate", "task", DEFAULT_RATE_HZ)
 
+    inputs = [("task file", os.path.abspath(path))]
     demo = posture = None
     if ("demonstration" in spec) == ("reference" in spec):
         raise BioimpError(
@@ -112,8 +113,10 @@ def load(path) -> Task:
         d = spec["demonstration"]
         if "file" not in d:
             raise BioimpError("demonstration.file: required")
+        demo_file = _path(base, d["file"], "demonstration.file")
+        inputs.append(("demonstration", os.path.abspath(demo_file)))
         values, _ = read_table(
-            _path(base, d["file"], "demonstration.file"),
+            demo_file,
             "demonstration.file",
             (model.nu,),
             names,
@@ -138,9 +141,9 @@ def load(path) -> Task:
         f = spec["force"]
         if "file" not in f:
             raise BioimpError("force.file: required")
-        values, _ = read_table(
-            _path(base, f["file"], "force.file"), "force.file", (3, 6)
-        )
+        force_file = _path(base, f["file"], "force.file")
+        inputs.append(("force", os.path.abspath(force_file)))
+        values, _ = read_table(force_file, "force.file", (3, 6))
         values = resample(values, _number(f, "rate", "force"), rate, smooth=False)
         if len(values) < n_steps:
             raise BioimpError(
@@ -183,6 +186,7 @@ def load(path) -> Task:
         payload=payload,
         gains=gains,
         source=os.path.abspath(path),
+        inputs=tuple(inputs),
     )
     task.model()  # joint count and limits against the robot
     missing = [k for k in REQUIRED_GAINS if k not in gains]

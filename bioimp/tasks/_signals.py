@@ -34,21 +34,7 @@ def read_table(path, what: str, columns: tuple[int, ...], names=None):
                 f"{what}: {path!r} is not a numeric .npy file ({err})"
             ) from None
     elif path.endswith(".csv"):
-        with open(path) as fh:
-            first = fh.readline()
-        cells = [c.strip() for c in first.split(",")]
-        try:
-            [float(c) for c in cells]
-        except ValueError:
-            header = cells
-        try:
-            values = np.loadtxt(
-                path, delimiter=",", skiprows=1 if header else 0, ndmin=2, dtype=float
-            )
-        except ValueError as err:
-            raise BioimpError(
-                f"{what}: {path!r} has a non-numeric cell ({err})"
-            ) from None
+        values, header = _read_csv(path, what)
     else:
         raise BioimpError(f"{what}: {path!r} must be a .csv or .npy file")
     values = np.asarray(values, float)
@@ -71,6 +57,49 @@ def read_table(path, what: str, columns: tuple[int, ...], names=None):
             f"{what}: {path!r} columns {header} do not match the robot's joints {list(names)}"
         )
     return values, header
+
+
+def _read_csv(path: str, what: str):
+    """(values, header) of a comma-separated file; a ragged row or a bad cell is named."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            lines = [(i + 1, line.strip()) for i, line in enumerate(fh)]
+    except UnicodeDecodeError:
+        raise BioimpError(f"{what}: {path!r} is not UTF-8 text") from None
+    lines = [(n, line) for n, line in lines if line]
+    if not lines:
+        raise BioimpError(f"{what}: {path!r} is empty")
+    header = None
+    first = [c.strip() for c in lines[0][1].split(",")]
+    try:
+        [float(c) for c in first]
+    except ValueError:
+        header, lines = first, lines[1:]
+    rows = []
+    width = len(header) if header is not None else len(first)
+    for n, line in lines:
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != width:
+            raise BioimpError(
+                f"{what}: {path!r} line {n} has {len(cells)} cells, expected {width}"
+                + (" (as the header)" if header is not None else " (as the first row)")
+            )
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            bad = next(c for c in cells if not _is_float(c))
+            raise BioimpError(
+                f"{what}: {path!r} line {n} has a non-numeric cell {bad!r}"
+            ) from None
+    return np.array(rows, float).reshape(len(rows), width), header
+
+
+def _is_float(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
 
 
 def resample(

@@ -88,6 +88,8 @@ class Task:
       payload: a held object (`Payload`), or None.
       gains: keyword arguments of `bioimp.adaptation.make` (the published set for built-ins).
       source: where the task comes from (a paper section or a task file).
+      inputs: (role, path) of the files the task was read from besides the robot's MJCF (the
+        task file, its demonstration and force files; a built-in's shipped demonstration).
     """
 
     name: str
@@ -102,6 +104,7 @@ class Task:
     force: np.ndarray | None = None
     payload: Payload | None = None
     source: str = ""
+    inputs: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self):
         if (self.demonstration is None) == (self.posture is None):
@@ -151,6 +154,10 @@ class Task:
                 f"joints ({', '.join(names)})"
             )
         check_in_limits(np.atleast_2d(values), model, what, self.dt)
+
+    def input_files(self) -> dict[str, str]:
+        """Role -> path of every file this task's numbers depend on, the robot's MJCF included."""
+        return {"robot": robots.source_file(self.robot), **dict(self.inputs)}
 
     def reference(self, model=None):
         """The reference the controller tracks: a fitted `bioimp.dmp.DMPParams` or the posture."""
