@@ -588,3 +588,50 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter, monke
     assert (
         mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     )  # the switch the unrolled path relies on
+
+
+def test_saturation_is_the_fraction_of_steps_with_a_motor_at_its_limit(
+    baxter, reach_dmp
+):
+    """The metric against the C backend's own trace of the motor torques, and MJX against C."""
+    n = 400
+    gains = adaptation.paper("pouring", pi=[1.2, 300.0, 3000.0])
+    c = bioimp.simulate(
+        baxter, reach_dmp, gains, n_steps=n, backend="mujoco", trace_every=1
+    )
+    limits = bioimp.robots.torque_limits(baxter)
+    tau = c.traces["tau"]  # (3, n, 7)
+    at_limit = np.any((tau <= limits[:, 0]) | (tau >= limits[:, 1]), axis=-1)
+    np.testing.assert_array_equal(c.metrics["saturation"], at_limit.mean(axis=-1))
+    assert c.metrics["saturation"][0] == 0.0 and c.metrics["saturation"][2] > 0.1
+    m = bioimp.simulate(baxter, reach_dmp, gains, n_steps=n, backend="mjx")
+    # float32 vs float64: a step whose torque is within rounding of its limit may count on one
+    # backend only; a few such steps at most
+    np.testing.assert_allclose(
+        np.asarray(m.metrics["saturation"]), c.metrics["saturation"], atol=5 / n
+    )
+
+
+@pytest.mark.parametrize("n_steps", [2.5, 0, -3, True])
+def test_n_steps_must_be_a_positive_integer(baxter, reach_dmp, n_steps):
+    with pytest.raises(BioimpError, match="n_steps: must be a positive integer"):
+        bioimp.simulate(
+            baxter,
+            reach_dmp,
+            adaptation.paper("pouring"),
+            n_steps=n_steps,
+            backend="mujoco",
+        )
+
+
+def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
+    with pytest.raises(BioimpError) as err:
+        bioimp.simulate(
+            baxter,
+            reach_dmp,
+            adaptation.paper("pouring"),
+            n_steps=10,
+            backend="mujoco",
+            tau=np.ones(3),
+        )
+    assert str(err.value) == "tau: expected () or (), got (3,)".replace(" or ()", "")

@@ -584,3 +584,34 @@ def test_manifest_records_the_inputs_and_every_invocation(finished):
         "status",
     ):
         assert key in event, key
+
+
+def test_the_spec_chunk_size_is_not_part_of_the_identity(tmp_path, tiny):
+    out = tmp_path / "out"
+    execute.run(spec.load(tiny), out, progress=False, stop_after=1)
+    _write(tiny, TINY.replace("chunk_size = 4", "chunk_size = 5"))
+    meta = execute.run(spec.load(tiny), out, progress=False)
+    assert meta["status"] == "complete" and meta["events"][-1]["configs_computed"] == 8
+    assert results.load(out)["config_id"].to_pylist() == list(range(12))
+
+
+def test_a_local_ray_run_starts_without_forking_a_jax_process(tiny, tmp_path):
+    """Ray is started before JAX starts its threads, so JAX's os.fork warning never shows."""
+    pytest.importorskip("ray")
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "bioimp.cli",
+        "sweep",
+        str(tiny),
+        "--out",
+        str(out),
+        "--ray",
+        "--no-plots",
+        "--no-progress",
+    ]
+    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "os.fork" not in done.stderr
+    assert results.metadata(out)["events"][-1]["runner"] == "ray"

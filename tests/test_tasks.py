@@ -390,3 +390,17 @@ def test_trace_every_keeps_traces_short_and_divides_n_steps():
     assert (
         reproduce.trace_every(5003) == 5003
     )  # a prime: one row rather than a wrong length
+
+
+def test_a_ragged_csv_names_its_line(tmp_path):
+    from bioimp.tasks._signals import read_table
+
+    path = tmp_path / "ragged.csv"
+    path.write_text("1,2,3\n4,5,6\n7,8\n")
+    with pytest.raises(
+        BioimpError, match=r"line 3 has 2 cells, expected 3 \(as the first row\)"
+    ):
+        read_table(path, "force.file", (3, 6))
+    path.write_text("1,2,3\n4,x,6\n")
+    with pytest.raises(BioimpError, match="line 2 has a non-numeric cell 'x'"):
+        read_table(path, "force.file", (3, 6))

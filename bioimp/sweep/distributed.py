@@ -22,12 +22,19 @@ MAX_RETRIES = 3
 CONNECT_TIMEOUT_S = 10.0
 
 
-def _remote_chunk(spec, backend, chunk_size, chunk, out_dir):
+def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash):
     from bioimp.sweep import execute, store
     from bioimp.sweep import plan as planning
 
     t = time.perf_counter()
     plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
+    if (
+        plan.spec_hash != spec_hash
+    ):  # another bioimp on this node: its rows would not mix
+        raise BioimpError(
+            f"--ray: a worker on {socket.gethostname()} computes spec hash {plan.spec_hash}, "
+            f"the driver {spec_hash}; install the same bioimp on every node"
+        )
     table = execute.evaluate_chunk(plan, chunk)
     store.write_chunk(out_dir, chunk.start, table, plan.spec_hash)
     return chunk, time.perf_counter() - t
@@ -69,7 +76,8 @@ class Cluster:
         )
         spec = dataclasses.replace(plan.spec)  # a plain, picklable copy
         pending = [
-            task.remote(spec, plan.backend, plan.chunk_size, c, out_dir) for c in chunks
+            task.remote(spec, plan.backend, plan.chunk_size, c, out_dir, plan.spec_hash)
+            for c in chunks
         ]
         try:
             while pending:

@@ -144,6 +144,7 @@ class SweepSpec:
         from bioimp import __version__
 
         resolved = self.to_json()
+        del resolved["chunk_size"]  # how the work is cut, not what it computes
         if self.inputs.get("task file"):
             resolved["task"] = "<task file>"
         return {
