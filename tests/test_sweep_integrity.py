@@ -15,6 +15,8 @@ from bioimp import cli
 from bioimp.errors import BioimpError
 from bioimp.sweep import execute, results, spec, store
 
+from .test_sweep import _sweep_cmd
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # 12 configurations of 0.05 s (100 steps) of the handover task on the C backend: a run is ~1 s
@@ -298,17 +300,7 @@ def test_a_lock_file_left_by_a_killed_run_does_not_block(finished, tiny):
 
 def test_two_sweeps_started_at_once_compute_once(tmp_path, tiny):
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "bioimp.cli",
-        "sweep",
-        str(tiny),
-        "--out",
-        str(out),
-        "--no-plots",
-        "--no-progress",
-    ]
+    cmd = _sweep_cmd(tiny, out)
     procs = [
         subprocess.Popen(
             cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -495,17 +487,7 @@ def test_interrupt_prints_one_line_exits_130_and_resumes(tmp_path):
         ),
     )
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "bioimp.cli",
-        "sweep",
-        str(path),
-        "--out",
-        str(out),
-        "--no-plots",
-        "--no-progress",
-    ]
+    cmd = _sweep_cmd(path, out)
     proc = subprocess.Popen(
         cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -599,18 +581,7 @@ def test_a_local_ray_run_starts_without_forking_a_jax_process(tiny, tmp_path):
     """Ray is started before JAX starts its threads, so JAX's os.fork warning never shows."""
     pytest.importorskip("ray")
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "bioimp.cli",
-        "sweep",
-        str(tiny),
-        "--out",
-        str(out),
-        "--ray",
-        "--no-plots",
-        "--no-progress",
-    ]
+    cmd = _sweep_cmd(tiny, out, "--ray")
     done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "os.fork" not in done.stderr
