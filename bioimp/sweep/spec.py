@@ -21,6 +21,8 @@
     [score]                        # score = tracking * rmse + effort * effort (lower is better)
     tracking = 1.0
     effort = 0.001
+    max_saturation = 0.05          # a configuration whose motors sit at their limit in more than
+                                   # this fraction of the steps fails (score inf), as a diverged one
 
 Axis names: a gain field (`pi`, `delta`, `a`, `b`, `gamma`, `mu`; per joint `alpha`, `beta`, `k_min`,
 `k_max`, `k_init`, `u_init` -- all joints at once, or `beta.W2` for one joint, or `beta.scale` for a
@@ -28,6 +30,13 @@ factor on the base vector) or a task condition: `task.goal_offset` (rad, added t
 DMP goal; `task.goal_offset.E1` for one joint), `task.tau` (the DMP's temporal constant; the run
 lasts the task's duration times the largest tau / task tau in the design), `task.force_scale` (a
 factor on the task's external force), `task.payload_mass` (kg at the end effector).
+
+Every number must be a TOML number (a string such as "1.0" is refused) and finite. `name` is one
+plain file name: it names the output directory runs/<name>. The design may hold at most
+`MAX_CONFIGS` configurations. The values of each axis are checked here against the field's range
+(`bioimp.adaptation.BOUNDS`, `CONDITION_BOUNDS`; a factor must be >= 0); what depends on several
+fields (K_min <= K_max, a factor times its base) is checked per configuration by
+`bioimp.sweep.plan.make`.
 """
 
 from __future__ import annotations
