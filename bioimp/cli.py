@@ -274,8 +274,15 @@ def _positive_int(text: str) -> int:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments end as every bad input does: one ``error: ...`` line, exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bioimp", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="bioimp", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"bioimp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(

@@ -64,6 +64,9 @@ def write_bytes(path, data: bytes) -> None:
         dir=os.path.dirname(path) or ".",
     )
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

@@ -417,7 +417,8 @@ def test_non_utf8_spec_and_a_directory_as_spec(tmp_path, capsys):
 def test_bad_flags_are_named(tiny, tmp_path, flags, message, capsys):
     with pytest.raises(SystemExit) as exit_:
         _sweep(tiny, tmp_path / "out", *flags)
-    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "out").exists()
 
 
@@ -553,7 +554,7 @@ def test_plot_of_a_killed_sweep_says_how_much_is_there(tiny, tmp_path, capsys):
 
 def test_manifest_records_the_inputs_and_every_invocation(finished):
     meta = json.loads((finished / "sweep.json").read_text())
-    assert set(meta["inputs"]) == {"robot", "demonstration"}
+    assert set(meta["inputs"]) == {"robot", "robot model", "demonstration"}
     assert all(len(f["sha256"]) == 64 for f in meta["inputs"].values())
     event = meta["events"][0]
     for key in (
@@ -586,3 +587,123 @@ def test_a_local_ray_run_starts_without_forking_a_jax_process(tiny, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "os.fork" not in done.stderr
     assert results.metadata(out)["events"][-1]["runner"] == "ray"
+
+
+def test_a_changed_mjcf_include_is_refused(tmp_path, capsys):
+    """The identity covers the compiled robot, so a file the MJCF includes counts too."""
+    import mujoco
+
+    from bioimp import robots
+
+    xml = open(robots.source_file("baxter_left")).read()
+    start, end = xml.index("<actuator>"), xml.index("</actuator>") + len("</actuator>")
+    (tmp_path / "act.xml").write_text(f"<mujoco>{xml[start:end]}</mujoco>")
+    (tmp_path / "robot.xml").write_text(
+        xml[:start] + '<include file="act.xml"/>' + xml[end:]
+    )
+    assert mujoco.MjModel.from_xml_path(str(tmp_path / "robot.xml")).nu == 7
+    _write(
+        tmp_path / "task.toml",
+        "robot = 'robot.xml'\nduration = 0.05\n[reference]\n"
+        "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n",
+    )
+    spec_path = _write(tmp_path / "s.toml", TINY.replace('"handover"', '"task.toml"'))
+    out = tmp_path / "out"
+    execute.run(spec.load(spec_path), out, progress=False, stop_after=1)
+    act = tmp_path / "act.xml"
+    act.write_text(act.read_text().replace('ctrlrange="-50', 'ctrlrange="-5', 1))
+    assert _sweep(spec_path, out) == 2
+    assert "the robot model file" in capsys.readouterr().err
+
+
+def test_overwrite_never_follows_a_symbolic_link_out_of_the_directory(
+    finished, tmp_path, tiny
+):
+    keep = tmp_path / "keep"
+    (finished / "results").rename(keep)
+    (finished / "results").symlink_to(keep)
+    before = _tree(keep)
+    assert _sweep(tiny, finished, "--overwrite") == 2
+    assert _tree(keep) == before
+
+
+def test_the_refusal_says_exactly_what_differs(finished, tmp_path, capsys):
+    other = _write(tmp_path / "other.toml", TINY.replace("seed = 3", "seed = 4"))
+    assert _sweep(other, finished) == 2
+    assert "(the spec differs in seed)" in capsys.readouterr().err
+
+
+def test_the_copy_resumes_with_a_quoted_task_key(tmp_path):
+    work = tmp_path / "project"
+    work.mkdir()
+    _write(
+        work / "task.toml",
+        "duration = 0.05\n[reference]\n"
+        "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n",
+    )
+    spec_path = _write(
+        work / "s.toml", TINY.replace('task = "handover"', '"task" = "task.toml"')
+    )
+    out = tmp_path / "out"
+    execute.run(spec.load(spec_path), out, progress=False, stop_after=1)
+    assert _sweep(out / "spec.toml", out) == 0
+
+
+def test_an_explicit_chunk_size_is_capped_at_the_design(tiny):
+    from bioimp.sweep import plan
+
+    for backend in ("mujoco", "mjx"):
+        p = plan.make(spec.load(tiny), backend=backend, chunk_size=100_000)
+        assert p.chunk_size == 12
+        _, gains, *_ = plan.chunk_inputs(p, p.chunks()[0], pad=True)
+        assert gains.batch_shape == (12,)
+
+
+def test_a_killed_run_is_marked_so_by_the_next(tmp_path, tiny):
+    out = tmp_path / "out"
+    execute.run(spec.load(tiny), out, progress=False, stop_after=1)
+    meta = json.loads((out / "sweep.json").read_text())
+    meta["events"][-1]["status"] = "running"  # as a SIGKILL leaves it
+    (out / "sweep.json").write_text(json.dumps(meta))
+    meta = execute.run(spec.load(tiny), out, progress=False)
+    assert [e["status"] for e in meta["events"]] == ["killed", "complete"]
+
+
+def test_outputs_follow_the_umask(finished):
+    mask = os.umask(0)
+    os.umask(mask)
+    for path in (finished / "sweep.json", finished / "results" / store.chunk_name(0)):
+        assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_k_init_of_one_joint_keeps_the_others_at_the_swept_k_min(tmp_path):
+    body = TINY.replace(
+        '"beta.S1" = { range = [0.5, 5.0], scale = "log" }',
+        'k_min = { values = [20.0, 30.0] }\n"k_init.W2" = { values = [40.0] }',
+    )
+    from bioimp.sweep import plan
+
+    p = plan.make(spec.load(_write(tmp_path / "s.toml", body)), backend="mujoco")
+    fields = plan.gain_fields(p, np.arange(p.n_configs))
+    np.testing.assert_array_equal(fields["k_init"][:, :6], fields["k_min"][:, :6])
+    np.testing.assert_array_equal(fields["k_init"][:, 6], 40.0)
+
+
+def test_a_users_hidden_tmp_file_is_not_the_sweeps(finished, tiny):
+    (finished / ".draft.tmp").write_text("mine")
+    assert _sweep(tiny, finished, "--overwrite") == 2
+    assert (finished / ".draft.tmp").read_text() == "mine"
+
+
+def test_a_directory_with_another_specs_copy_only_is_refused(tmp_path, tiny):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "spec.toml").write_text("name = 'someone else'\n")
+    assert _sweep(tiny, out) == 2
+    assert (out / "spec.toml").read_text() == "name = 'someone else'\n"
+
+
+def test_a_dangling_symbolic_link_as_out_is_named(tmp_path, tiny, capsys):
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    assert _sweep(tiny, tmp_path / "dangling") == 2
+    assert "symbolic link to nothing" in capsys.readouterr().err

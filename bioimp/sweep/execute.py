@@ -111,7 +111,9 @@ def _spec_copy(spec: SweepSpec) -> str | None:
     raw = tomllib.loads(spec.text)
     if raw.get("task") == spec.task:
         return spec.text
-    line = re.compile(r"^(\s*task\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M)
+    line = re.compile(
+        r"^(\s*(?:task|\"task\"|'task')\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M
+    )
     quoted = '"' + spec.task.replace("\\", "\\\\").replace('"', '\\"') + '"'
     text, n = line.subn(lambda m: m.group(1) + quoted + m.group(3), spec.text, count=1)
     try:
@@ -167,7 +169,10 @@ def run(
     try:
         plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
         identity = spec.identity(plan.backend)
-        store.inspect(out_dir, plan.spec_hash, identity, overwrite)  # refuses early
+        copy = _spec_copy(spec)
+        store.inspect(
+            out_dir, plan.spec_hash, identity, overwrite, copy
+        )  # refuses early
         created = not os.path.exists(out_dir)
         os.makedirs(out_dir, exist_ok=True)
         try:
@@ -175,6 +180,7 @@ def run(
                 return _run_locked(
                     plan,
                     identity,
+                    copy,
                     out_dir,
                     overwrite,
                     progress,
@@ -191,11 +197,13 @@ def run(
             cluster.close()
 
 
-def _run_locked(plan, identity, out_dir, overwrite, progress, cluster, stop_after, log):
+def _run_locked(
+    plan, identity, copy, out_dir, overwrite, progress, cluster, stop_after, log
+):
     if plan.backend == "mjx":
         _xla.enable_compilation_cache()
     # again under the lock: another process may have written here since the first look
-    state = store.inspect(out_dir, plan.spec_hash, identity, overwrite)
+    state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
     manifest = store.read_manifest(out_dir) if state == "resume" else None
     if state == "overwrite":
         gone = store.clear(out_dir)
@@ -207,10 +215,6 @@ def _run_locked(plan, identity, out_dir, overwrite, progress, cluster, stop_afte
         os.unlink(bad.path)
     done = store.covered_ids(good, plan.n_configs)
     todo = plan.chunks(np.flatnonzero(~done))
-    copy = _spec_copy(plan.spec)
-    copy_path = os.path.join(out_dir, store.SPEC_COPY)
-    if copy is not None and not _same_text(copy_path, copy):
-        provenance.write_text(copy_path, copy)
     event = {
         "started": store.now(),
         "ended": None,
@@ -230,9 +234,17 @@ def _run_locked(plan, identity, out_dir, overwrite, progress, cluster, stop_afte
     }
     if manifest is None:
         manifest = _new_manifest(plan, identity, event["environment"])
+    for earlier in manifest.get("events", []):
+        if earlier.get("status") == "running":  # its lock is free: it was killed
+            earlier["status"] = "killed"
     manifest["events"] = [*manifest.get("events", []), event]
     manifest["status"] = "running"
-    store.write_manifest(out_dir, manifest)
+    store.write_manifest(
+        out_dir, manifest
+    )  # the manifest first: it makes OUT a sweep's
+    copy_path = os.path.join(out_dir, store.SPEC_COPY)
+    if copy is not None and not _same_text(copy_path, copy):
+        provenance.write_text(copy_path, copy)
 
     bar = _Progress(plan, int(done.sum()), progress)
     timings, computed = [], []

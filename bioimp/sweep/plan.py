@@ -140,6 +140,12 @@ def make(
     ):
         raise BioimpError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
     chunk = chunk_size or spec.chunk_size or default_chunk_size(backend, n_configs)
+    chunk = min(int(chunk), n_configs)  # a padded MJX chunk never outgrows the design
+    if backend == "mjx":  # a multiple of the devices the chunk is sharded over
+        import jax
+
+        n_dev = jax.local_device_count()
+        chunk = -(-chunk // n_dev) * n_dev
     n = len(robots.joint_names(model))
     base_gains = adaptation.make(n, **{**task.gains, **spec.fixed}, xp=np)
     plan = Plan(
@@ -226,11 +232,15 @@ def gain_fields(plan: Plan, rows: np.ndarray) -> dict:
             value = np.asarray(base[name], float)
             fields[name] = np.broadcast_to(value, shape(name)).copy()
     gain_axes = [a for a in plan.spec.axes if a.kind == "gain"]
-    for axis in sorted(gain_axes, key=lambda a: a.scale_base):  # factors act last
+    # factors act last; k_init after K_min, whose (swept) value is k_init's default
+    order = lambda a: (a.scale_base, a.target == "k_init")
+    for axis in sorted(gain_axes, key=order):
         v = plan.values[axis.name][rows]
-        if (
+        if axis.target == "k_init" and "k_init" not in fields:
+            fields["k_init"] = fields["k_min"].copy()
+        elif (
             axis.target not in fields
-        ):  # a default of `adaptation.make` (k_init = K_min, u = 0)
+        ):  # a default of `adaptation.make` (u_init = 0, ...)
             default = getattr(plan.base_gains, axis.target)
             fields[axis.target] = np.broadcast_to(default, shape(axis.target)).copy()
         if axis.scale_base:

@@ -464,11 +464,24 @@ def design_size(axes, design: str, samples: int | None) -> int:
 
 
 def digests(task) -> dict:
-    """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`)."""
-    return {
+    """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`),
+    and of the compiled robot model, which covers what its MJCF includes (files, meshes)."""
+    import mujoco
+
+    from bioimp import robots
+
+    out = {
         role: {"path": path, "sha256": provenance.file_sha256(path)}
         for role, path in task.input_files().items()
     }
+    model = robots.load(task.robot)
+    blob = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, blob)
+    out["robot model"] = {
+        "path": out["robot"]["path"],
+        "sha256": hashlib.sha256(blob.tobytes()).hexdigest(),
+    }
+    return out
 
 
 def _fixed_value(name: str, value, n_joints: int):

@@ -48,10 +48,12 @@ HASH_KEY = b"bioimp.spec_hash"
 START_KEY = b"bioimp.chunk_start"
 DIGEST_KEY = b"bioimp.rows_sha256"
 CHUNK_FILE = re.compile(r"^chunk-(\d{9})\.parquet$")
-TEMP_FILE = re.compile(
-    r"^\..+\.tmp$"
-)  # what `provenance.write_bytes` leaves if killed mid-write
 PLOT_FILE = re.compile(r"^(pareto|responses|heatmap-.+)\.png$")
+# what `provenance.write_bytes` leaves of one of the files above if killed mid-write
+TEMP_FILE = re.compile(
+    r"^\.(sweep\.json|spec\.toml|chunk-\d{9}\.parquet|(pareto|responses|heatmap-.+)\.png)"
+    r"\..+\.tmp$"
+)
 
 
 def chunk_name(start: int) -> str:
@@ -68,16 +70,20 @@ def chunk_path(out_dir: str, start: int) -> str:
 def foreign_entries(out_dir: str) -> list[str]:
     """Paths (relative to ``out_dir``) of everything in it that a sweep did not write."""
     out = []
+    plain_file = lambda p: os.path.isfile(p) and not os.path.islink(p)
     for name in sorted(os.listdir(out_dir)):
         path = os.path.join(out_dir, name)
         if name in (MANIFEST, SPEC_COPY, LOCK) or TEMP_FILE.match(name):
-            if not os.path.isfile(path):
+            if not plain_file(path):
                 out.append(name)
         elif name in (RESULTS, PLOTS) and os.path.isdir(path):
+            if os.path.islink(path):  # a link leads out of OUT: never ours to delete
+                out.append(f"{name} (a symbolic link)")
+                continue
             pattern = CHUNK_FILE if name == RESULTS else PLOT_FILE
             for inner in sorted(os.listdir(path)):
                 ok = pattern.match(inner) or TEMP_FILE.match(inner)
-                if not (ok and os.path.isfile(os.path.join(path, inner))):
+                if not (ok and plain_file(os.path.join(path, inner))):
                     out.append(f"{name}/{inner}")
         else:
             out.append(name)
@@ -109,6 +115,9 @@ def write_manifest(out_dir: str, manifest: dict) -> None:
 def describe_difference(old: dict, identity: dict) -> str:
     """What differs between a recorded identity and this run's, in words."""
     recorded = old.get("identity") or {}
+    identity = json.loads(
+        json.dumps(identity)
+    )  # tuples as lists, as they were recorded
     if not recorded:
         return f"hash {old.get('spec_hash')}"
     changed = []
@@ -124,13 +133,18 @@ def describe_difference(old: dict, identity: dict) -> str:
     return "; ".join(changed) or f"hash {old.get('spec_hash')}"
 
 
-def inspect(out_dir: str, spec_hash: str, identity: dict, overwrite: bool) -> str:
+def inspect(
+    out_dir: str, spec_hash: str, identity: dict, overwrite: bool, spec_text=None
+) -> str:
     """Whether this run may use ``out_dir``, read-only: ``"new"`` (absent or empty),
-    ``"resume"`` (this spec's results) or ``"overwrite"``.
+    ``"resume"`` (this spec's results) or ``"overwrite"``. ``spec_text`` is what this run
+    writes as OUT/spec.toml.
 
     Raises:
       BioimpError: naming why the directory is refused; nothing has been written.
     """
+    if os.path.islink(out_dir) and not os.path.exists(out_dir):
+        raise BioimpError(f"out: {out_dir} is a symbolic link to nothing")
     if not os.path.exists(out_dir):
         return "new"
     if not os.path.isdir(out_dir):
@@ -152,6 +166,14 @@ def inspect(out_dir: str, spec_hash: str, identity: dict, overwrite: bool) -> st
                 f"out: {out_dir} holds the results of another sweep spec (chunks of hash "
                 f"{', '.join(sorted(others))}, this one is {spec_hash}); use another --out"
             )
+        copy = os.path.join(out_dir, SPEC_COPY)
+        if os.path.exists(copy) and spec_text is not None:
+            with open(copy, encoding="utf-8", errors="replace") as fh:
+                if fh.read() != spec_text:
+                    raise BioimpError(
+                        f"out: {out_dir} holds the {SPEC_COPY} of another sweep spec and no "
+                        f"{MANIFEST}; use another --out"
+                    )
         if overwrite:
             raise BioimpError(
                 f"out: {out_dir} has no {MANIFEST}, so --overwrite will not delete anything "
@@ -360,6 +382,7 @@ class CorruptChunk(BioimpError):
     """A chunk file that cannot be trusted."""
 
     def __init__(self, path: str, why: str):
+        why = " ".join(why.split())  # one line, whatever the reader's message held
         super().__init__(f"results: {path} is corrupt ({why})")
         self.path, self.why = path, why
 
