@@ -39,6 +39,7 @@ from bioimp.sim._control import (
     check_force_weights,
     explicit_reference,
     external_force,
+    physics_model,
 )
 
 BACKENDS = ("mjx", "mujoco")
@@ -50,6 +51,8 @@ __all__ = [
     "SimOptions",
     "SimResult",
     "default_backend",
+    "device_name",
+    "physics_model",
     "simulate",
 ]
 
@@ -74,6 +77,11 @@ class SimResult:
     backend: str
     device: str
     dt: float
+
+
+def device_name() -> str:
+    """Where MJX runs, e.g. ``"gpu:NVIDIA H100 80GB HBM3"`` or ``"cpu:cpu"``."""
+    return mjx_backend.device_name()
 
 
 def default_backend() -> str:
@@ -134,6 +142,8 @@ def simulate(
     joint_limits: str = "off",
     checkpoint_every: int | tuple[int, ...] | None = DEFAULT_CHECKPOINT_EVERY,
     unroll: int = 1,
+    static_indexing: str = "auto",
+    damping_solve: str = "unrolled",
     nthread: int = 0,
 ) -> SimResult:
     """Run the closed loop for one configuration or a batch of them.
@@ -162,6 +172,8 @@ def simulate(
       checkpoint_every: MJX: steps per `jax.checkpoint`ed block, bounding the memory of
         `jax.grad` through the run (see `SimOptions`); no effect on the values.
       unroll: MJX: loop steps per compiled iteration (`jax.lax.scan` unroll).
+      static_indexing: MJX: ``"auto"``, ``"slices"`` or ``"gathers"`` (see `SimOptions`).
+      damping_solve: MJX: ``"unrolled"`` or ``"mjx"`` (see `SimOptions`).
       nthread: C backend threads (0: all CPUs).
 
     Returns:
@@ -200,6 +212,8 @@ def simulate(
         joint_limits=joint_limits,
         checkpoint_every=checkpoint_every,
         unroll=unroll,
+        static_indexing=static_indexing,
+        damping_solve=damping_solve,
     )
     wrench = external_force(force, opts.n_steps)
     batch_shape = gains.batch_shape
@@ -263,7 +277,6 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
         None if wrench is None else wrench.shape[1],
         weights is None,
         per_config_mix,
-        mjx_backend.static_indexing(),  # read while tracing: a changed setting retraces
     )
     if key not in compiled:
         compiled[key] = jax.jit(

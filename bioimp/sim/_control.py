@@ -18,6 +18,8 @@ from bioimp.errors import BioimpError
 
 COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
+STATIC_INDEXING = ("auto", "slices", "gathers")
+DAMPING_SOLVES = ("unrolled", "mjx")
 # steps per rematerialised block of the MJX scan (reverse-mode memory; issue 6). Each step under
 # its own checkpoint: the state is stored every step (~139 B per configuration-step by XLA:CPU's
 # analysis, goal 200 B) and each step is recomputed once in reverse without stacking its ~400
@@ -51,6 +53,11 @@ class SimOptions:
         state every step and recomputes each step alone, without stacking its residuals (see
         `bioimp.sim.mjx_backend._checkpointed_scan`). Forward values unchanged.
       unroll: MJX only: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
+      static_indexing: MJX only: how MJX's static tree indexing is traced (`_mjx_static_index`):
+        ``"slices"``, ``"gathers"`` (MJX's own) or ``"auto"`` (slices unless JAX's default backend
+        is the CPU). The same values either way.
+      damping_solve: MJX only: Euler's implicit-damping solve ``"unrolled"`` here for small arms
+        (`bioimp.sim._linalg`) or MJX's own (``"mjx"``). The same values to rounding.
     """
 
     n_steps: int
@@ -62,6 +69,8 @@ class SimOptions:
     joint_limits: str = "off"
     checkpoint_every: int | tuple[int, ...] | None = DEFAULT_CHECKPOINT_EVERY
     unroll: int = 1
+    static_indexing: str = "auto"
+    damping_solve: str = "unrolled"
 
     def __post_init__(self):
         if int(self.unroll) != self.unroll or self.unroll < 1:
@@ -99,6 +108,16 @@ class SimOptions:
             raise BioimpError(
                 "checkpoint_every: must be None, a positive integer or a tuple of them "
                 f"(outer to inner), got {every!r}"
+            )
+        if self.static_indexing not in STATIC_INDEXING:
+            raise BioimpError(
+                f"static_indexing: {self.static_indexing!r} is not one of "
+                f"{', '.join(STATIC_INDEXING)}"
+            )
+        if self.damping_solve not in DAMPING_SOLVES:
+            raise BioimpError(
+                f"damping_solve: {self.damping_solve!r} is not one of "
+                f"{', '.join(DAMPING_SOLVES)}"
             )
         if not self.max_qvel > 0:
             raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")

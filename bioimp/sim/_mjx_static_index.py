@@ -1,42 +1,32 @@
-"""Static indexing in MJX as slices, not gathers: the same values, fewer kernels under `jax.grad`.
+"""A workaround for MJX's static tree indexing: slices, not gathers, under `jax.grad`.
 
-MJX walks the kinematic tree with index arrays known when the model is built (numpy), but three
-of its helpers turn them into gather or scatter operations, whose transposes under reverse mode
-are scatter-adds: kernels XLA:GPU cannot fuse with their neighbours (round1's H100 gradient profile,
-BENCHMARKS.md: 34 scatters, a third of the reverse step's time). For a serial arm every one of
-these indexings is a slice or the identity:
+The MJX behaviour it works around (mujoco-mjx 3.17.0): ``scan._take`` takes a static index array
+as a slice only when it is one contiguous run starting above 0 (its test reads ``idx > 0``), so
+each level of a serial chain, whose run starts at 0, becomes a gather; ``math.axis_angle_to_quat``
+builds ``[cos, sin * axis]`` with ``jnp.insert``; and `scan.body_tree` sums children with a
+scatter-add ``jax.ops.segment_sum`` even where the static ids are the identity. Under reverse
+mode each gather's transpose is a scatter, a kernel XLA:GPU does not fuse. Here, for the code
+traced inside `patched` only: static indices of a few ascending runs are taken as slices,
+the quaternion is a concatenation, and the identity sum returns its input. Every other input goes
+to MJX's own code; the values, order and dtypes are the same (a -0.0 stays -0.0 where MJX's
+scatter-add gives +0.0). Measured gains are in BENCHMARKS.md.
 
-- ``scan._take`` (every take of `scan.body_tree` and `scan.flat`) gathers unless the indices are
-  one contiguous run starting above 0 (its own test reads ``idx > 0``), so the chain's
-  ``[0]``-takes, one per tree level, are gathers. Here any static index array that splits into
-  a few contiguous ascending runs is taken as slices (concatenated); others keep the gather.
-- ``math.axis_angle_to_quat`` builds ``[cos, sin * axis]`` with ``jnp.insert`` (a scatter and a
-  gather per joint); here it is a concatenation.
-- `scan.body_tree`'s upward sums use ``jax.ops.segment_sum`` (a scatter-add) also where the
-  static segment ids are ``0..n-1`` over ``n`` rows, i.e. the identity (every body of a chain has
-  one child); here that case returns its input.
-
-Each replacement returns the same elements as MJX's own code, in the same order, with the same
-dtype (the identity sum skips only adding zeros, so a -0.0 stays -0.0 where MJX's scatter-add
-gives +0.0), and hands every other input to MJX's code. `patched` installs them for the duration
-of a trace (`bioimp.sim.mjx_backend.rollout`) and then puts back what it found. While installed
-they are module attributes, so another thread tracing MJX at that moment sees them too (and any
-caller of ``jax.ops.segment_sum``, which falls through to JAX's for every other input); traces
-through `patched` take a lock, so they run one at a time.
-
-Where (``BIOIMP_MJX_INDEXING``): ``auto`` (default) uses the slices where JAX's default backend is
-a GPU or TPU and MJX's own gathers on the CPU; ``slices`` and ``gathers`` force one. Measured
-(BENCHMARKS.md, fifth session): on an H100 1.17x on the gradient and 1.11x on the forward; on a
-2-core CPU 0.71-0.95x over four A/Bs, where a scatter is a short loop, not a kernel launch.
-Written against mujoco-mjx 3.17.0 (pinned); `patched` raises if the functions it replaces are
-not there.
+Containment: only attributes of MJX's modules are replaced (`scan._take`, `math.axis_angle_to_quat`
+and the ``jax`` name inside `scan`, which sees our ``segment_sum``), for the duration of a trace,
+under a lock, and put back after. On any mujoco-mjx other than `CHECKED_MJX_VERSION`, or where a
+replaced function is missing, MJX's own code runs and one warning says so. ``static_indexing``
+(`bioimp.sim.SimOptions`): ``auto`` uses the slices unless JAX's default backend is the CPU (where
+a scatter is a cheap loop and MJX's gathers measure faster), ``slices`` / ``gathers`` force one.
+Remove this module when MJX's ``_take`` takes runs starting at 0 as slices.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
+import importlib.metadata
 import threading
+import types
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -46,8 +36,10 @@ from mujoco.mjx._src import scan as mjx_scan
 
 from bioimp.errors import BioimpError
 
-INDEXING_ENV = "BIOIMP_MJX_INDEXING"
 INDEXING = ("auto", "slices", "gathers")
+# The replacements are checked (tests) against this release's private functions; on any other,
+# MJX's own code runs. Remove this module once `scan._take` takes runs starting at 0 as slices.
+CHECKED_MJX_VERSION = "3.17.0"
 # more contiguous runs than this keep the gather (a choice, not measured: a chain needs 1 or 2)
 MAX_RUNS = 4
 
@@ -136,47 +128,87 @@ def _segment_sum(data, segment_ids, num_segments=None, *args, **kwargs):
     return _originals["segment_sum"](data, segment_ids, num_segments, *args, **kwargs)
 
 
+class _Forward(types.ModuleType):
+    """A stand-in for a module inside MJX's `scan` module only: every attribute is the real
+    module's but those given, so ``jax.ops.segment_sum`` is ours for MJX's tree sums and JAX's
+    everywhere else."""
+
+    def __init__(self, target: types.ModuleType, **overrides):
+        super().__init__(target.__name__)
+        self._target = target
+        self.__dict__.update(overrides)
+
+    def __getattr__(self, name):
+        return getattr(self._target, name)
+
+
+_SCAN_JAX = _Forward(jax, ops=_Forward(jax.ops, segment_sum=_segment_sum))
 _SLOTS = (
     (mjx_scan, "_take", _take),
     (mjx_math, "axis_angle_to_quat", _axis_angle_to_quat),
-    (jax.ops, "segment_sum", _segment_sum),
+    (mjx_scan, "jax", _SCAN_JAX),
 )
 _found: list = []  # what `patched` replaced, put back when the outermost block ends
+_warned: list = []
 
 
-def wanted() -> bool:
-    """Whether `patched` installs the slices: ``BIOIMP_MJX_INDEXING`` and the default backend.
+def _fallback_reason() -> str | None:
+    """Why MJX's own code must run: another mujoco-mjx, or a function this module replaces gone."""
+    try:
+        version = importlib.metadata.version("mujoco-mjx")
+    except importlib.metadata.PackageNotFoundError:
+        version = None
+    if version != CHECKED_MJX_VERSION:
+        return f"mujoco-mjx {version} is installed, the replacements are checked against {CHECKED_MJX_VERSION}"
+    missing = [
+        f"{module.__name__}.{name}"
+        for module, name, _ in _SLOTS
+        if not hasattr(module, name)
+    ]
+    if (
+        missing
+        or _originals["take"] is None
+        or _originals["axis_angle_to_quat"] is None
+    ):
+        return f"{', '.join(missing) or 'a replaced function'} not found in mujoco-mjx"
+    return None
 
-    ``auto`` asks `jax.default_backend`, not the device a computation is later placed on.
+
+def wanted(mode: str = "auto") -> bool:
+    """Whether `patched` installs the slices for ``mode`` (``"auto"``, ``"slices"``, ``"gathers"``).
+
+    ``auto`` asks `jax.default_backend`, not the device a computation is later placed on. Where
+    `_fallback_reason` finds one, MJX's own code runs, with one warning per process.
     """
-    if "BIOIMP_MJX_GATHERS" in os.environ:  # this module's first name for it
-        raise BioimpError(
-            f"BIOIMP_MJX_GATHERS is no longer read: set {INDEXING_ENV}=gathers (or slices, auto)"
-        )
-    mode = os.environ.get(INDEXING_ENV, "auto")
     if mode not in INDEXING:
         raise BioimpError(
-            f"{INDEXING_ENV}={mode!r}: must be one of {', '.join(INDEXING)}"
+            f"static_indexing: {mode!r} is not one of {', '.join(INDEXING)}"
         )
-    if mode == "auto":
-        return jax.default_backend() != "cpu"
-    return mode == "slices"
+    if mode == "gathers" or (mode == "auto" and jax.default_backend() == "cpu"):
+        return False
+    reason = _fallback_reason()
+    if reason is not None:
+        if not _warned:
+            _warned.append(reason)
+            warnings.warn(
+                f"bioimp: MJX's static indexing stays MJX's own gathers ({reason}); results "
+                "are the same, gradients on a GPU slower",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        return False
+    return True
 
 
 @contextlib.contextmanager
-def patched():
+def patched(mode: str = "auto"):
     """MJX with the static-index replacements above, for the code run inside the block.
 
     A no-op where `wanted` says MJX's own gathers (on the CPU by default).
     """
-    if not wanted():
+    if not wanted(mode):
         yield
         return
-    if _originals["take"] is None or _originals["axis_angle_to_quat"] is None:
-        raise BioimpError(
-            "mujoco-mjx: scan._take / math.axis_angle_to_quat not found; bioimp is written "
-            f"against mujoco-mjx 3.17.0 (set {INDEXING_ENV}=gathers to run MJX's own indexing)"
-        )
     global _depth
     with _lock:
         if _depth == 0:

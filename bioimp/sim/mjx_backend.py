@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import os
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +37,6 @@ from bioimp.sim._control import (
     wrench_at_site,
 )
 
-LIBRARY_SOLVE_ENV = "BIOIMP_MJX_LIBRARY_SOLVE"
 MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
 
 
@@ -48,7 +46,7 @@ def _gravity_torque(mx, d):
     return mjx.rne(mx, still).qfrc_bias
 
 
-def _physics_step(plant, d, ctrl, xfrc):
+def _physics_step(plant, d, ctrl, xfrc, damping_solve="unrolled"):
     """Actuation, acceleration, constraint solve where there are rows, Euler (`mjx.euler`).
 
     Where the model has joint damping, Euler integrates it implicitly: MuJoCo solves
@@ -65,7 +63,7 @@ def _physics_step(plant, d, ctrl, xfrc):
     d = mjx.fwd_actuation(mx, d)
     d = mjx.fwd_acceleration(mx, d)
     d = mjx.solve(mx, d) if plant.has_constraints else d.replace(qacc=d.qacc_smooth)
-    if plant.mx_advance is None:
+    if plant.mx_advance is None or damping_solve == "mjx":
         return mjx.euler(mx, d)
     h = mx.opt.timestep
     m_damped = mjx.full_m(mx, d) + jnp.diag(h * mx.dof_damping)
@@ -154,16 +152,12 @@ class Plant:
         # MJX sizes its constraint rows statically (every limited joint has one, active or not)
         self.has_constraints = self.d0._impl.efc_J.size > 0
         # the implicit-damping solve of Euler done here, unrolled, for small arms (see
-        # `_physics_step`); BIOIMP_MJX_LIBRARY_SOLVE=1 keeps MJX's own (for A/B benchmarks)
+        # `_physics_step`; `SimOptions.damping_solve="mjx"` keeps MJX's own)
         self.mx_advance = None
         implicit_damping = np.any(model.dof_damping > 0) and not (
             model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
         )
-        if (
-            implicit_damping
-            and model.nv <= _linalg.UNROLL_MAX_N
-            and not os.environ.get(LIBRARY_SOLVE_ENV)
-        ):
+        if implicit_damping and model.nv <= _linalg.UNROLL_MAX_N:
             opt = self.mx.opt
             self.mx_advance = self.mx.replace(
                 opt=opt.replace(
@@ -199,7 +193,7 @@ def rollout(
     """
     with (
         jax.default_matmul_precision(MATMUL_PRECISION),
-        _mjx_static_index.patched(),
+        _mjx_static_index.patched(opts.static_indexing),
     ):
         return _rollout(plant, opts, gains, reference, force, force_weights)
 
@@ -273,7 +267,7 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
                 mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
             )
             xfrc = xfrc.at[plant.body].set(row)
-        d = _physics_step(plant, d, tau.astype(d.ctrl.dtype), xfrc)
+        d = _physics_step(plant, d, tau.astype(d.ctrl.dtype), xfrc, opts.damping_solve)
         physics = _PhysicsState.of(d, plant.has_constraints)
         acc = fold_metrics(
             acc,
@@ -352,9 +346,10 @@ def batched(
     return fn
 
 
-def static_indexing() -> str:
-    """``"slices"`` or ``"gathers"``: how a rollout traced now indexes MJX's tree (`_mjx_static_index`)."""
-    return "slices" if _mjx_static_index.wanted() else "gathers"
+def static_indexing(mode: str = "auto") -> str:
+    """``"slices"`` or ``"gathers"``: how a rollout traced now with ``mode`` indexes MJX's tree
+    (`_mjx_static_index`)."""
+    return "slices" if _mjx_static_index.wanted(mode) else "gathers"
 
 
 def device_name() -> str:
