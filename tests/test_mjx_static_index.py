@@ -1,6 +1,7 @@
 """MJX's static indexing as slices (`bioimp.sim._mjx_static_index`): same values, fewer gathers."""
 
 import collections
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -98,49 +99,58 @@ def test_axis_angle_to_quat_and_segment_sum_equal_mjx_without_scatters():
     assert not weak.weak_type  # typed like JAX's sum
 
 
-def test_where_the_slices_are_used(monkeypatch):
-    monkeypatch.delenv(msi.INDEXING_ENV, raising=False)
-    assert msi.wanted() == (jax.default_backend() != "cpu")  # auto: not on the CPU
-    for mode, want in (("slices", True), ("gathers", False)):
-        monkeypatch.setenv(msi.INDEXING_ENV, mode)
-        assert msi.wanted() is want
-    monkeypatch.setenv(msi.INDEXING_ENV, "scatter")
+def test_where_the_slices_are_used():
+    assert msi.wanted("auto") == (jax.default_backend() != "cpu")  # not on the CPU
+    assert msi.wanted("slices") is True and msi.wanted("gathers") is False
     with pytest.raises(
-        BioimpError, match="BIOIMP_MJX_INDEXING='scatter'.*auto, slices, gathers"
+        BioimpError,
+        match="static_indexing: 'scatter' is not one of auto, slices, gathers",
     ):
-        msi.wanted()
-    monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
-    with msi.patched():
+        msi.wanted("scatter")
+    with msi.patched("gathers"):
         assert mjx_scan._take is msi._originals["take"]
-    monkeypatch.setenv("BIOIMP_MJX_GATHERS", "1")  # the first name, no longer read
-    with pytest.raises(BioimpError, match="BIOIMP_MJX_INDEXING=gathers"):
-        msi.wanted()
+    with pytest.raises(BioimpError, match="static_indexing"):
+        SimOptions(n_steps=1, static_indexing="scatter")
+
+
+def test_another_mujoco_mjx_falls_back_to_its_own_code_with_one_warning(monkeypatch):
+    monkeypatch.setattr(msi, "CHECKED_MJX_VERSION", "0.0.1")
+    monkeypatch.setattr(msi, "_warned", [])
+    with pytest.warns(RuntimeWarning, match="checked against 0.0.1"):
+        assert msi.wanted("slices") is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process, not per trace
+        with msi.patched("slices"):
+            assert mjx_scan._take is msi._originals["take"]
+    monkeypatch.setattr(msi, "CHECKED_MJX_VERSION", "3.17.0")
+    monkeypatch.delattr(mjx_scan, "_take")  # a release that renamed it
+    monkeypatch.setattr(msi, "_warned", [])
+    with pytest.warns(RuntimeWarning, match="_take not found"):
+        assert msi.wanted("slices") is False
 
 
 def test_patched_puts_back_what_it_found(monkeypatch):
-    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
     spy = lambda obj, idx: obj
     monkeypatch.setattr(mjx_scan, "_take", spy)
-    with msi.patched():
+    with msi.patched("slices"):
         assert mjx_scan._take is msi._take
     assert mjx_scan._take is spy
 
 
-def test_patched_installs_only_inside_the_block(monkeypatch):
-    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
-    before = (mjx_scan._take, mjx_math.axis_angle_to_quat, jax.ops.segment_sum)
-    assert before == tuple(
-        msi._originals.values()
-    )  # nothing left installed by earlier tests
-    with pytest.raises(RuntimeError), msi.patched():
+def test_patched_installs_only_inside_the_block_and_only_in_mjx():
+    before = (mjx_scan._take, mjx_math.axis_angle_to_quat, mjx_scan.jax)
+    assert before == (msi._originals["take"], msi._originals["axis_angle_to_quat"], jax)
+    with pytest.raises(RuntimeError), msi.patched("slices"):
         assert mjx_scan._take is msi._take
         assert mjx_math.axis_angle_to_quat is msi._axis_angle_to_quat
-        assert jax.ops.segment_sum is msi._segment_sum
-        with msi.patched():  # nested (a rollout traced inside another's trace)
+        assert mjx_scan.jax.ops.segment_sum is msi._segment_sum  # MJX's tree sums
+        assert mjx_scan.jax.numpy is jax.numpy  # everything else is JAX's
+        assert jax.ops.segment_sum is msi._originals["segment_sum"]  # and JAX untouched
+        with msi.patched("slices"):  # nested (a rollout traced inside another's trace)
             pass
         assert mjx_scan._take is msi._take
         raise RuntimeError("restored after an error too")
-    assert (mjx_scan._take, mjx_math.axis_angle_to_quat, jax.ops.segment_sum) == before
+    assert (mjx_scan._take, mjx_math.axis_angle_to_quat, mjx_scan.jax) == before
 
 
 def _primitive_counts(jaxpr, counts):
@@ -158,14 +168,16 @@ def _primitive_counts(jaxpr, counts):
     return counts
 
 
-def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers(monkeypatch):
+def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers():
     """Slices against MJX's gathers: the loop's values and gradients, and the indexing left."""
     model, params, gains = bench.workload(2)
     plant = mjx_backend.Plant(model)
-    opts = SimOptions(n_steps=20)
 
-    def run():  # new functions each time: jit and make_jaxpr cache traces per function
+    def run(
+        mode,
+    ):  # new functions each time: jit and make_jaxpr cache traces per function
         def metrics(g):
+            opts = SimOptions(n_steps=20, static_indexing=mode)
             return jax.vmap(lambda gg: mjx_backend.rollout(plant, opts, gg, params)[0])(
                 g
             )
@@ -182,10 +194,8 @@ def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers(monkeypat
         g, m = jax.jit(grad)(gains)
         return m, g, n
 
-    monkeypatch.setenv(msi.INDEXING_ENV, "slices")
-    m, g, n = run()
-    monkeypatch.setenv(msi.INDEXING_ENV, "gathers")
-    m0, g0, n0 = run()
+    m, g, n = run("slices")
+    m0, g0, n0 = run("gathers")
     for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
         np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)
     for name in ("pi", "delta", "alpha", "beta", "a", "b"):

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pyarrow as pa
 
-from bioimp import _xla, provenance, sim
+from bioimp import _xla, params, provenance, sim
 from bioimp import metrics as loop_metrics
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
@@ -83,6 +83,16 @@ def rows(plan: planning.Plan, chunk: planning.Chunk, metrics: dict) -> pa.Table:
     }
     for name, values in plan.values.items():
         cols[name] = pa.array(values[ids], pa.float64())
+    effective = params.effective_columns(
+        planning.gain_fields(plan, ids),
+        [a.param for a in plan.spec.axes],
+        plan.joint_names,
+    )
+    for (
+        name,
+        values,
+    ) in effective.items():  # the gains simulated, e.g. beta after beta.scale
+        cols[name] = pa.array(values, pa.float64())
     for name in SCALAR_METRICS:
         v = metrics[name]
         cols[name] = pa.array(v, pa.bool_() if v.dtype == bool else pa.float64())

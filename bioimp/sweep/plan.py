@@ -18,10 +18,10 @@ import os
 
 import numpy as np
 
-from bioimp import adaptation, robots, sim, tasks
+from bioimp import adaptation, params, robots, sim, tasks
 from bioimp.errors import BioimpError
 from bioimp.sweep import design
-from bioimp.sweep.spec import JOINT_GAINS, SCALAR_GAINS, SweepSpec, digests
+from bioimp.sweep.spec import SweepSpec, digests
 
 # The throughput plateau starts at 32768 configurations on the H100 and H200 (BENCHMARKS.md).
 MJX_GPU_CHUNK_MAX = 32768
@@ -80,9 +80,10 @@ class Plan:
     n_configs: int
     values: dict  # axis name -> (n_configs,) values
     profiles: np.ndarray | None  # (K, n_steps, 6) force profiles
-    profile_axes: tuple[
-        str, ...
-    ]  # what scales each profile: "task.force_scale" / "task.payload_mass"
+    # what weights each profile ("task.force_scale" / "task.payload_mass") and its weight when
+    # that condition is not swept (1, the task's payload mass)
+    profile_axes: tuple[str, ...]
+    profile_weights: tuple[float, ...]
     spec_hash: str
 
     def chunks(self, ids: np.ndarray | None = None) -> list[Chunk]:
@@ -105,19 +106,17 @@ def default_chunk_size(backend: str, n_configs: int) -> int:
             min(MJX_GPU_CHUNK_MAX, 2 ** (fit.bit_length() - 1))
             * jax.local_device_count()
         )
-    size = min(size, n_configs)
-    n_dev = jax.local_device_count() if backend == "mjx" else 1
-    return (
-        -(-size // n_dev) * n_dev
-    )  # a multiple of the devices the chunk is sharded over
+    return min(size, n_configs)
 
 
 def make(
     spec: SweepSpec, backend: str | None = None, chunk_size: int | None = None
 ) -> Plan:
     backend = backend or spec.backend or sim.default_backend()
-    task = tasks.get(spec.task)
-    _check_inputs_unchanged(spec, task)
+    task = spec.loaded_task
+    if task is None:  # a spec built without loading its task: read it now
+        task = tasks.get(spec.task)
+    _check_inputs_unchanged(spec, task, reread=spec.loaded_task is None)
     if spec.duration is not None:
         task = _shortened(task, spec.duration)
     model = task.model()
@@ -126,15 +125,9 @@ def make(
     n_steps = task.n_steps
     if "task.tau" in values:  # slower movements need a longer horizon (spec docstring)
         n_steps = round(n_steps * max(1.0, values["task.tau"].max() / task.dmp.tau))
-    profiles, profile_axes = [], []
-    if task.force is not None:
-        profiles.append(_padded(task.force, n_steps))
-        profile_axes.append("task.force_scale")
-    if task.payload is not None or "task.payload_mass" in values:
-        payload = task.payload or tasks.Payload(mass=1.0)
-        t = np.arange(n_steps) * task.dt
-        profiles.append(payload.weight(t, mass=1.0))
-        profile_axes.append("task.payload_mass")
+    profiles, conditions, weights = task.wrench_profiles(
+        n_steps, payload="task.payload_mass" in values
+    )
     if chunk_size is not None and (
         isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1
     ):
@@ -161,17 +154,21 @@ def make(
         n_configs=n_configs,
         values=values,
         profiles=np.stack(profiles) if profiles else None,
-        profile_axes=tuple(profile_axes),
+        profile_axes=tuple(f"task.{c}" for c in conditions),
+        profile_weights=tuple(weights),
         spec_hash=spec.hash(backend),
     )
     check_values(plan)
     return plan
 
 
-def _check_inputs_unchanged(spec: SweepSpec, task: tasks.Task) -> None:
-    """The files the task was read from now are the ones the spec's identity was taken of."""
+def _check_inputs_unchanged(spec: SweepSpec, task: tasks.Task, reread: bool) -> None:
+    """The files read now are the ones the spec's identity was taken of: the robot (which every
+    plan compiles), and with ``reread`` the task's own files too."""
     now = digests(task)
     for role, recorded in spec.inputs.items():
+        if not reread and role not in ("robot", "robot model"):
+            continue
         if now.get(role, {}).get("sha256") != recorded["sha256"]:
             raise BioimpError(
                 f"task: the {role} file {recorded['path']} changed after the spec was read; "
@@ -187,21 +184,15 @@ def check_values(plan: Plan) -> None:
     """
     for lo in range(0, plan.n_configs, CHECK_BLOCK):
         rows = np.arange(lo, min(lo + CHECK_BLOCK, plan.n_configs))
-        fields = gain_fields(plan, rows)
-        problem = adaptation.find_invalid(fields)
-        if problem is None:
-            continue
-        field, index, rule = problem
-        config = int(rows[index[0]])
-        joint = f" for joint {plan.joint_names[index[1]]}" if len(index) > 1 else ""
-        related = {field, "k_min", "k_max"} if field in ("k_min", "k_init") else {field}
-        axes = [a for a in plan.spec.axes if a.kind == "gain" and a.target in related]
-        where = ", ".join(f"axes.{a.name}" for a in axes) or "fixed"
-        values = ", ".join(f"{a.name} = {plan.values[a.name][config]:g}" for a in axes)
-        raise BioimpError(
-            f"{where}: configuration {config} ({values}) gives {field} = "
-            f"{fields[field][index]:g}{joint}, but {field} must {rule}"
+        message = params.first_invalid(
+            gain_fields(plan, rows),
+            [a.param for a in plan.spec.axes],
+            {name: v[rows] for name, v in plan.values.items()},
+            plan.joint_names,
+            offset=lo,
         )
+        if message is not None:
+            raise BioimpError(message)
 
 
 def _shortened(task: tasks.Task, duration: float) -> tasks.Task:
@@ -221,47 +212,14 @@ def _padded(force: np.ndarray, n: int) -> np.ndarray:
 
 
 def gain_fields(plan: Plan, rows: np.ndarray) -> dict:
-    """The effective gain fields of configurations ``rows`` as numpy arrays (batch first),
-    not yet validated: the task's gains, then [fixed], then the axes (factors last)."""
-    c, n = len(rows), len(plan.joint_names)
-    base = {**plan.task.gains, **plan.spec.fixed}
-    shape = lambda name: (c, n) if name in JOINT_GAINS else (c,)
-    fields = {}
-    for name in SCALAR_GAINS + JOINT_GAINS:
-        if name in base:
-            value = np.asarray(base[name], float)
-            fields[name] = np.broadcast_to(value, shape(name)).copy()
-    gain_axes = [a for a in plan.spec.axes if a.kind == "gain"]
-    # factors act last; k_init after K_min, whose (swept) value is k_init's default
-    order = lambda a: (a.scale_base, a.target == "k_init")
-    for axis in sorted(gain_axes, key=order):
-        v = plan.values[axis.name][rows]
-        if axis.target == "k_init" and "k_init" not in fields:
-            fields["k_init"] = fields["k_min"].copy()
-        elif (
-            axis.target not in fields
-        ):  # a default of `adaptation.make` (u_init = 0, ...)
-            default = getattr(plan.base_gains, axis.target)
-            fields[axis.target] = np.broadcast_to(default, shape(axis.target)).copy()
-        if axis.scale_base:
-            fields[axis.target] = fields[axis.target] * (
-                v[:, None] if fields[axis.target].ndim == 2 else v
-            )
-        elif axis.joint is not None:
-            fields[axis.target][:, plan.joint_names.index(axis.joint)] = v
-        elif axis.target in JOINT_GAINS:
-            fields[axis.target][:] = v[:, None]
-        else:
-            fields[axis.target] = v.copy()
-    if "k_init" not in {a.target for a in gain_axes} and "k_init" not in base:
-        fields["k_init"] = fields["k_min"].copy()  # K starts at K_min, also when swept
-    if "gamma" not in fields:
-        fields["gamma"] = fields["a"].copy()  # `adaptation.make`'s default: gamma = a
-    if "mu" not in fields:
-        fields["mu"] = np.full(c, adaptation.DEFAULT_MU)
-    if "u_init" not in fields:
-        fields["u_init"] = np.zeros((c, n))
-    return fields
+    """The effective gain fields of configurations ``rows`` (`bioimp.params.gain_fields`)."""
+    return params.gain_fields(
+        {**plan.task.gains, **plan.spec.fixed},
+        plan.base_gains,
+        [a.param for a in plan.spec.axes],
+        {name: v[rows] for name, v in plan.values.items()},
+        plan.joint_names,
+    )
 
 
 def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
@@ -298,10 +256,8 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
                 goal[:, plan.joint_names.index(axis.joint)] += v
     weights = None
     if plan.profiles is not None:
-        weights = np.ones((c, len(plan.profile_axes)))
+        weights = np.tile(np.asarray(plan.profile_weights, float), (c, 1))
         for k, name in enumerate(plan.profile_axes):
             if name in plan.values:
                 weights[:, k] = plan.values[name][rows]
-            elif name == "task.payload_mass":
-                weights[:, k] = plan.task.payload.mass
     return ids, gains, goal, tau, weights

@@ -34,7 +34,7 @@ factor on the task's external force), `task.payload_mass` (kg at the end effecto
 Every number must be a TOML number (a string such as "1.0" is refused) and finite. `name` is one
 plain file name: it names the output directory runs/<name>. The design may hold at most
 `MAX_CONFIGS` configurations. The values of each axis are checked here against the field's range
-(`bioimp.adaptation.BOUNDS`, `CONDITION_BOUNDS`; a factor must be >= 0); what depends on several
+(`bioimp.params.Param.bound`: the gain's or condition's range; a factor >= 0); what depends on several
 fields (K_min <= K_max, a factor times its base) is checked per configuration by
 `bioimp.sweep.plan.make`.
 """
@@ -50,15 +50,12 @@ import re
 
 import numpy as np
 
-from bioimp import _toml, adaptation, provenance
+from bioimp import _toml, adaptation, params, provenance
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
 SCALES = ("linear", "log")
 BACKENDS = ("mjx", "mujoco")
-SCALAR_GAINS = ("pi", "delta", "a", "b", "gamma", "mu")
-JOINT_GAINS = ("alpha", "beta", "k_min", "k_max", "k_init", "u_init")
-CONDITIONS = ("goal_offset", "tau", "force_scale", "payload_mass")
 TOP_KEYS = {
     "name",
     "task",
@@ -82,31 +79,24 @@ DEFAULT_MAX_SATURATION = 0.05
 # several specs.
 MAX_CONFIGS = 10_000_000
 MAX_SEED = 2**63 - 1
-# What a task condition's values may be: tau > 0 (Eq. 3's temporal constant), a mass >= 0 kg.
-CONDITION_BOUNDS = {
-    "goal_offset": adaptation.Bound(),
-    "tau": adaptation.Bound(0.0, lo_open=True),
-    "force_scale": adaptation.Bound(),
-    "payload_mass": adaptation.Bound(0.0),
-}
 # A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 
 
 @dataclasses.dataclass(frozen=True)
 class Axis:
-    """One swept quantity. ``target`` is a gain field or a task condition; ``joint`` a joint name
-    (None: all joints); ``scale_base`` True for ``<gain>.scale`` (a factor on the base value)."""
+    """One swept parameter (`bioimp.params.Param`) and the values it takes."""
 
-    name: str
-    kind: str  # "gain" | "condition"
-    target: str
-    joint: str | None
-    scale_base: bool
+    param: params.Param
     values: tuple[float, ...] | None
     range: tuple[float, float] | None
     num: int | None
     scale: str
+
+    name = property(lambda self: self.param.name)
+    kind = property(lambda self: self.param.kind)
+    target = property(lambda self: self.param.target)
+    joint = property(lambda self: self.param.joint)
 
     def to_json(self) -> dict:
         return {
@@ -130,6 +120,9 @@ class SweepSpec:
     source: str = ""
     text: str = ""  # the spec file as given (what OUT/spec.toml holds)
     inputs: dict = dataclasses.field(default_factory=dict)  # role -> {path, sha256}
+    # the task as loaded and checked here, carried so that a plan (here, or a Ray worker's)
+    # evaluates exactly it without reading its files again
+    loaded_task: object = dataclasses.field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict:
         """The resolved spec as plain JSON (what the hash is taken of)."""
@@ -199,23 +192,6 @@ def _table(raw: dict, key: str, example: str) -> dict:
     return value
 
 
-def _axis_bound(axis_kind: str, target: str, scale_base: bool):
-    """The bound an axis's own values must keep: a factor >= 0, a gain's or condition's range."""
-    if axis_kind == "condition":
-        return CONDITION_BOUNDS[target]
-    if scale_base:
-        return adaptation.Bound(0.0)
-    return adaptation.BOUNDS[target]
-
-
-def _check_in_bound(where: str, values, bound) -> None:
-    for v in values:
-        if not bound.holds(v):
-            raise BioimpError(
-                f"{where}: {v:g} is not allowed; the values must {bound.describe()}"
-            )
-
-
 def parse_axis(name: str, table, joint_names) -> Axis:
     where = f"axes.{name}"
     if not isinstance(table, dict):
@@ -225,45 +201,7 @@ def parse_axis(name: str, table, joint_names) -> Axis:
         raise BioimpError(
             f"{where}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(AXIS_KEYS))}"
         )
-    parts = name.split(".")
-    joint, scale_base = None, False
-    if parts[0] == "task":
-        kind = "condition"
-        if len(parts) < 2 or parts[1] not in CONDITIONS:
-            raise BioimpError(
-                f"{where}: unknown task condition; one of "
-                + ", ".join(f"task.{c}" for c in CONDITIONS)
-            )
-        target = parts[1]
-        if len(parts) == 3 and target == "goal_offset":
-            joint = parts[2]
-        elif len(parts) != 2:
-            raise BioimpError(
-                f"{where}: only task.goal_offset takes a joint (task.goal_offset.W2)"
-            )
-    else:
-        kind = "gain"
-        target = parts[0]
-        if target not in SCALAR_GAINS + JOINT_GAINS:
-            raise BioimpError(
-                f"{where}: {target!r} is not a gain; one of "
-                f"{', '.join(SCALAR_GAINS + JOINT_GAINS)} or task.<condition>"
-            )
-        if len(parts) == 2:
-            if parts[1] == "scale":
-                scale_base = True
-            elif target in JOINT_GAINS:
-                joint = parts[1]
-            else:
-                raise BioimpError(
-                    f"{where}: {target} is a scalar gain; only {target}.scale can qualify it"
-                )
-        elif len(parts) > 2:
-            raise BioimpError(f"{where}: too many parts; e.g. beta.W2 or beta.scale")
-    if joint is not None and joint not in joint_names:
-        raise BioimpError(
-            f"{where}: unknown joint {joint!r}; the robot's joints are {', '.join(joint_names)}"
-        )
+    param = params.parse(name, joint_names, where)
     scale = table.get("scale", "linear")
     if scale not in SCALES:
         raise BioimpError(f"{where}.scale: {scale!r} is not one of {', '.join(SCALES)}")
@@ -292,9 +230,8 @@ def parse_axis(name: str, table, joint_names) -> Axis:
             num = _num(table["num"], f"{where}.num", integer=True)
             if num < 2:
                 raise BioimpError(f"{where}.num: must be >= 2, got {num}")
-    bound = _axis_bound(kind, target, scale_base)
-    _check_in_bound(f"{where}.{'values' if values else 'range'}", values or rng, bound)
-    return Axis(name, kind, target, joint, scale_base, values, rng, num, scale)
+    param.check(values or rng, f"{where}.{'values' if values else 'range'}")
+    return Axis(param, values, rng, num, scale)
 
 
 def load(path) -> SweepSpec:
@@ -367,11 +304,10 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     backend = _string(raw, "backend", None, BACKENDS)
 
     fixed = _table(raw, "fixed", "a = 0.05")
-    unknown = sorted(set(fixed) - set(SCALAR_GAINS + JOINT_GAINS))
+    unknown = sorted(set(fixed) - set(params.GAINS))
     if unknown:
         raise BioimpError(
-            f"fixed: unknown gain(s) {', '.join(unknown)}; one of "
-            f"{', '.join(SCALAR_GAINS + JOINT_GAINS)}"
+            f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
         )
     fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
     try:
@@ -453,6 +389,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         score=score,
         source=os.path.abspath(source) if source else "",
         inputs=inputs,
+        loaded_task=task,
     )
 
 
@@ -488,7 +425,7 @@ def _fixed_value(name: str, value, n_joints: int):
     """A [fixed] gain as plain floats: a number, or for per-joint gains a list of one per joint."""
     where = f"fixed.{name}"
     arr = adaptation.as_numbers(value, where)
-    if name in SCALAR_GAINS and arr.ndim:
+    if name in params.SCALAR_GAINS and arr.ndim:
         raise BioimpError(
             f"{where}: {name} is a scalar gain; give one number, got {value!r}"
         )

@@ -173,19 +173,43 @@ class Task:
             tau=s.tau,
         )
 
+    def wrench_profiles(self, n_steps: int | None = None, payload: bool = False):
+        """The external wrench as weighted profiles: ``(profiles, conditions, weights)``.
+
+        ``profiles`` are (n_steps, 6) world-frame wrenches: the task's force (zero beyond its
+        end), then the weight of the payload at 1 kg (also with ``payload`` where the task holds
+        none, released as a task without one never is); ``conditions`` names what weights each
+        (``"force_scale"``, ``"payload_mass"``) and ``weights`` the task's own weights (1, its
+        payload's mass). The wrench is sum_k weights[k] profiles[k].
+        """
+        n = self.n_steps if n_steps is None else n_steps
+        profiles, conditions, weights = [], [], []
+        if self.force is not None:
+            force = np.zeros((n, 6))
+            m = min(n, len(self.force))
+            force[:m] = np.asarray(self.force)[:m]
+            profiles.append(force)
+            conditions.append("force_scale")
+            weights.append(1.0)
+        if self.payload is not None or payload:
+            held = self.payload or Payload(mass=0.0)
+            profiles.append(held.weight(np.arange(n) * self.dt, mass=1.0))
+            conditions.append("payload_mass")
+            weights.append(held.mass)
+        return profiles, conditions, weights
+
     def wrench(self, force_scale: float = 1.0, payload_mass: float | None = None):
         """(n_steps, 6) external wrench: the task's force times ``force_scale`` plus the payload's
         weight (``payload_mass`` overrides its mass), or None when the task has neither."""
-        if self.force is None and self.payload is None and payload_mass is None:
+        profiles, conditions, weights = self.wrench_profiles(
+            payload=payload_mass is not None
+        )
+        if not profiles:
             return None
+        given = {"force_scale": force_scale, "payload_mass": payload_mass}
         total = np.zeros((self.n_steps, 6))
-        if self.force is not None:
-            total += force_scale * np.asarray(self.force)
-        payload = self.payload
-        if payload is None and payload_mass is not None:
-            payload = Payload(mass=payload_mass)
-        if payload is not None:
-            total += payload.weight(self.times, payload_mass)
+        for profile, name, weight in zip(profiles, conditions, weights, strict=True):
+            total += (weight if given[name] is None else given[name]) * profile
         return total
 
     def make_gains(self, n_joints: int = 7, **overrides) -> adaptation.Gains:

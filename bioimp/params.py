@@ -1,0 +1,224 @@
+"""Named parameters of a run: the one vocabulary of sweep axes (and of fit and sensitivity specs).
+
+A parameter name is one of::
+
+    pi, delta, a, b, gamma, mu            a scalar gain of the law (`bioimp.adaptation`)
+    alpha, beta, k_min, k_max,            a per-joint gain, every joint at once
+      k_init, u_init
+    beta.W2                               one joint of a per-joint gain
+    beta.scale                            a factor on the base value (the task's gains with
+                                          overrides), per-joint or scalar
+    task.goal_offset, task.goal_offset.E1 rad added to every joint's (one joint's) DMP goal
+    task.tau                              the DMP's temporal constant (Eq. 3), s
+    task.force_scale                      a factor on the task's external force
+    task.payload_mass                     kg held at the end effector
+
+This module owns the grammar (`parse`), each parameter's valid values (`Param.bound`) and natural
+scale (log for positive gains), and how a batch of values becomes the effective gain fields of a
+batch of configurations (`gain_fields`), checked with the law's rules (`find_invalid`) and read
+back per joint (`effective_columns`). Task conditions become per-configuration goals, taus and
+force-profile weights in `bioimp.sweep.plan`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from bioimp import adaptation
+from bioimp.errors import BioimpError
+
+SCALAR_GAINS = adaptation.SCALAR_FIELDS
+JOINT_GAINS = adaptation.JOINT_FIELDS
+GAINS = SCALAR_GAINS + JOINT_GAINS
+CONDITIONS = ("goal_offset", "tau", "force_scale", "payload_mass")
+# What a task condition's values may be: tau > 0 (Eq. 3), a mass >= 0 kg.
+CONDITION_BOUNDS = {
+    "goal_offset": adaptation.Bound(),
+    "tau": adaptation.Bound(0.0, lo_open=True),
+    "force_scale": adaptation.Bound(),
+    "payload_mass": adaptation.Bound(0.0),
+}
+FACTOR_BOUND = adaptation.Bound(0.0)  # a `.scale` factor
+# Gains whose valid values are all positive, and so vary naturally on a log scale.
+LOG_SCALE = ("pi", "alpha", "beta", "a", "b", "gamma", "k_max")
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One named parameter (see the module docstring).
+
+    Attributes:
+      name: as written, e.g. ``"beta.W2"``.
+      kind: ``"gain"`` or ``"condition"``.
+      target: the gain field or the task condition.
+      joint: a joint name, or None for all joints (or a scalar).
+      factor: True for ``<gain>.scale``.
+    """
+
+    name: str
+    kind: str
+    target: str
+    joint: str | None = None
+    factor: bool = False
+
+    @property
+    def bound(self) -> adaptation.Bound:
+        """The values this parameter may take."""
+        if self.kind == "condition":
+            return CONDITION_BOUNDS[self.target]
+        return FACTOR_BOUND if self.factor else adaptation.BOUNDS[self.target]
+
+    @property
+    def natural_scale(self) -> str:
+        """``"log"`` for factors and positive gains, else ``"linear"``."""
+        if self.kind == "gain" and (self.factor or self.target in LOG_SCALE):
+            return "log"
+        return "linear"
+
+    def check(self, values, where: str) -> None:
+        """Raise naming ``where`` if a value is outside `bound`."""
+        for v in np.ravel(np.asarray(values, float)):
+            if not self.bound.holds(v):
+                raise BioimpError(
+                    f"{where}: {v:g} is not allowed; the values must {self.bound.describe()}"
+                )
+
+
+def parse(name: str, joint_names, where: str | None = None) -> Param:
+    """The `Param` of a name; ``where`` (default ``name``) starts every error message."""
+    where = where or name
+    if not isinstance(name, str) or not name:
+        raise BioimpError(f"{where}: a parameter name must be a non-empty string")
+    parts = name.split(".")
+    if parts[0] == "task":
+        if len(parts) < 2 or parts[1] not in CONDITIONS:
+            raise BioimpError(
+                f"{where}: unknown task condition; one of "
+                + ", ".join(f"task.{c}" for c in CONDITIONS)
+            )
+        joint = None
+        if len(parts) == 3 and parts[1] == "goal_offset":
+            joint = _joint(parts[2], joint_names, where)
+        elif len(parts) != 2:
+            raise BioimpError(
+                f"{where}: only task.goal_offset takes a joint (task.goal_offset.W2)"
+            )
+        return Param(name, "condition", parts[1], joint)
+    target = parts[0]
+    if target not in GAINS:
+        raise BioimpError(
+            f"{where}: {target!r} is not a gain; one of {', '.join(GAINS)} or "
+            "task.<condition>"
+        )
+    if len(parts) == 1:
+        return Param(name, "gain", target)
+    if len(parts) > 2:
+        raise BioimpError(f"{where}: too many parts; e.g. beta.W2 or beta.scale")
+    if parts[1] == "scale":
+        return Param(name, "gain", target, factor=True)
+    if target not in JOINT_GAINS:
+        raise BioimpError(
+            f"{where}: {target} is a scalar gain; only {target}.scale can qualify it"
+        )
+    return Param(name, "gain", target, _joint(parts[1], joint_names, where))
+
+
+def _joint(joint: str, joint_names, where: str) -> str:
+    if joint not in joint_names:
+        raise BioimpError(
+            f"{where}: unknown joint {joint!r}; the robot's joints are "
+            f"{', '.join(joint_names)}"
+        )
+    return joint
+
+
+def gain_fields(
+    base: dict, base_gains: adaptation.Gains, params, values: dict, joint_names
+) -> dict:
+    """The effective gain fields of a batch of configurations, numpy, batch first, unchecked.
+
+    Args:
+      base: the gains every configuration starts from (keyword arguments of
+        `bioimp.adaptation.make`: the task's gains with overrides).
+      base_gains: ``base`` built (`adaptation.make`), for the defaults ``base`` leaves out.
+      params: the `Param` s being varied; conditions among them are skipped.
+      values: param name -> (c,) values.
+      joint_names: the robot's joints, in order.
+
+    Returns:
+      Field name -> (c,) or (c, n) arrays: ``base``, then the params in order, factors last,
+      then `adaptation.make`'s defaults (k_init = K_min, also a varied K_min; gamma = a).
+    """
+    c = len(next(iter(values.values()))) if values else 1
+    n = len(joint_names)
+    shape = lambda name: (c, n) if name in JOINT_GAINS else (c,)
+    fields = {
+        name: np.broadcast_to(np.asarray(base[name], float), shape(name)).copy()
+        for name in GAINS
+        if name in base
+    }
+    gains = [p for p in params if p.kind == "gain"]
+    # factors act last; k_init after K_min, whose (varied) value is k_init's default
+    for p in sorted(gains, key=lambda p: (p.factor, p.target == "k_init")):
+        v = np.asarray(values[p.name], float)
+        if p.target == "k_init" and "k_init" not in fields:
+            fields["k_init"] = fields["k_min"].copy()
+        elif p.target not in fields:  # a default of `adaptation.make` (u_init = 0, ...)
+            default = getattr(base_gains, p.target)
+            fields[p.target] = np.broadcast_to(default, shape(p.target)).copy()
+        if p.factor:
+            field = fields[p.target]
+            fields[p.target] = field * (v[:, None] if field.ndim == 2 else v)
+        elif p.joint is not None:
+            fields[p.target][:, list(joint_names).index(p.joint)] = v
+        elif p.target in JOINT_GAINS:
+            fields[p.target][:] = v[:, None]
+        else:
+            fields[p.target] = v.copy()
+    if "k_init" not in fields:
+        fields["k_init"] = fields["k_min"].copy()  # K starts at K_min
+    if "gamma" not in fields:
+        fields["gamma"] = fields["a"].copy()  # `adaptation.make`'s default: gamma = a
+    if "mu" not in fields:
+        fields["mu"] = np.full(c, adaptation.DEFAULT_MU)
+    if "u_init" not in fields:
+        fields["u_init"] = np.zeros((c, n))
+    return fields
+
+
+def first_invalid(fields: dict, params, values: dict, joint_names, offset: int = 0):
+    """None, or the message for the first configuration whose effective gains break the law's
+    rules (`adaptation.find_invalid`), naming the params that feed the broken field.
+
+    ``offset`` is added to the configuration's index in the message (its config id).
+    """
+    problem = adaptation.find_invalid(fields)
+    if problem is None:
+        return None
+    field, index, rule = problem
+    config = int(index[0])
+    joint = f" for joint {joint_names[index[1]]}" if len(index) > 1 else ""
+    related = {field, "k_min", "k_max"} if field in ("k_min", "k_init") else {field}
+    fed = [p for p in params if p.kind == "gain" and p.target in related]
+    where = ", ".join(f"axes.{p.name}" for p in fed) or "fixed"
+    shown = ", ".join(f"{p.name} = {values[p.name][config]:g}" for p in fed)
+    return (
+        f"{where}: configuration {config + offset} ({shown}) gives {field} = "
+        f"{fields[field][index]:g}{joint}, but {field} must {rule}"
+    )
+
+
+def effective_columns(fields: dict, params, joint_names) -> dict:
+    """``gains.<field>`` / ``gains.<field>.<joint>`` -> (c,) values actually simulated, for
+    every gain field a param varies (a swept ``beta.scale`` shows as the resulting ``beta``)."""
+    out = {}
+    for target in dict.fromkeys(p.target for p in params if p.kind == "gain"):
+        value = fields[target]
+        if value.ndim == 1:
+            out[f"gains.{target}"] = value
+        else:
+            for j, joint in enumerate(joint_names):
+                out[f"gains.{target}.{joint}"] = value[:, j]
+    return out
