@@ -11,6 +11,7 @@ from bioimp import _xla
 _xla.configure()  # before anything imports jax's backends
 
 from bioimp import adaptation, demos, dmp, metrics, robots, sim
+from bioimp._xla import enable_compilation_cache
 from bioimp.errors import BioimpError
 from bioimp.sim import SimResult, simulate
 
@@ -22,6 +23,7 @@ __all__ = [
     "adaptation",
     "demos",
     "dmp",
+    "enable_compilation_cache",
     "metrics",
     "robots",
     "sim",

@@ -59,74 +59,62 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    """The quick table (one row per backend), or with ``--suite`` the full benchmark."""
+    import json
+
     from bioimp import bench
 
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-    unknown = sorted(set(backends) - set(bench.BENCH_BACKENDS))
-    if unknown:
-        raise BioimpError(
-            f"--backends: unknown {unknown}; choose from {', '.join(bench.BENCH_BACKENDS)}"
-        )
+    bench.check_names("--backends", backends, bench.BENCH_BACKENDS)
     if args.batch < 1 or args.steps < 1:
         raise BioimpError("--batch and --steps: must be positive integers")
-    if args.suite:
-        import json
-
-        try:
-            batches = tuple(int(b) for b in args.batches.split(","))
-            variants = tuple(json.loads(args.variants))
-        except ValueError as err:
-            raise BioimpError(f"--batches / --variants: {err}") from None
-        for v in variants:  # JSON has no tuples: checkpoint block sizes come as lists
-            if isinstance(v.get("checkpoint_every"), list):
-                v["checkpoint_every"] = tuple(v["checkpoint_every"])
-        parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
-        unknown = sorted(set(parts) - set(bench.SUITE_PARTS))
-        if unknown or not parts:
-            raise BioimpError(
-                f"--parts: unknown {', '.join(unknown) or '(none given)'}; "
-                f"choose from {', '.join(bench.SUITE_PARTS)}"
-            )
-        if args.profile_steps is None:
-            args.profile_steps = bench.PROFILE_STEPS
-        if args.profile_steps <= 0:
-            raise BioimpError(
-                f"--profile-steps: must be a positive number of steps, got {args.profile_steps}"
-            )
-
-        def log(
-            row,
-        ):  # each row as it lands: a long suite killed midway keeps what it measured
-            print(bench._row_line(row), flush=True)
-            if args.json:
-                with open(f"{args.json}.partial.jsonl", "a") as fh:
-                    fh.write(json.dumps(row, default=str) + "\n")
-
-        result = bench.suite(
-            batches=batches,
-            steps=args.steps,
-            grad_batch=args.grad_batch,
-            c_batch=args.batch,
-            variants=variants,
-            parts=parts,
-            profile_dir=args.profile_dir,
-            profile_steps=args.profile_steps,
-            log=log,
-        )
+    if not args.suite:
+        result = bench.run(batch=args.batch, steps=args.steps, backends=backends)
+        print(bench.table(result))
         if args.json:
             bench.write_json(result, args.json)
             print(f"wrote {args.json}")
-        if args.markdown:
-            from bioimp import provenance
-
-            provenance.write_text(args.markdown, bench.markdown(result) + "\n")
-            print(f"wrote {args.markdown}")
         return 0
-    result = bench.run(batch=args.batch, steps=args.steps, backends=backends)
-    print(bench.table(result))
+    try:
+        batches = tuple(int(b) for b in args.batches.split(","))
+    except ValueError as err:
+        raise BioimpError(f"--batches: {err}") from None
+    if not batches or min(batches) < 1 or args.grad_batch < 1:
+        raise BioimpError("--batches and --grad-batch: must be positive integers")
+    try:
+        variants = json.loads(args.variants)
+    except ValueError as err:
+        raise BioimpError(f"--variants: not JSON ({err})") from None
+    variants = bench.check_variants(variants, args.steps, "--variants")
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    parts = bench.check_names("--parts", parts, bench.SUITE_PARTS)
+    if args.profile_steps <= 0:
+        raise BioimpError(
+            f"--profile-steps: must be a positive number of steps, got {args.profile_steps}"
+        )
+
+    def log(row):  # each row as it lands: a suite stopped midway keeps what it measured
+        print(bench.row_line(row), flush=True)
+        if args.json:
+            bench.append_row(f"{args.json}.partial.jsonl", row)
+
+    result = bench.suite(
+        batches=batches,
+        steps=args.steps,
+        grad_batch=args.grad_batch,
+        c_batch=args.batch,
+        variants=variants,
+        parts=parts,
+        profile_dir=args.profile_dir,
+        profile_steps=args.profile_steps,
+        log=log,
+    )
     if args.json:
         bench.write_json(result, args.json)
         print(f"wrote {args.json}")
+    if args.markdown:
+        bench.write_markdown(result, args.markdown)
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -304,15 +292,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="physics backend (default: mjx with a GPU, else mujoco)",
     )
     demo.set_defaults(func=_cmd_demo)
+    from bioimp import bench as benchmarks
+
     bench = sub.add_parser("bench", help="controller-steps per second on each backend")
-    bench.add_argument("--batch", type=int, default=64, help="gain configurations")
     bench.add_argument(
-        "--steps", type=int, default=2000, help="control steps (2000 = 1 s)"
+        "--batch",
+        type=int,
+        default=benchmarks.DEFAULT_BATCH,
+        help="gain configurations (with --suite: of the C backend rows)",
+    )
+    bench.add_argument(
+        "--steps",
+        type=int,
+        default=benchmarks.DEFAULT_STEPS,
+        help="control steps (2000 = 1 s)",
     )
     bench.add_argument(
         "--backends",
-        default="mjx,mujoco,naive,physics",
-        help="comma-separated: mjx, mujoco, naive, physics (C engine alone, no controller: the ceiling of mujoco)",
+        default=",".join(benchmarks.BENCH_BACKENDS),
+        help="comma-separated: mjx, mujoco, naive, physics (C engine alone, no controller: "
+        "the ceiling of mujoco)",
     )
     bench.add_argument(
         "--json", default=None, help="also write the results to this JSON file"
@@ -325,24 +324,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--batches",
-        default=",".join(
-            str(b) for b in (1024, 4096, 16384, 32768, 65536, 131072, 262144)
-        ),
+        default=",".join(str(b) for b in benchmarks.SUITE_BATCHES),
         help="suite: MJX forward batch sizes",
     )
     bench.add_argument(
-        "--grad-batch", type=int, default=4096, help="suite: gradient batch"
+        "--grad-batch",
+        type=int,
+        default=benchmarks.GRAD_BATCH,
+        help="suite: gradient batch",
     )
     bench.add_argument(
         "--variants",
         default="[]",
-        help="suite: JSON list of extra simulate options, e.g. '[{\"unroll\": 2}]'",
+        help="suite: JSON list of extra simulate options, e.g. "
+        '\'[{"unroll": 2}, {"static_indexing": "gathers"}, {"damping_solve": "mjx"}]\'',
     )
     bench.add_argument(
         "--parts",
-        default="parity,compile,forward,gradient,cpu",
+        default=",".join(benchmarks.DEFAULT_PARTS),
         help="suite: which parts to run, comma-separated, from "
-        "parity,compile,forward,gradient,cpu,forward-variants,gradient-variants,profile",
+        + ",".join(benchmarks.SUITE_PARTS),
     )
     bench.add_argument(
         "--profile-dir",
@@ -352,8 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--profile-steps",
         type=int,
-        default=None,
-        help="suite: steps of the profiled programs (default 200)",
+        default=benchmarks.PROFILE_STEPS,
+        help=f"suite: steps of the profiled programs (default {benchmarks.PROFILE_STEPS})",
     )
     bench.add_argument(
         "--markdown", default=None, help="suite: also write a markdown table"

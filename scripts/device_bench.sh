@@ -4,19 +4,19 @@
 #   bash scripts/device_bench.sh "$OUT" suite      # compile cold/warm, forward 1k..256k, gradients,
 #                                                  # memory; then the C backend on the host's CPUs
 #   bash scripts/device_bench.sh "$OUT" variants   # the optimisation variants (unroll, checkpoints)
-#   bash scripts/device_bench.sh "$OUT" round1     # one call, most needed first: parity on the
-#                                                  # device, gradient blocks A/B, C peers, forward,
-#                                                  # compile, kernel profiles, CUDA command buffers
-#                                                  # and MJX's library solve as A/Bs
-#   bash scripts/device_bench.sh "$OUT" round2     # gradients: the default (each step under its
-#                                                  # own checkpoint, MJX's static indexing as
-#                                                  # slices) vs blocks of 10, MJX's gathers, CUDA
-#                                                  # graphs for whole loops, (50, 1); forward A/B
+#   bash scripts/device_bench.sh "$OUT" round1     # parity on the device, gradient checkpoint
+#                                                  # blocks, C peers, forward, compile, kernel
+#                                                  # profiles; CUDA command buffers and MJX's
+#                                                  # damping solve as A/Bs
+#   bash scripts/device_bench.sh "$OUT" round2     # gradients: the default against blocks of 10,
+#                                                  # MJX's gathers, CUDA graphs for whole loops,
+#                                                  # (50, 1); forward slices against gathers
 #   bash scripts/device_bench.sh "$OUT" headline   # README's rows: forward 32768, gradient 4096,
-#                                                  # the host's CPUs, compile (what the fifth
-#                                                  # session ran inline after round2)
+#                                                  # the host's CPUs, compile
 #   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
+# A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
+# record them under "options". Each run appends its rows to <json>.partial.jsonl as they land.
 set -uo pipefail
 out=${1:-out}
 what=${2:-suite}
@@ -26,6 +26,8 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 bench() { python3 -m bioimp.cli bench "$@" 2>&1 | grep --line-buffered -v "import warp"; }
+# CUDA graphs for whole while loops: WHILE, CONDITIONAL added to XLA's default set
+cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
 case "$what" in
   suite)
     bench --suite --parts parity,compile,forward,gradient --steps 2000 \
@@ -36,7 +38,7 @@ case "$what" in
       --json "$out/cpu_suite.json" --markdown "$out/cpu_suite.md"
     ;;
   gradient-blocks)
-    # the default blocks (10 steps) at the issue's 4096, then at 16384 configurations
+    # the default checkpointing at 4096, then at 16384 configurations
     bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' \
       --json "$out/gpu_blocks_4096.json" --markdown "$out/gpu_blocks_4096.md"
     bench --suite --parts gradient-variants --steps 2000 --grad-batch 16384 --variants '[{}]' \
@@ -46,23 +48,21 @@ case "$what" in
     bench --suite --parts forward-variants,gradient-variants --steps 2000 \
       --variants '[{"checkpoint_every": 20}, {"unroll": 2}, {"unroll": 4}]' \
       --json "$out/gpu_variants.json" --markdown "$out/gpu_variants.md"
-    # CUDA graphs for whole while loops: fewer launches per step where small batches are launch-bound
+    # fewer launches per step where small batches are launch-bound
     XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,WHILE,CONDITIONAL" \
       bench --suite --parts forward --batches 4096,32768 --steps 2000 \
       --json "$out/gpu_cmdbuf.json" --markdown "$out/gpu_cmdbuf.md"
     ;;
   round1)
-    # one call, most needed first; every run appends its rows to $out/r1.json.partial.jsonl,
-    # which is the record (r1.json itself holds only the last run's rows)
-    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    # most needed first; $out/r1.json.partial.jsonl collects every run's rows (r1.json holds
+    # only the last run's)
     # 0. the numbers are right on this device: MJX against the C oracle (seconds)
     bench --suite --parts parity --steps 2000 --json "$out/r1.json"
-    # 1. gradients at 4096 x 2000: the default blocks of 10 vs blocks of 20 vs the former (100, 10)
+    # 1. gradients at 4096 x 2000: the default, blocks of 20, nested blocks (100, 10)
     bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{}, {"checkpoint_every": 20}, {"checkpoint_every": [100, 10]}]' \
       --json "$out/r1.json"
-    # 2. the same host's 16 cores; forward over batch sizes (with the unrolled damping solve);
-    #    compile cold and warm
+    # 2. the same host's 16 cores; forward over batch sizes; compile cold and warm
     CUDA_VISIBLE_DEVICES= JAX_PLATFORMS=cpu bench --suite --parts cpu --batch 1024 --steps 2000 \
       --json "$out/r1_cpu.json"
     bench --suite --parts forward --steps 2000 --batches 4096,32768,262144,1024,16384,65536,131072 \
@@ -73,30 +73,24 @@ case "$what" in
       --profile-dir /tmp/prof --json "$out/r1.json"
     for f in $(find /tmp/prof -name perfetto_trace.json.gz -size -15M | head -2); do
       cp "$f" "$out/trace_$(basename "$(dirname "$f")").json.gz"; done
-    # 4. A/B: whole loops as CUDA graphs; MJX's own damping solve (library calls)
+    # 4. A/B: whole loops as CUDA graphs; MJX's own damping solve (forward at 32768)
     XLA_FLAGS="$cmdbuf" bench --suite --parts forward,gradient-variants --batches 4096 \
       --steps 2000 --variants '[{}]' --json "$out/r1.json"
-    BIOIMP_MJX_LIBRARY_SOLVE=1 bench --suite --parts forward --batches 4096,32768 --steps 2000 \
+    bench --suite --parts forward-variants --steps 2000 --variants '[{"damping_solve": "mjx"}]' \
       --json "$out/r1.json"
     ;;
   round2)
-    # each step under its own jax.checkpoint (the default: the carry stored every step, one
-    # recomputation) and MJX's static indexing as slices (`bioimp.sim._mjx_static_index`), against
-    # blocks of 10 and MJX's own gathers in the same call; most needed first: rows reach
-    # $out/r2.json.partial.jsonl as they finish
-    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+    # the default (each step under its own jax.checkpoint, MJX's static indexing as slices)
+    # against blocks of 10 and MJX's own gathers; most needed first
     bench --suite --parts parity --steps 2000 --json "$out/r2.json"
     bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{}, {"checkpoint_every": 10}]' --json "$out/r2.json"
-    BIOIMP_MJX_INDEXING=gathers bench --suite --parts gradient-variants --steps 2000 \
-      --variants '[{}]' --json "$out/r2.json"
-    # A/B: the default with whole loops as CUDA graphs (WHILE, CONDITIONAL added to XLA's default
-    # set): round1's gradient profile was 29 % idle between launches
+      --variants '[{}, {"checkpoint_every": 10}, {"static_indexing": "gathers"}]' \
+      --json "$out/r2.json"
     XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 --variants '[{}]' \
       --json "$out/r2.json"
     bench --suite --parts forward --batches 4096,32768 --steps 2000 --json "$out/r2.json"
-    BIOIMP_MJX_INDEXING=gathers bench --suite --parts forward --batches 32768 --steps 2000 \
-      --json "$out/r2.json"
+    bench --suite --parts forward-variants --steps 2000 \
+      --variants '[{"static_indexing": "gathers"}]' --json "$out/r2.json"
     bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{"checkpoint_every": [50, 1]}]' --json "$out/r2.json"
     ;;
@@ -110,15 +104,17 @@ case "$what" in
     bench --suite --parts compile --steps 2000 --json "$out/r4.json"
     ;;
   round3)
-    cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
-    # where the default gradient's time goes now (kernels by kind and by CUDA graph)
+    # where the default gradient's time goes (kernels by kind and by CUDA graph)
     bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
       --profile-dir /tmp/prof --json "$out/r3.json"
     f=$(find /tmp/prof -name perfetto_trace.json.gz -size -15M -printf '%s %p\n' | sort -n \
       | tail -1 | cut -d' ' -f2)  # the gradient's trace is the larger
     [ -n "$f" ] && cp "$f" "$out/trace_gradient.json.gz"
-    # A/B: whole loops as CUDA graphs (WHILE, CONDITIONAL added to XLA's default set)
     XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{}]' --json "$out/r3.json"
+    ;;
+  *)
+    echo "unknown case $what: suite, gradient-blocks, variants, round1, round2, headline, round3" >&2
+    exit 2
     ;;
 esac

@@ -3,30 +3,29 @@
     python scripts/hlo_counts.py '[{"checkpoint_every": 10}, {"checkpoint_every": 1}]' \\
         --batch 16 --steps 2000 --json out.json
 
-The counts (dynamic-update-slices, copies, fusions, gathers, loops) come from the optimised HLO text of
-`jax.grad` of the benchmark loss (`bioimp.bench`), with XLA's temporary memory per
-configuration-step and the compile time: how a reverse-mode layout changes the program, on a
-machine without a GPU. XLA:GPU fuses differently, so these are proxies for kernel counts, not
-kernel counts.
+The counts (dynamic-update-slices, copies, fusions, gathers, loops) come from the optimised HLO
+text of `jax.grad` of the benchmark loss (`bioimp.bench.gradient_fn`), with XLA's temporary
+memory per configuration-step and the compile time: how a reverse-mode layout or an MJX option
+(e.g. ``{"static_indexing": "gathers"}``) changes the program, on a machine without a GPU.
+XLA:GPU fuses differently, so these are proxies for kernel counts, not kernel counts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import time
 
 from bioimp import bench, provenance  # bioimp sets the XLA:CPU flags before jax starts
-from bioimp.sim import mjx_backend
 
 OPS = ("dynamic-update-slice", "copy", "fusion", "gather", "scatter", "while")
 
 
 def counts(options: dict, batch: int, steps: int) -> dict:
+    """Operation counts, memory and compile time of the gradient program with ``options``."""
     model, params, gains = bench.workload(batch)
-    fn = bench._gradient_fn(model, params, steps, **options)
+    fn = bench.gradient_fn(model, params, steps, **options)
     t0 = time.perf_counter()
     compiled = fn.lower(gains).compile()
     compile_s = time.perf_counter() - t0
@@ -36,10 +35,8 @@ def counts(options: dict, batch: int, steps: int) -> dict:
     ops += ["while"] * len(re.findall(r"\) while\(", text))
     return dict(
         options=options,
-        env={k: os.environ[k] for k in bench.ROW_ENV if k in os.environ},
-        mjx_indexing=mjx_backend.static_indexing(),
         compile_s=compile_s,
-        bytes_per_config_step=bench._memory(compiled).get("temp_bytes", 0)
+        bytes_per_config_step=bench.compiled_memory(compiled).get("temp_bytes", 0)
         / (batch * steps),
         ops={op: ops.count(op) for op in OPS},
     )
@@ -53,10 +50,7 @@ def main(argv=None):
     ap.add_argument("--json", help="write the rows here")
     args = ap.parse_args(argv)
     rows = []
-    for options in json.loads(args.variants):
-        options = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in options.items()
-        }
+    for options in bench.check_variants(json.loads(args.variants), args.steps):
         rows.append(counts(options, args.batch, args.steps))
         r = rows[-1]
         print(

@@ -1,8 +1,14 @@
 """The command line end to end: the quick-start job, the benchmark, and bad arguments."""
 
+import ast
 import json
+import os
+import pathlib
 
-from bioimp import bench, cli
+import pytest
+
+from bioimp import bench, cli, sim
+from bioimp.errors import BioimpError
 
 
 def test_demo_runs_stage_1_and_the_closed_loop(capsys):
@@ -81,7 +87,7 @@ def test_tasks_lists_the_paper_experiments(capsys):
     assert all(name in out for name in ("pouring", "handover", "sawing"))
 
 
-def test_bench_suite_writes_rows_json_and_markdown(tmp_path):
+def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
     path, md = tmp_path / "suite.json", tmp_path / "suite.md"
     argv = [
         "bench",
@@ -108,16 +114,52 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path):
         ("physics", "forward"),
     ]
     assert rows[0]["bytes_per_config_step"] > 0 and rows[0]["memory"]["temp_bytes"] > 0
-    assert all(r["steps_per_s"] > 0 for r in rows)
+    assert all(r["steps_per_s"] > 0 and r["options"] == {} for r in rows)
+    assert all("mjx_indexing" not in r for r in rows)
+    if "XLA_FLAGS" in os.environ:  # XLA's settings, recorded per row
+        assert all("XLA_FLAGS" in r["env"] for r in rows)
     assert "| mjx | forward | 4 | 20 |" in md.read_text()
     assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 4
-    assert cli.main(["bench", "--suite", "--variants", "not json"]) == 2
-    assert cli.main(["bench", "--suite", "--parts", "forward,fast"]) == 2
-    assert cli.main(["bench", "--suite", "--parts", ","]) == 2
-    assert (
-        cli.main(["bench", "--suite", "--parts", "profile", "--profile-steps", "0"])
-        == 2
+    assert "mjx      forward" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--variants", "not json"], "--variants: not JSON"),
+        (["--variants", '{"unroll": 2}'], "--variants: must be a list"),
+        (["--variants", '[{"indexing": "gathers"}]'], "unknown simulate option"),
+        (
+            ["--variants", '[{"static_indexing": "scatter"}]'],
+            "--variants: static_indexing: 'scatter' is not one of",
+        ),
+        (["--parts", "forward,fast"], "--parts: unknown ['fast']"),
+        (["--parts", ","], "--parts: unknown (none given)"),
+        (["--batches", "4,x"], "--batches: invalid literal"),
+        (["--parts", "profile", "--profile-steps", "0"], "--profile-steps: must be"),
+    ],
+)
+def test_bench_suite_refuses_bad_flags_before_running(flags, message, capsys):
+    assert cli.main(["bench", "--suite", *flags]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_suite_variants_are_simulate_options_recorded_in_the_rows():
+    """An A/B such as MJX's gathers is a `--variants` option, and each row says which ran."""
+    variants = bench.check_variants(
+        [{"static_indexing": "gathers"}, {"checkpoint_every": [4, 2]}], 20
     )
+    assert variants == ({"static_indexing": "gathers"}, {"checkpoint_every": (4, 2)})
+    result = bench.suite(
+        steps=20, variants=variants, variant_batch=4, parts=("forward-variants",)
+    )
+    # checkpoint blocks change reverse mode only: no forward row of their own
+    (row,) = result["results"]
+    assert row["mode"] == "forward" and row["batch"] == 4
+    assert row["options"] == {"static_indexing": "gathers"}
+    assert "static_indexing=gathers" in bench.row_line(row)
+    with pytest.raises(BioimpError, match="parts: unknown"):
+        bench.suite(parts=("fast",))
 
 
 def test_bench_parity_row_compares_mjx_with_the_c_oracle():
@@ -126,7 +168,8 @@ def test_bench_parity_row_compares_mjx_with_the_c_oracle():
     row = bench.parity_row(model, params, 2, 2000)  # 1 s, as the oracle tests
     assert row["within_tolerance"] and 0 < row["max_rel_error"] < bench.PARITY_RTOL
     assert set(row["rel_error"]) >= {"rmse", "effort"}
-    assert "within" in bench._row_line(row)
+    assert row["device"] == sim.device_name()
+    assert "within" in bench.row_line(row)
 
 
 def test_parity_errors_flag_divergence_on_one_side():
@@ -140,3 +183,54 @@ def test_parity_errors_flag_divergence_on_one_side():
     assert bench.relative_errors(nan, ref)["rmse"] == float("inf")
     both = bench.relative_errors(nan, nan)
     assert both["rmse"] == 0.0 and both["workload"] == float("inf")
+
+
+PRIVATE_ALLOWED: set[str] = (
+    set()
+)  # the bench package is a client of the public API only
+
+
+def _bioimp_names(tree: ast.Module):
+    """Every bioimp module or name an import statement reaches, dotted."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names if a.name.startswith("bioimp"))
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+            "bioimp"
+        ):
+            yield from (f"{node.module}.{a.name}" for a in node.names)
+
+
+def test_bench_package_uses_only_public_bioimp():
+    """No `bioimp.sim._...`, `bioimp._...` (but the allowed list) and nothing of `bioimp.sim`
+    outside its `__all__`, imported or reached as ``sim.<attribute>``."""
+    folder = pathlib.Path(bench.__file__).parent
+    modules = sorted(folder.glob("*.py"))
+    assert {p.stem for p in modules} >= {
+        "__init__",
+        "workload",
+        "harness",
+        "profiling",
+        "report",
+    }
+    bad = []
+    for path in modules:
+        tree = ast.parse(path.read_text())
+        for name in _bioimp_names(tree):
+            parts = name.split(".")
+            if name.startswith("bioimp.bench."):
+                continue  # the package's own modules
+            private = any(p.startswith("_") for p in parts)
+            if name.startswith("bioimp.sim."):
+                private |= parts[2] not in sim.__all__
+            if private and name not in PRIVATE_ALLOWED:
+                bad.append(f"{path.name}: import {name}")
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "sim"
+                and node.attr not in sim.__all__
+            ):
+                bad.append(f"{path.name}:{node.lineno}: sim.{node.attr}")
+    assert not bad, bad

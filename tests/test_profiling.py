@@ -1,4 +1,5 @@
-"""The kernel summary of a profiler trace (`bioimp.profiling`), on a known trace and a real one."""
+"""The kernel summary of a profiler trace (`bioimp.bench.profiling`), on a known trace and a
+real one."""
 
 import gzip
 import json
@@ -7,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from bioimp import profiling
+from bioimp.bench import profiling
 
 
 def _write_trace(path, events):

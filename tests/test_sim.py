@@ -295,10 +295,15 @@ def test_gradient_matches_finite_differences(baxter, reach_dmp):
     np.testing.assert_allclose(float(grad), float(fd), rtol=1e-4)
 
 
-def test_default_backend_on_cpu(baxter):
-    assert bioimp.sim.default_backend() == "mujoco"  # CI has no accelerator
+def test_default_backend_follows_the_device(baxter):
+    """The C engine where JAX sees only CPUs, MJX where it has an accelerator."""
+    want = "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    assert bioimp.sim.default_backend() == want
     r = bioimp.simulate(baxter, NEUTRAL, adaptation.paper("sawing"), n_steps=10)
-    assert r.backend == "mujoco" and r.device == "cpu:mujoco-c"
+    assert r.backend == want
+    assert r.device == (
+        "cpu:mujoco-c" if want == "mujoco" else bioimp.sim.device_name()
+    )
 
 
 @pytest.mark.parametrize(
@@ -485,17 +490,22 @@ def test_unrolled_spd_solve_matches_cho_solve_values_and_gradients(n):
     assert np.isnan(np.asarray(_linalg.solve_spd(-a, b))).all()
 
 
-def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp, monkeypatch):
+def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp):
     """The Baxter arm's implicit-damping step through the unrolled solve, against `mjx.euler`'s own."""
-    opts = bioimp.sim.SimOptions(n_steps=400)
     gains = jax.tree_util.tree_map(lambda a: a[0], _random_gains(1, seed=3))
-    unrolled = mjx_backend.Plant(baxter)
-    monkeypatch.setenv(mjx_backend.LIBRARY_SOLVE_ENV, "1")
-    library = mjx_backend.Plant(baxter)
-    assert unrolled.mx_advance is not None and library.mx_advance is None
-    a = mjx_backend.rollout(unrolled, opts, gains, reach_dmp)[0]
-    b = mjx_backend.rollout(library, opts, gains, reach_dmp)[0]
-    _assert_metrics_close(a, b, rtol=1e-5)
+    plant = mjx_backend.Plant(baxter)
+    assert (
+        plant.mx_advance is not None
+    )  # the arm has joint damping: the unrolled path applies
+    out = []
+    for solve in ("unrolled", "mjx"):
+        opts = bioimp.sim.SimOptions(n_steps=400, damping_solve=solve)
+        out.append(mjx_backend.rollout(plant, opts, gains, reach_dmp)[0])
+    _assert_metrics_close(*out, rtol=1e-5)
+    with pytest.raises(
+        BioimpError, match="damping_solve: 'lu' is not one of unrolled, mjx"
+    ):
+        bioimp.sim.SimOptions(n_steps=1, damping_solve="lu")
 
 
 def test_every_matrix_product_runs_at_full_float32(baxter, reach_dmp):
@@ -556,25 +566,23 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     assert stores < 200, stores
 
 
-def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter, monkeypatch):
+def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
     """One step past a joint limit (constraint rows active): state, qacc and warm start as MJX's."""
     import mujoco
 
     from bioimp.sim import _control
 
     mjx = mjx_backend.mjx
-    unrolled = mjx_backend.Plant(baxter, joint_limits="on")
-    monkeypatch.setenv(mjx_backend.LIBRARY_SOLVE_ENV, "1")
-    library = mjx_backend.Plant(baxter, joint_limits="on")
-    assert unrolled.has_constraints and unrolled.mx_advance is not None
+    plant = mjx_backend.Plant(baxter, joint_limits="on")
+    assert plant.has_constraints and plant.mx_advance is not None
     model = _control.physics_model(baxter, "on")
     q = np.array(model.jnt_range[:, 1]) + 0.05  # every joint just past its upper limit
     ctrl = jnp.asarray(np.linspace(-5, 5, model.nu), jnp.float32)
     out = []
-    for plant in (unrolled, library):
+    for solve in ("unrolled", "mjx"):
         d = plant.d0.replace(qpos=jnp.asarray(q, plant.d0.qpos.dtype))
         d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
-        out.append(mjx_backend._physics_step(plant, d, ctrl, d.xfrc_applied))
+        out.append(mjx_backend._physics_step(plant, d, ctrl, d.xfrc_applied, solve))
     a, b = out
     assert float(jnp.abs(b.qacc).max()) > 1.0  # the limits push back
     for name in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):
@@ -585,9 +593,23 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter, monke
             atol=1e-6,
             err_msg=name,
         )
-    assert (
-        mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    )  # the switch the unrolled path relies on
+    # the switch the unrolled path relies on: it turns Euler's implicit damping (v / (1 + h d / I),
+    # here done by the unrolled solve) into MuJoCo's explicit damping (v (1 - h d / I))
+    damped = mujoco.MjModel.from_xml_string(
+        '<mujoco><option integrator="Euler" timestep="0.01"/><worldbody><body><joint '
+        'type="hinge" axis="0 0 1" damping="5"/><geom size=".1" mass="1"/></body>'
+        "</worldbody></mujoco>"
+    )
+    ratio = 0.01 * 5 / 0.004  # h d / I, I = 2/5 m r^2 of the sphere
+    for flags, want in (
+        (0, 1 / (1 + ratio)),
+        (mujoco.mjtDisableBit.mjDSBL_EULERDAMP, 1 - ratio),
+    ):
+        damped.opt.disableflags = flags
+        data = mujoco.MjData(damped)
+        data.qvel[0] = 1.0
+        mujoco.mj_step(damped, data)
+        assert float(data.qvel[0]) == pytest.approx(want, rel=1e-9), flags
 
 
 def test_saturation_is_the_fraction_of_steps_with_a_motor_at_its_limit(
@@ -635,3 +657,65 @@ def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
             tau=np.ones(3),
         )
     assert str(err.value) == "tau: expected () or (), got (3,)".replace(" or ()", "")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gradient_along_random_directions_in_gain_space(baxter, reach_dmp, seed):
+    """jax.grad w.r.t. every gain field, projected on a random direction, against a central
+    difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and
+    the law's every term has an effect; the relative error is held to 1e-5."""
+    with jax.enable_x64(True):
+        params = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), reach_dmp
+        )
+        base = adaptation.paper(
+            "pouring",
+            beta=np.multiply(adaptation.PAPER_GAINS["pouring"]["beta"], 10.0),
+            k_init=5.0,
+            u_init=0.1,
+            dtype=jnp.float64,
+        )
+        rng = np.random.default_rng(seed)
+        # each field moved by ~1 % of its size (gamma and mu belong to the original law only)
+        direction = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(
+                rng.normal(size=np.shape(a)) * (0.01 * np.abs(np.asarray(a)) + 1e-3)
+            ),
+            base,
+        )
+        direction = dataclasses.replace(
+            direction,
+            gamma=jnp.zeros_like(base.gamma),
+            mu=jnp.zeros_like(base.mu),
+        )
+
+        def loss(g):
+            m = bioimp.simulate(baxter, params, g, n_steps=300, backend="mjx").metrics
+            return m["rmse"] + 1e-3 * m["effort"]
+
+        grad = jax.grad(loss)(base)
+        along = sum(
+            float(jnp.sum(gv * dv))
+            for gv, dv in zip(
+                jax.tree_util.tree_leaves(grad),
+                jax.tree_util.tree_leaves(direction),
+                strict=True,
+            )
+        )
+        h = 1e-4
+        moved = lambda t: jax.tree_util.tree_map(
+            lambda b, d: b + t * d, base, direction
+        )
+        fd = (float(loss(moved(h))) - float(loss(moved(-h)))) / (2 * h)
+        nonzero = [
+            f
+            for f in ("pi", "delta", "alpha", "beta", "a", "b", "k_init")
+            if float(jnp.abs(getattr(grad, f)).max()) > 0
+        ]
+        assert len(nonzero) == 7, (
+            nonzero
+        )  # every field of the biomimetic law has an effect
+        # but u_init: the first step starts on the reference (e = 0), where Eq. 26 relaxes u by
+        # exp(-|eps|) = 1, i.e. to zero, whatever it was
+        assert float(jnp.abs(grad.u_init).max()) == 0.0
+    np.testing.assert_allclose(along, fd, rtol=1e-5)

@@ -30,10 +30,17 @@ _XLA_KERNEL = re.compile(
 
 
 def kernel_kind(name: str) -> str:
-    """What a device kernel does, from its name: ``"copy"`` for memory copies and sets,
-    ``"dynamic-update-slice"`` and ``"scatter"`` wherever they appear in a fusion (they write
-    in place, one kernel per array), else the fusion's root ops (``"add_gather"`` for
-    ``loop_add_gather_fusion_1``) or, for library kernels, the name itself."""
+    """What a device kernel does, from its name.
+
+    Args:
+      name: the kernel's name in the trace.
+
+    Returns:
+      ``"copy"`` for memory copies and sets, ``"dynamic-update-slice"`` and ``"scatter"``
+      wherever they appear in a fusion (they write in place, one kernel per array), else the
+      fusion's root ops (``"add_gather"`` for ``loop_add_gather_fusion_1``) or, for library
+      kernels, the name itself.
+    """
     lower = name.lower()
     if lower.startswith(_COPY_PREFIXES):
         return "copy"
@@ -46,9 +53,16 @@ def kernel_kind(name: str) -> str:
 
 
 def trace(fn, args, log_dir: str) -> str:
-    """Run ``fn(*args)`` (compiled and warmed up first) under the profiler; the trace's path.
+    """Run ``fn(*args)`` under the profiler, after one call outside it (compile, warm up).
 
-    Each trace goes to a new folder under ``log_dir``, so traces never overwrite each other.
+    Args:
+      fn: the function, typically `jax.jit`-wrapped.
+      args: its positional arguments.
+      log_dir: the parent folder; each trace goes to a new folder under it, so traces never
+        overwrite each other.
+
+    Returns:
+      The path of the Perfetto trace (``perfetto_trace.json.gz``).
     """
     jax.block_until_ready(fn(*args))  # compile, allocate and autotune outside the trace
     os.makedirs(log_dir, exist_ok=True)
@@ -98,14 +112,23 @@ def _device_events(events, meta, pids):
 def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     """Kernel counts and times on the device streams of a Perfetto trace of ``steps`` steps.
 
-    Returns a dict with ``kernels`` (launches in all), ``kernels_per_step``, ``kernel_us``
-    (summed kernel time), ``copies`` (memory copies and sets, not counted as kernels),
-    ``span_us`` (first kernel start to last kernel end), ``busy`` (the share of that span in
-    which some kernel runs), ``us_per_step``, ``top``: the ``top`` kernel names by summed
-    time, each with count, per-step count, total and mean time; ``kinds``: the same by
-    `kernel_kind` (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`.
-    ``processes`` lists every process in the trace; with no device in it (a CPU run) the counts
-    are zero and ``devices`` is empty.
+    Args:
+      path: a trace from `trace`.
+      steps: the control steps the traced program ran (for the per-step figures).
+      top: how many kernel names to list.
+
+    Returns:
+      A dict with ``kernels`` (launches in all), ``kernels_per_step``, ``kernel_us`` (summed
+      kernel time), ``copies`` (memory copies and sets, not counted as kernels), ``span_us``
+      (first kernel start to last kernel end), ``busy`` (the share of that span in which some
+      kernel runs), ``us_per_step``, ``top``: the ``top`` kernel names by summed time, each
+      with count, per-step count, total and mean time; ``kinds``: the same by `kernel_kind`
+      (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`.
+      ``processes`` lists every process in the trace; with no device in it (a CPU run) the
+      counts are zero and ``devices`` is empty.
+
+    Raises:
+      ValueError: ``steps`` is not positive.
     """
     if steps <= 0:
         raise ValueError(f"steps: must be positive, got {steps}")
@@ -191,7 +214,14 @@ def _graphs(on_device, steps: int) -> list[dict]:
 
 
 def format_summary(s: dict) -> str:
-    """A few lines for a terminal: the totals, then the heaviest kernels."""
+    """A few lines for a terminal: the totals, the heaviest kernels, kinds and graphs.
+
+    Args:
+      s: a `summarize` dict.
+
+    Returns:
+      The lines, joined by newlines.
+    """
     lines = [
         f"{s['kernels']:,} kernels ({s['kernels_per_step']:.1f} per step), "
         f"{s['us_per_step']:.1f} us per step, device busy {s['busy']:.0%}"

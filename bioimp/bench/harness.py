@@ -1,0 +1,660 @@
+"""Timing of the benchmark workload: one row per measurement, and the suite that runs them.
+
+A row is a JSON-ready dict with ``backend``, ``mode``, ``batch``, ``steps``, ``options`` (the
+extra `bioimp.simulate` options it ran with), ``compile_s``, ``run_s`` and ``steps_per_s``
+(configuration-steps per second: batch x steps / run_s), plus what its measurement adds.
+A compiled program is timed by `warm_runs`: the first call compiles, the median of the next
+ones is the run time. ``naive`` is the loop a user would otherwise write: one configuration, a
+Python loop over ``mj_step1`` / law / ``mj_step2``; ``physics`` is the C engine alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+
+import jax
+import mujoco
+import numpy as np
+from mujoco import batch as mj_batch
+
+import bioimp
+from bioimp import adaptation, dmp, provenance, robots, sim
+from bioimp.bench import profiling
+from bioimp.bench.workload import forward_fn, gains, gradient_fn, reference
+from bioimp.errors import BioimpError
+
+BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics")
+DEFAULT_BATCH = 64
+DEFAULT_STEPS = 2000  # 1 s at the arm's 2000 Hz
+SUITE_PARTS = (
+    "parity",
+    "compile",
+    "forward",
+    "gradient",
+    "cpu",
+    "forward-variants",
+    "gradient-variants",
+    "profile",
+)
+DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu")
+SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
+GRAD_BATCH = 4096
+C_BATCH = 1024
+VARIANT_BATCH = 32768
+COMPILE_BATCH = 4096  # the compile rows' batch at most: compile time, not throughput
+PARITY_BATCH = 64
+# float32 MJX against float64 C over 1 s (2000 steps): tests/test_sim.py's tolerance
+PARITY_RTOL = 1e-3
+PROFILE_STEPS = 200  # a small trace in which every loop level of the programs runs
+WARM_RUNS = 3  # timed repeats of a compiled program; rows report their median
+WARM_BUDGET_S = 20.0  # ... fewer where one run is long
+# run as a child process, so each compile-cache row starts from a fresh interpreter
+FIRST_RESULT_MODULE = "bioimp.bench.first_result"
+# simulate's arguments that a row fixes itself
+_FIXED = {"model", "reference", "gains", "n_steps", "backend"}
+
+
+def check_names(field: str, names: Sequence[str], allowed: Sequence[str]) -> tuple:
+    """``names`` as a tuple, if it is non-empty and every name is one of ``allowed``.
+
+    Args:
+      field: what the names are called in the error message (e.g. ``"--parts"``).
+      names: the chosen names.
+      allowed: the known names.
+
+    Returns:
+      ``tuple(names)``.
+
+    Raises:
+      BioimpError: an unknown name, or none given.
+    """
+    unknown = [n for n in names if n not in allowed]
+    if unknown or not names:
+        raise BioimpError(
+            f"{field}: unknown {unknown if unknown else '(none given)'}; "
+            f"choose from {', '.join(allowed)}"
+        )
+    return tuple(names)
+
+
+def check_variants(variants, steps: int, field: str = "variants") -> tuple[dict, ...]:
+    """Extra `bioimp.simulate` options, checked before anything runs.
+
+    JSON has no tuples, so list values become tuples (nested checkpoint blocks).
+
+    Args:
+      variants: a sequence of dicts of simulate keyword options.
+      steps: the control steps they will run (some options depend on it).
+      field: what the variants are called in the error message.
+
+    Returns:
+      The variants as a tuple of dicts.
+
+    Raises:
+      BioimpError: a variant that is not a dict, an unknown option or a bad value.
+    """
+    params = inspect.signature(sim.simulate).parameters
+    known = sorted(set(params) - _FIXED)
+    fields = {f.name for f in dataclasses.fields(sim.SimOptions)}
+    if isinstance(variants, dict | str) or not isinstance(variants, Sequence):
+        raise BioimpError(f"{field}: must be a list of option dicts, got {variants!r}")
+    out = []
+    for v in variants:
+        if not isinstance(v, dict):
+            raise BioimpError(f"{field}: each variant must be a dict, got {v!r}")
+        unknown = sorted(set(v) - set(known))
+        if unknown:
+            raise BioimpError(
+                f"{field}: unknown simulate option {unknown}; choose from {', '.join(known)}"
+            )
+        v = {k: tuple(x) if isinstance(x, list) else x for k, x in v.items()}
+        try:
+            sim.SimOptions(n_steps=steps, **{k: x for k, x in v.items() if k in fields})
+        except BioimpError as err:
+            raise BioimpError(f"{field}: {err}") from None
+        out.append(v)
+    return tuple(out)
+
+
+def warm_runs(fn: Callable, *args, reps: int = WARM_RUNS):
+    """Time a compiled function: one first call, then up to ``reps`` timed calls.
+
+    Fewer than ``reps`` calls are timed when they would take longer than `WARM_BUDGET_S`.
+
+    Args:
+      fn: the function (its first call compiles, allocates and autotunes).
+      *args: its arguments.
+      reps: the most timed calls.
+
+    Returns:
+      ``(output, compile_s, run_s, runs_s)``: the last output, the first call minus the
+      median, the median of the timed calls and all of them, in seconds.
+    """
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    while len(runs) < reps and (not runs or sum(runs) + runs[-1] <= WARM_BUDGET_S):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    run_s = float(np.median(runs))
+    return out, max(first - run_s, 0.0), run_s, runs
+
+
+def compiled_memory(compiled) -> dict:
+    """XLA's memory analysis of a compiled program.
+
+    Args:
+      compiled: a ``jax.stages.Compiled`` (``fn.lower(...).compile()``).
+
+    Returns:
+      ``temp_bytes``, ``argument_bytes``, ``output_bytes``; empty where XLA has no analysis.
+    """
+    analysis = compiled.memory_analysis()
+    if analysis is None:
+        return {}
+    return {
+        "temp_bytes": int(analysis.temp_size_in_bytes),
+        "argument_bytes": int(analysis.argument_size_in_bytes),
+        "output_bytes": int(analysis.output_size_in_bytes),
+    }
+
+
+def _peak_device_bytes():
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def _row(backend, mode, batch, steps, run_s, compile_s=0.0, options=None, **extra):
+    """A row's common fields; ``extra`` follows them."""
+    return dict(
+        backend=backend,
+        mode=mode,
+        batch=batch,
+        steps=steps,
+        options=dict(options or {}),
+        compile_s=compile_s,
+        run_s=run_s,
+        steps_per_s=batch * steps / run_s,
+        **extra,
+    )
+
+
+def _check_not_diverged(metrics) -> None:
+    if np.any(np.asarray(metrics["diverged"])):
+        raise RuntimeError("the benchmark workload diverged")
+
+
+def simulate_row(model, params, batch: int, steps: int, backend: str) -> dict:
+    """`bioimp.simulate` end to end on one backend: a first call and one warm call.
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps.
+      backend: ``"mjx"`` or ``"mujoco"``.
+
+    Returns:
+      A forward row.
+    """
+    g = gains(model.nu, batch)
+    run = lambda: sim.simulate(model, params, g, n_steps=steps, backend=backend).metrics
+    metrics, compile_s, run_s, _ = warm_runs(run, reps=1)
+    _check_not_diverged(metrics)
+    return _row(backend, "forward", batch, steps, run_s, compile_s)
+
+
+def naive_row(model, params, steps: int) -> dict:
+    """One configuration in a plain Python loop over MuJoCo C, with the same law.
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      steps: control steps.
+
+    Returns:
+      A ``naive`` forward row (batch 1).
+    """
+    x_r, x_r_dot = (
+        np.asarray(a, float) for a in dmp.rollout(params, steps, model.opt.timestep)
+    )
+    g = adaptation.Gains(
+        **{k: np.asarray(v, float)[0] for k, v in vars(gains(model.nu, 1)).items()}
+    )
+    data = mujoco.MjData(model)
+    data.qpos[:] = x_r[0]
+    limits = robots.torque_limits(model)
+    state = adaptation.initial_state(g)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        mujoco.mj_step1(model, data)
+        e = x_r[i] - data.qpos
+        e_dot = x_r_dot[i] - data.qvel
+        state, tau_c, _ = adaptation.update(g, state, e, e_dot, xp=np)
+        data.ctrl[:] = np.clip(data.qfrc_bias + tau_c, limits[:, 0], limits[:, 1])
+        mujoco.mj_step2(model, data)
+    return _row("naive", "forward", 1, steps, time.perf_counter() - t0)
+
+
+def physics_row(model, batch: int, steps: int) -> dict:
+    """The C engine alone: the batch stepped with zero torque and no controller.
+
+    The ceiling of the ``mujoco`` backend on this machine: its closed loop adds the numpy law
+    and the metrics to exactly these `mujoco.batch` steps.
+
+    Args:
+      model: the robot.
+      batch: simulations.
+      steps: physics steps.
+
+    Returns:
+      A ``physics`` forward row.
+    """
+    sims = mj_batch.Batch(sim.physics_model(model, "off"), nsim=batch, persistent=True)
+    sims.reset(keyframe=0)
+    stage = int(mujoco.mjtStage.mjSTAGE_VEL)
+    sims.step(stage=stage)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        sims.step(stage=stage)
+    return _row("physics", "forward", batch, steps, time.perf_counter() - t0)
+
+
+def forward_row(model, params, batch: int, steps: int, **options) -> dict:
+    """MJX forward throughput (median of `warm_runs`), with XLA's memory analysis.
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps.
+      **options: extra `bioimp.simulate` options.
+
+    Returns:
+      A forward row with ``runs_s``, ``bytes_per_config_step`` (XLA's temporary bytes per
+      configuration-step), ``memory`` and ``peak_device_bytes``.
+    """
+    g = gains(model.nu, batch)
+    fn = forward_fn(model, params, steps, **options)
+    metrics, compile_s, run_s, runs = warm_runs(fn, g)
+    _check_not_diverged(metrics)
+    mem = compiled_memory(fn.lower(g).compile())  # a compilation-cache hit
+    return _row(
+        "mjx",
+        "forward",
+        batch,
+        steps,
+        run_s,
+        compile_s,
+        options,
+        runs_s=runs,
+        bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
+        memory=mem,
+        peak_device_bytes=_peak_device_bytes(),
+    )
+
+
+def gradient_row(
+    model, params, batch: int, steps: int, run: bool = True, **options
+) -> dict:
+    """`jax.grad` of the mean score w.r.t. every gain: configuration-steps/s and memory.
+
+    ``bytes_per_config_step`` is XLA's temporary buffer size of the compiled gradient program
+    per configuration-step: an upper bound on the reverse-mode state it keeps (residuals,
+    checkpoints).
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps.
+      run: False to only compile and analyse the program (for settings that would not fit).
+      **options: extra `bioimp.simulate` options.
+
+    Returns:
+      A gradient row; with ``run`` also ``run_s``, ``runs_s``, ``steps_per_s``,
+      ``gradient_finite`` and ``peak_device_bytes``.
+    """
+    g = gains(model.nu, batch)
+    grad = gradient_fn(model, params, steps, **options)
+    if run:
+        out, compile_s, run_s, runs = warm_runs(grad, g)
+        compiled = grad.lower(g).compile()  # a compilation-cache hit
+    else:
+        t0 = time.perf_counter()
+        compiled = grad.lower(g).compile()
+        compile_s = time.perf_counter() - t0
+    mem = compiled_memory(compiled)
+    row = dict(
+        backend="mjx",
+        mode="gradient",
+        batch=batch,
+        steps=steps,
+        options=dict(options),
+        compile_s=compile_s,
+        bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
+        memory=mem,
+    )
+    if run:
+        leaves = jax.tree.leaves(out)
+        row.update(
+            run_s=run_s,
+            runs_s=runs,
+            steps_per_s=batch * steps / run_s,
+            gradient_finite=all(bool(np.all(np.isfinite(v))) for v in leaves),
+            peak_device_bytes=_peak_device_bytes(),
+        )
+    return row
+
+
+def relative_errors(got: dict, ref: dict) -> dict:
+    """Per metric: the largest |got - ref| over the batch over the largest |ref|.
+
+    Args:
+      got: metric name -> array, the backend under test.
+      ref: metric name -> array, the reference backend.
+
+    Returns:
+      Metric name -> relative error; infinite where one side is non-finite and the other is
+      not (one backend diverged alone), and under ``"workload"`` when the reference diverged
+      at all (a benchmark must not).
+    """
+    rel = {}
+    for name, r in ref.items():
+        r = np.asarray(r, float)
+        g = np.asarray(got[name], float)
+        if not np.array_equal(np.isfinite(r), np.isfinite(g)):
+            rel[name] = float("inf")
+            continue
+        ok = np.isfinite(r)
+        diff = np.abs(g[ok] - r[ok]).max(initial=0.0)
+        scale = np.abs(r[ok]).max(initial=0.0)
+        rel[name] = float(diff / scale) if scale > 0 else float(diff)
+    if "diverged" in ref and np.any(np.asarray(ref["diverged"])):
+        rel["workload"] = float("inf")
+    return rel
+
+
+def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_STEPS):
+    """MJX on this device against the MuJoCo C oracle (float64) on the same configurations.
+
+    The test suite checks parity on the CPU; this row checks it where the numbers are made (a
+    GPU's arithmetic differs: fused multiply-adds, reduction order, library kernels).
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps.
+
+    Returns:
+      A parity row: ``device``, ``rel_error`` (`relative_errors` per metric), its maximum
+      ``max_rel_error``, ``tolerance`` (`PARITY_RTOL`) and ``within_tolerance``.
+    """
+    g = gains(model.nu, batch)
+    runs = {
+        backend: sim.simulate(model, params, g, n_steps=steps, backend=backend).metrics
+        for backend in ("mjx", "mujoco")
+    }
+    rel = relative_errors(runs["mjx"], runs["mujoco"])
+    worst = max(rel.values())
+    return dict(
+        backend="mjx",
+        mode="parity",
+        batch=batch,
+        steps=steps,
+        options={},
+        device=sim.device_name(),
+        max_rel_error=worst,
+        rel_error=rel,
+        within_tolerance=bool(worst <= PARITY_RTOL),
+        tolerance=PARITY_RTOL,
+    )
+
+
+def profile_rows(model, params, batch: int, steps: int, log_dir: str, **options):
+    """Kernel-level profiles (`bioimp.bench.profiling`) of the forward and gradient programs.
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps of the traced programs.
+      log_dir: where the traces go.
+      **options: extra `bioimp.simulate` options.
+
+    Returns:
+      Two rows, ``profile-forward`` and ``profile-gradient``, with ``trace`` (its path) and
+      ``profile`` (`profiling.summarize`).
+    """
+    g = gains(model.nu, batch)
+    rows = []
+    for mode, make in (("forward", forward_fn), ("gradient", gradient_fn)):
+        path = profiling.trace(make(model, params, steps, **options), (g,), log_dir)
+        rows.append(
+            dict(
+                backend="mjx",
+                mode=f"profile-{mode}",
+                batch=batch,
+                steps=steps,
+                options=dict(options),
+                trace=path,
+                profile=profiling.summarize(path, steps),
+            )
+        )
+    return rows
+
+
+def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
+    """Time to a first result of two fresh processes on one persistent cache: cold, then warm.
+
+    Each process runs `bioimp.bench.first_result`; ``start_to_result_s`` counts from its
+    launch (interpreter start and imports included) to its first result.
+
+    Args:
+      batch: configurations.
+      steps: control steps.
+      cache_dir: the persistent compilation cache the two processes share (empty at first).
+
+    Returns:
+      A ``compile-cold`` and a ``compile-warm`` row.
+
+    Raises:
+      RuntimeError: a child process failed (its stderr's end in the message).
+    """
+    argv = [sys.executable, "-m", FIRST_RESULT_MODULE, "--batch", str(batch)]
+    argv += ["--steps", str(steps), "--cache-dir", cache_dir]
+    rows = []
+    for label in ("cold", "warm"):
+        launched = time.time()
+        out = subprocess.run(argv, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(
+                f"{FIRST_RESULT_MODULE} exited with {out.returncode}: {out.stderr[-2000:]}"
+            )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(
+            _row(
+                "mjx",
+                f"compile-{label}",
+                batch,
+                steps,
+                r["run_s"],
+                r["first_call_s"] - r["run_s"],
+                start_to_result_s=r["result_at"] - launched,
+            )
+        )
+    return rows
+
+
+def _result(rows: list[dict]) -> dict:
+    return {"environment": provenance.environment(), "results": rows}
+
+
+def run(
+    batch: int = DEFAULT_BATCH,
+    steps: int = DEFAULT_STEPS,
+    backends: Sequence[str] = BENCH_BACKENDS,
+    naive_steps: int = DEFAULT_STEPS,
+) -> dict:
+    """The quick table: one forward row per backend.
+
+    Args:
+      batch: configurations (``mjx``, ``mujoco``, ``physics``).
+      steps: control steps (``mjx``, ``mujoco``, ``physics``).
+      backends: from `BENCH_BACKENDS`.
+      naive_steps: control steps of the ``naive`` loop (batch 1).
+
+    Returns:
+      ``{"environment": provenance.environment(), "results": [row, ...]}``.
+
+    Raises:
+      BioimpError: an unknown backend.
+    """
+    backends = check_names("backends", backends, BENCH_BACKENDS)
+    model, params = reference()
+    rows = []
+    for backend in backends:
+        if backend == "naive":
+            rows.append(naive_row(model, params, naive_steps))
+        elif backend == "physics":
+            rows.append(physics_row(model, batch, steps))
+        else:
+            rows.append(simulate_row(model, params, batch, steps, backend))
+    return _result(rows)
+
+
+def _suite_rows(
+    model,
+    params,
+    *,
+    parts,
+    batches,
+    steps,
+    grad_batch,
+    c_batch,
+    variants,
+    variant_batch,
+    cache_dir,
+    profile_dir,
+    profile_steps,
+) -> Iterator[dict]:
+    """The suite's rows in order, each as soon as it is measured."""
+    if "parity" in parts:
+        yield parity_row(model, params, PARITY_BATCH, steps)
+    if "compile" in parts:
+        yield from compile_cache_rows(min(batches[0], COMPILE_BATCH), steps, cache_dir)
+    if "forward" in parts:
+        for batch in batches:
+            yield forward_row(model, params, batch, steps)
+    if "forward-variants" in parts:
+        for options in variants:
+            if set(options) != {"checkpoint_every"}:  # blocks change reverse mode only
+                yield forward_row(model, params, variant_batch, steps, **options)
+    if "gradient" in parts:
+        yield gradient_row(model, params, grad_batch, steps)
+        yield gradient_row(
+            model, params, grad_batch, steps, run=False, checkpoint_every=None
+        )
+    if "gradient-variants" in parts:
+        for options in variants:
+            yield gradient_row(model, params, grad_batch, steps, **options)
+    if "profile" in parts:
+        for options in variants or ({},):
+            yield from profile_rows(
+                model, params, grad_batch, profile_steps, profile_dir, **options
+            )
+    if "cpu" in parts:  # this host's CPUs: MuJoCo C with the controller, naive, engine
+        yield simulate_row(model, params, c_batch, steps, "mujoco")
+        yield naive_row(model, params, steps)
+        yield physics_row(model, c_batch, steps)
+
+
+def suite(
+    batches: Sequence[int] = SUITE_BATCHES,
+    steps: int = DEFAULT_STEPS,
+    grad_batch: int = GRAD_BATCH,
+    c_batch: int = C_BATCH,
+    variants: Sequence[dict] = (),
+    variant_batch: int = VARIANT_BATCH,
+    parts: Sequence[str] = DEFAULT_PARTS,
+    cache_dir: str | None = None,
+    profile_dir: str | None = None,
+    profile_steps: int = PROFILE_STEPS,
+    log: Callable[[dict], None] | None = None,
+) -> dict:
+    """The full benchmark in one process on one machine (see BENCHMARKS.md).
+
+    Parts (`SUITE_PARTS`): ``parity`` (MJX against the C oracle), ``compile`` (cold and warm
+    persistent cache in fresh processes), ``forward`` (MJX over ``batches``), ``gradient``
+    (at ``grad_batch``, and the program without checkpoints compiled only), ``cpu`` (the C
+    backend, the naive loop and the engine alone at ``c_batch``), ``forward-variants`` and
+    ``gradient-variants`` (each of ``variants`` at ``variant_batch`` and ``grad_batch``),
+    ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults).
+
+    Besides its ``options``, each row records ``XLA_FLAGS`` under ``env`` where it is set: XLA
+    settings change the program without being simulate options. The process's JAX gets a
+    private persistent compilation cache, so the memory analyses re-use the timed runs'
+    compilations.
+
+    Args:
+      batches: MJX forward batch sizes; the first (at most `COMPILE_BATCH`) is the compile
+        rows' batch.
+      steps: control steps of every row but the profiles.
+      grad_batch: the gradient and profile batch.
+      c_batch: the ``cpu`` part's batch.
+      variants: extra `bioimp.simulate` options, e.g. ``{"unroll": 2}`` or
+        ``{"static_indexing": "gathers"}``.
+      variant_batch: the ``forward-variants`` batch.
+      parts: which parts to run, from `SUITE_PARTS`.
+      cache_dir: the compile rows' persistent cache (default: a new temporary folder).
+      profile_dir: where the profiles' traces go (default: a new temporary folder).
+      profile_steps: control steps of the profiled programs.
+      log: called with each row as soon as it is measured.
+
+    Returns:
+      ``{"environment": provenance.environment(), "results": [row, ...]}``.
+
+    Raises:
+      BioimpError: an unknown part or a bad variant.
+    """
+    parts = check_names("parts", parts, SUITE_PARTS)
+    variants = check_variants(variants, steps)
+    bioimp.enable_compilation_cache(tempfile.mkdtemp(prefix="bioimp-suite-cache-"))
+    if "compile" in parts:
+        cache_dir = cache_dir or tempfile.mkdtemp(prefix="bioimp-cache-")
+    if "profile" in parts:
+        profile_dir = profile_dir or tempfile.mkdtemp(prefix="bioimp-profile-")
+    model, params = reference()
+    rows = []
+    rows_in_order = _suite_rows(
+        model,
+        params,
+        parts=parts,
+        batches=tuple(batches),
+        steps=steps,
+        grad_batch=grad_batch,
+        c_batch=c_batch,
+        variants=variants,
+        variant_batch=variant_batch,
+        cache_dir=cache_dir,
+        profile_dir=profile_dir,
+        profile_steps=profile_steps,
+    )
+    for row in rows_in_order:
+        if "XLA_FLAGS" in os.environ:
+            row["env"] = {"XLA_FLAGS": os.environ["XLA_FLAGS"]}
+        rows.append(row)
+        if log is not None:
+            log(row)
+    return _result(rows)
