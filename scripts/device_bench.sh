@@ -1,19 +1,19 @@
 #!/usr/bin/env bash
-# The GPU benchmark runs of BENCHMARKS.md, on the lent device machine (jax with CUDA there):
+# The GPU benchmark runs of BENCHMARKS.md, on a GPU machine with jax and CUDA:
 #   carry .whl (mujoco 4.0.1, mujoco-core, mujoco-mjx 3.17.0, trimesh, etils, glfw, pyopengl wheels)
 #   bash scripts/device_bench.sh "$OUT" suite      # compile cold/warm, forward 1k..256k, gradients,
 #                                                  # memory; then the C backend on the host's CPUs
 #   bash scripts/device_bench.sh "$OUT" variants   # the optimisation variants (unroll, checkpoints)
-#   bash scripts/device_bench.sh "$OUT" round1     # parity on the device, gradient checkpoint
+#   bash scripts/device_bench.sh "$OUT" survey     # parity on the device, gradient checkpoint
 #                                                  # blocks, C peers, forward, compile, kernel
 #                                                  # profiles; CUDA command buffers and MJX's
 #                                                  # damping solve as A/Bs
-#   bash scripts/device_bench.sh "$OUT" round2     # gradients: the default against blocks of 10,
+#   bash scripts/device_bench.sh "$OUT" gradient-ab  # gradients: the default against blocks of 10,
 #                                                  # MJX's gathers, CUDA graphs for whole loops,
 #                                                  # (50, 1); forward slices against gathers
 #   bash scripts/device_bench.sh "$OUT" headline   # README's rows: forward 32768, gradient 4096,
 #                                                  # the host's CPUs, compile
-#   bash scripts/device_bench.sh "$OUT" round3     # the default gradient's kernel profile; CUDA
+#   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 # A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
 # record them under "options". Each run appends its rows to <json>.partial.jsonl as they land.
@@ -53,7 +53,7 @@ case "$what" in
       bench --suite --parts forward --batches 4096,32768 --steps 2000 \
       --json "$out/gpu_cmdbuf.json" --markdown "$out/gpu_cmdbuf.md"
     ;;
-  round1)
+  survey)
     # most needed first; $out/r1.json.partial.jsonl collects every run's rows (r1.json holds
     # only the last run's)
     # 0. the numbers are right on this device: MJX against the C oracle (seconds)
@@ -79,7 +79,7 @@ case "$what" in
     bench --suite --parts forward-variants --steps 2000 --variants '[{"damping_solve": "mjx"}]' \
       --json "$out/r1.json"
     ;;
-  round2)
+  gradient-ab)
     # the default (each step under its own jax.checkpoint, MJX's static indexing as slices)
     # against blocks of 10 and MJX's own gathers; most needed first
     bench --suite --parts parity --steps 2000 --json "$out/r2.json"
@@ -103,7 +103,7 @@ case "$what" in
       --json "$out/r4_cpu.json"
     bench --suite --parts compile --steps 2000 --json "$out/r4.json"
     ;;
-  round3)
+  profile)
     # where the default gradient's time goes (kernels by kind and by CUDA graph)
     bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
       --profile-dir /tmp/prof --json "$out/r3.json"
@@ -114,7 +114,7 @@ case "$what" in
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: suite, gradient-blocks, variants, round1, round2, headline, round3" >&2
+    echo "unknown case $what: suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

@@ -14,12 +14,12 @@ REACH = np.array(
 )  # rad, a reach that moves every joint
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def baxter():
     return bioimp.robots.load("baxter_left")
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def smooth_demo():
     """Minimum-jerk reach plus a sine detour, 7 joints, 2000 Hz, 3 s (the issue's test movement)."""
     return bioimp.demos.reach_with_detour(

@@ -135,10 +135,19 @@ def test_parity_float64(baxter, reach_dmp):
         model = bioimp.robots.load(
             "baxter_left"
         )  # a fresh model: a fresh float64 plant
-        c = bioimp.simulate(model, params, gains, n_steps=ONE_SECOND, backend="mujoco")
-        x = bioimp.simulate(model, params, gains, n_steps=ONE_SECOND, backend="mjx")
+        kwargs = dict(n_steps=ONE_SECOND, trace_every=100)
+        c = bioimp.simulate(model, params, gains, backend="mujoco", **kwargs)
+        x = bioimp.simulate(model, params, gains, backend="mjx", **kwargs)
         assert x.metrics["rmse"].dtype == jnp.float64
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F64)
+    for name in bioimp.sim.TRACE_FIELDS:  # the compliant profile too, not only its scores
+        np.testing.assert_allclose(
+            np.asarray(x.traces[name]),
+            c.traces[name],
+            rtol=PARITY_RTOL_F64,
+            atol=PARITY_RTOL_F64 * np.abs(c.traces[name]).max(),
+            err_msg=name,
+        )
 
 
 DIVERGENT_ARM = """
@@ -428,9 +437,17 @@ def test_checkpointed_scan_equals_a_plain_scan(every, n_steps, unroll, with_xs):
     np.testing.assert_allclose(got[1], want[1], rtol=1e-5)
 
 
-@pytest.mark.slow  # ~6 min of gradient compiles on 2 cores; the FD test covers the default blocks
-def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_dmp):
-    """The rematerialised scan (issue 6) only trades memory for recomputation."""
+@pytest.mark.parametrize(
+    "layouts",
+    [
+        pytest.param(((20, 6), 1, (20, 1)), marks=pytest.mark.slow),  # ~6 min on 2 cores
+        ((20, 1),),  # CI's size: blocks with each step alone inside, against the plain scan
+    ],
+)
+def test_checkpointed_blocks_change_neither_values_nor_gradients(
+    baxter, reach_dmp, layouts
+):
+    """The rematerialised scan only trades memory for recomputation."""
     gains = _random_gains(2, seed=7)
 
     def loss(g, every):
@@ -441,7 +458,7 @@ def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_d
 
     plain = jax.value_and_grad(lambda g: loss(g, None))(gains)
     # nested blocks; each step alone; each step alone inside blocks
-    for every in ((20, 6), 1, (20, 1)):
+    for every in layouts:
         blocked = jax.value_and_grad(lambda g, every=every: loss(g, every))(gains)
         np.testing.assert_allclose(float(plain[0]), float(blocked[0]), rtol=1e-6)
         for a, b in zip(
@@ -458,7 +475,7 @@ def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_d
 
 @pytest.mark.parametrize("n", [1, 2, 7, 16])
 def test_unrolled_spd_solve_matches_cho_solve_values_and_gradients(n):
-    """`_linalg.solve_spd` (the damping solve of issue 6) is Cholesky, written out: same x, same VJP."""
+    """`_linalg.solve_spd` (Euler's damping solve) is Cholesky, written out: same x, same VJP."""
     from bioimp.sim import _linalg
 
     rng = np.random.default_rng(n)
@@ -544,14 +561,17 @@ def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
     assert "custom-call" not in hlo and "triangular-solve" not in hlo
 
 
-@pytest.mark.slow  # one gradient compile of a 2000-step loop: ~70 s on 2 cores
+@pytest.mark.parametrize(
+    "steps",
+    [pytest.param(2000, marks=pytest.mark.slow), 500],  # 500: the same check, CI's size
+)
 def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
-    baxter, reach_dmp
+    baxter, reach_dmp, steps
 ):
-    """Issue 6's memory goal for `jax.grad` through 2000 steps, by XLA's own memory analysis,
-    and the default blocks' point: the reverse pass stacks no per-step residuals."""
+    """The memory goal for `jax.grad` through a long loop, by XLA's own memory analysis, and
+    the default blocks' point: the reverse pass stacks no per-step residuals. One gradient
+    compile, ~70 s on 2 cores whatever the length (the scan body is compiled once)."""
     gains = _random_gains(4)
-    steps = 2000
 
     def loss(g):
         m = bioimp.simulate(baxter, reach_dmp, g, n_steps=steps, backend="mjx").metrics

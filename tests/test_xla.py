@@ -1,4 +1,5 @@
-"""The XLA:CPU flag bioimp sets before JAX starts (DEVELOPERS.md's CPU trap)."""
+"""The XLA:CPU flag bioimp sets before JAX starts: vmapped MJX on the CPU runs up to 1000x
+slower with XLA's fusion emitters on."""
 
 import os
 import subprocess

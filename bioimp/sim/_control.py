@@ -20,12 +20,9 @@ COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
 STATIC_INDEXING = ("auto", "slices", "gathers")
 DAMPING_SOLVES = ("unrolled", "mjx")
-# steps per rematerialised block of the MJX scan (reverse-mode memory; issue 6). Each step under
-# its own checkpoint: the state is stored every step (~139 B per configuration-step by XLA:CPU's
-# analysis, goal 200 B) and each step is recomputed once in reverse without stacking its ~400
-# residual arrays, which bound the blocks of 10 (the former default, 104 B) on the GPU
-# (BENCHMARKS.md: the fourth session's H100 profile; the fifth session measured 1.85x over
-# blocks of 10 on an H100, 115 B per configuration-step there; 1.13-1.27x on the 2-core CPU).
+# Steps per `jax.checkpoint`ed block of the MJX scan under reverse mode: each step alone stores
+# the loop state every step and recomputes each step without stacking its residuals (the fastest
+# gradient measured, within the memory goal; BENCHMARKS.md).
 DEFAULT_CHECKPOINT_EVERY = 1
 DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
 
