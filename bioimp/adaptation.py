@@ -20,7 +20,9 @@ Choices where the paper is ambiguous:
 - Eq. 26's relaxation 1 / exp(|eps|) is element-wise, per joint, like Eq. 21's |eps|.
 - alpha, beta, K_min and K_max are per-joint vectors (Sec. 3.3.2, modification i); pi, delta, a, b
   (and gamma, mu of the original law) are shared scalars, as in the paper's gain tables (Sec. 4).
-- Initial stiffness is K_min and initial feedforward zero unless given.
+- Initial stiffness is K_min and initial feedforward zero unless given. A run that starts on its
+  reference (e = 0, as the simulator's do) relaxes u by exp(-|eps|) = 1 in its first step (Eq. 26),
+  so u_init has no effect there; k_init does (tests: the gradient along every field).
 
 The law is written once against an array namespace ``xp`` (``jax.numpy`` by default, ``numpy`` for
 the MuJoCo C backend), so both physics backends drive the same equations.

@@ -12,9 +12,8 @@ from mujoco.mjx._src import scan as mjx_scan
 
 from bioimp import bench
 from bioimp.errors import BioimpError
+from bioimp.sim import SimOptions, mjx_backend
 from bioimp.sim import _mjx_static_index as msi
-from bioimp.sim import mjx_backend
-from bioimp.sim._control import SimOptions
 
 
 @pytest.mark.parametrize(

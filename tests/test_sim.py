@@ -12,7 +12,7 @@ import pytest
 import bioimp
 from bioimp import adaptation, demos, dmp
 from bioimp.errors import BioimpError
-from bioimp.sim import mjx_backend
+from bioimp.sim import _remat, mjx_backend
 
 from .conftest import DT, NEUTRAL, REACH
 
@@ -140,7 +140,9 @@ def test_parity_float64(baxter, reach_dmp):
         x = bioimp.simulate(model, params, gains, backend="mjx", **kwargs)
         assert x.metrics["rmse"].dtype == jnp.float64
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F64)
-    for name in bioimp.sim.TRACE_FIELDS:  # the compliant profile too, not only its scores
+    for (
+        name
+    ) in bioimp.sim.TRACE_FIELDS:  # the compliant profile too, not only its scores
         np.testing.assert_allclose(
             np.asarray(x.traces[name]),
             c.traces[name],
@@ -427,7 +429,7 @@ def test_checkpointed_scan_equals_a_plain_scan(every, n_steps, unroll, with_xs):
         return jnp.sin(c) * c[::-1] + drive
 
     def final(c0, every, unroll=1):
-        out = mjx_backend._checkpointed_scan(body, c0, xs, n_steps, every, unroll)
+        out = _remat.checkpointed_scan(body, c0, xs, n_steps, every, unroll)
         return jnp.sum(out**2)
 
     c0 = jnp.array([0.3, -0.2, 0.9])
@@ -440,8 +442,12 @@ def test_checkpointed_scan_equals_a_plain_scan(every, n_steps, unroll, with_xs):
 @pytest.mark.parametrize(
     "layouts",
     [
-        pytest.param(((20, 6), 1, (20, 1)), marks=pytest.mark.slow),  # ~6 min on 2 cores
-        ((20, 1),),  # CI's size: blocks with each step alone inside, against the plain scan
+        pytest.param(
+            ((20, 6), 1, (20, 1)), marks=pytest.mark.slow
+        ),  # ~6 min on 2 cores
+        (
+            (20, 1),
+        ),  # CI's size: blocks with each step alone inside, against the plain scan
     ],
 )
 def test_checkpointed_blocks_change_neither_values_nor_gradients(
@@ -590,12 +596,10 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
     """One step past a joint limit (constraint rows active): state, qacc and warm start as MJX's."""
     import mujoco
 
-    from bioimp.sim import _control
-
     mjx = mjx_backend.mjx
     plant = mjx_backend.Plant(baxter, joint_limits="on")
     assert plant.has_constraints and plant.mx_advance is not None
-    model = _control.physics_model(baxter, "on")
+    model = bioimp.sim.physics_model(baxter, "on")
     q = np.array(model.jnt_range[:, 1]) + 0.05  # every joint just past its upper limit
     ctrl = jnp.asarray(np.linspace(-5, 5, model.nu), jnp.float32)
     out = []

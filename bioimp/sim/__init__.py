@@ -28,18 +28,20 @@ import numpy as np
 from bioimp import adaptation, dmp
 from bioimp.errors import BioimpError
 from bioimp.sim import mjx_backend, mujoco_backend
-from bioimp.sim._control import (
-    COMPENSATIONS,
-    DEFAULT_CHECKPOINT_EVERY,
-    DEFAULT_MAX_QVEL,
-    JOINT_LIMITS,
-    TRACE_FIELDS,
-    SimOptions,
+from bioimp.sim._control import TRACE_FIELDS
+from bioimp.sim._inputs import (
     check_dmp_reference,
     check_force_weights,
     explicit_reference,
     external_force,
-    physics_model,
+)
+from bioimp.sim._model import physics_model
+from bioimp.sim._options import (
+    COMPENSATIONS,
+    DEFAULT_CHECKPOINT_EVERY,
+    DEFAULT_MAX_QVEL,
+    JOINT_LIMITS,
+    SimOptions,
 )
 
 BACKENDS = ("mjx", "mujoco")

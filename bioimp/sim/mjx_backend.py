@@ -27,15 +27,10 @@ with contextlib.redirect_stdout(io.StringIO()):
 from bioimp import adaptation, dmp, metrics, robots
 from bioimp.errors import BioimpError
 from bioimp.sim import _linalg, _mjx_static_index
-from bioimp.sim._control import (
-    SimOptions,
-    control,
-    fold_metrics,
-    joint_range,
-    physics_model,
-    trace_record,
-    wrench_at_site,
-)
+from bioimp.sim._control import account, command, wrench_at_site
+from bioimp.sim._model import joint_range, physics_model
+from bioimp.sim._options import SimOptions
+from bioimp.sim._remat import checkpointed_scan
 
 MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
 
@@ -85,49 +80,6 @@ class _PhysicsState:
         """What the next step needs of ``d``; the solver's warm start only where it runs."""
         warmstart = d.qacc_warmstart if has_constraints else None
         return cls(qpos=d.qpos, qvel=d.qvel, time=d.time, warmstart=warmstart)
-
-
-def _checkpointed_scan(body, carry, xs, n_steps: int, every, unroll: int = 1):
-    """``carry`` after ``n_steps`` of ``body(carry, x)`` over the rows of ``xs``.
-
-    ``every`` is None, a block size, or block sizes outer to inner, e.g. ``(100, 10)``. The steps
-    run in blocks under `jax.checkpoint`: reverse mode stores only the carry at block boundaries
-    (a few hundred bytes per configuration) and recomputes a block while differentiating it; with
-    a nested level the recomputation is itself blocked, so only one inner block's per-step
-    residuals (~14 kB a step for the Baxter arm) are live at a time. A block of 1 (at any level;
-    levels inside it are moot) puts each step under its own checkpoint: the carry of every step
-    is stored (by the forward pass at the top level, by the recomputation inside outer blocks),
-    not the ~400 residual arrays a block's recomputation stacks for the reverse pass (one
-    dynamic-update-slice each per step), and each step's residuals live only inside its own
-    reverse step. Every checkpoint sits inside a `jax.lax.scan`, whose loop already keeps XLA
-    from merging the recomputation with the forward pass, so ``prevent_cse`` is off (it would
-    only add barriers that cost fusions). The values are unchanged.
-    """
-    sizes = () if not every else ((every,) if isinstance(every, int) else tuple(every))
-    sizes = tuple(k for k in sizes if k < n_steps)
-
-    def run(c, xs_, n, levels):
-        size, inner = (levels[0], levels[1:]) if levels else (None, ())
-        # a scan over single steps, each its own block at size 1
-        if size is None or size == 1:
-            step = lambda c_, x: (body(c_, x), None)
-            if size == 1:
-                step = jax.checkpoint(step, prevent_cse=False)
-            return jax.lax.scan(step, c, xs_ or None, length=n, unroll=unroll)[0]
-        n_blocks, rest = divmod(n, size)
-        head = jax.tree_util.tree_map(
-            lambda a: a[: n_blocks * size].reshape((n_blocks, size) + a.shape[1:]), xs_
-        )
-        block = jax.checkpoint(
-            lambda c_, xb: (run(c_, xb, size, inner), None), prevent_cse=False
-        )
-        c, _ = jax.lax.scan(block, c, head or None, length=n_blocks)
-        if rest:
-            tail = jax.tree_util.tree_map(lambda a: a[n_blocks * size :], xs_)
-            c = run(c, tail, rest, inner)
-        return c
-
-    return run(carry, xs, n_steps, sizes)
 
 
 class Plant:
@@ -258,45 +210,35 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
         else:
             comp = jnp.zeros_like(d.qfrc_bias)
         q, q_dot = d.qpos, d.qvel
-        adapt, tau_c, v, e, tau = control(
-            gains, adapt, q, q_dot, x_r, x_r_dot, comp, limits, opts.law, jnp
-        )
+        cmd = command(gains, adapt, q, q_dot, x_r, x_r_dot, comp, limits, opts.law, jnp)
         xfrc = d.xfrc_applied
         if "force" in x:
             row = wrench_at_site(
                 mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
             )
             xfrc = xfrc.at[plant.body].set(row)
-        d = _physics_step(plant, d, tau.astype(d.ctrl.dtype), xfrc, opts.damping_solve)
+        d = _physics_step(
+            plant, d, cmd.tau.astype(d.ctrl.dtype), xfrc, opts.damping_solve
+        )
         physics = _PhysicsState.of(d, plant.has_constraints)
-        acc = fold_metrics(
+        acc, record = account(
             acc,
-            e=e,
-            tau_c=tau_c,
-            v=v,
-            adapt=adapt,
-            q=d.qpos,
-            q_dot=d.qvel,
-            tau=tau,
+            cmd,
+            q=q,
+            q_dot=q_dot,
+            x_r=x_r,
+            x_r_dot=x_r_dot,
+            q_next=d.qpos,
+            q_dot_next=d.qvel,
             limits=limits,
             opts=opts,
             q_range=q_range,
             xp=jnp,
         )
-        record = trace_record(
-            q=q,
-            q_dot=q_dot,
-            x_r=x_r,
-            x_r_dot=x_r_dot,
-            adapt=adapt,
-            tau_c=tau_c,
-            tau=tau,
-            xp=jnp,
-        )
-        return (physics, ref_state, adapt, acc), record
+        return (physics, ref_state, cmd.adapt, acc), record
 
     if opts.trace_every is None:
-        carry = _checkpointed_scan(
+        carry = checkpointed_scan(
             lambda c, x: step(c, x)[0],
             carry,
             xs,
@@ -355,7 +297,3 @@ def static_indexing(mode: str = "auto") -> str:
 def device_name() -> str:
     dev = jax.devices()[0]
     return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
-
-
-def to_numpy(tree):
-    return jax.tree_util.tree_map(np.asarray, tree)

@@ -1,7 +1,7 @@
 """The MuJoCo C backend: `mujoco.batch.Batch` steps every configuration on a thread pool.
 
 For CPU-only users, and the oracle the MJX path is tested against. Each control step evaluates the
-same controller (`bioimp.sim._control.control`, the law of `bioimp.adaptation`) in numpy over the
+same controller (`bioimp.sim._control.command`, the law of `bioimp.adaptation`) in numpy over the
 whole batch, writes the motor torques, and advances every simulation by one ``mj_step``, asking the
 batch for the position and velocity stages at the new state (as ``mj_step1`` would) so that the next
 controller evaluation sees the current ``qfrc_bias`` and end-effector pose. The arithmetic is
@@ -16,16 +16,9 @@ from mujoco import batch as mj_batch
 
 from bioimp import adaptation, metrics, robots
 from bioimp.errors import BioimpError
-from bioimp.sim._control import (
-    TRACE_FIELDS,
-    SimOptions,
-    control,
-    fold_metrics,
-    joint_range,
-    physics_model,
-    trace_record,
-    wrench_at_site,
-)
+from bioimp.sim._control import TRACE_FIELDS, account, command, wrench_at_site
+from bioimp.sim._model import joint_range, physics_model
+from bioimp.sim._options import SimOptions
 
 VEL_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)
 
@@ -95,40 +88,32 @@ def rollout(
             comp = gravity.bind("qfrc_bias")
         else:
             comp = 0.0
-        adapt, tau_c, v, e, tau = control(
+        cmd = command(
             g, adapt, q, q_dot, x_r[i], x_r_dot[i], comp, limits, opts.law, np
         )
-        ctrl[:] = tau
+        adapt = cmd.adapt
+        ctrl[:] = cmd.tau
         if force is not None:
             xfrc[:, body] = wrench_at_site(
                 mix @ force[i], site_xpos[:, site], xipos[:, body], np
             )
         sims.step(stage=VEL_STAGE)
-        acc = fold_metrics(
+        acc, record = account(
             acc,
-            e=e,
-            tau_c=tau_c,
-            v=v,
-            adapt=adapt,
-            q=qpos,
-            q_dot=qvel,
-            tau=tau,
+            cmd,
+            q=q,
+            q_dot=q_dot,
+            x_r=x_r[i],
+            x_r_dot=x_r_dot[i],
+            q_next=qpos,
+            q_dot_next=qvel,
             limits=limits,
             opts=opts,
             q_range=q_range,
             xp=np,
+            record=bool(every) and i % every == 0,
         )
-        if every and i % every == 0:
-            record = trace_record(
-                q=q,
-                q_dot=q_dot,
-                x_r=x_r[i],
-                x_r_dot=x_r_dot[i],
-                adapt=adapt,
-                tau_c=tau_c,
-                tau=tau,
-                xp=np,
-            )
+        if record is not None:
             for name, value in record.items():
                 records[name].append(np.array(value))
     traces = (

@@ -23,8 +23,9 @@ CONNECT_TIMEOUT_S = 10.0
 
 
 def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash):
-    from bioimp.sweep import execute, store
     from bioimp.sweep import plan as planning
+    from bioimp.sweep import store
+    from bioimp.sweep.evaluate import evaluate_chunk
 
     t = time.perf_counter()
     plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
@@ -35,7 +36,7 @@ def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash):
             f"--ray: a worker on {socket.gethostname()} computes spec hash {plan.spec_hash}, "
             f"the driver {spec_hash}; install the same bioimp on every node"
         )
-    table = execute.evaluate_chunk(plan, chunk)
+    table = evaluate_chunk(plan, chunk)
     store.write_chunk(out_dir, chunk.start, table, plan.spec_hash)
     return chunk, time.perf_counter() - t
 

@@ -17,97 +17,15 @@ import sys
 import time
 
 import numpy as np
-import pyarrow as pa
 
-from bioimp import _xla, params, provenance, sim
-from bioimp import metrics as loop_metrics
+from bioimp import _xla, provenance
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
 from bioimp.sweep import store
+from bioimp.sweep.evaluate import evaluate_chunk
 from bioimp.sweep.spec import SweepSpec
 
-SCALAR_METRICS = (
-    loop_metrics.SCALAR_METRICS + loop_metrics.FLAG_METRICS
-)  # a column each
 MANIFEST_FORMAT = 2
-
-
-def _shard(tree):
-    """Put the configuration axis of every leaf across all local devices (no-op with one)."""
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = jax.local_devices()
-    if len(devices) == 1:
-        return tree
-    mesh = Mesh(np.array(devices), ("config",))
-    sharding = NamedSharding(mesh, PartitionSpec("config"))
-    return jax.tree_util.tree_map(lambda a: jax.device_put(a, sharding), tree)
-
-
-def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
-    """Simulate ``chunk`` and return its rows (real configurations only)."""
-    pad = plan.backend == "mjx"
-    ids, gains, goal, tau, weights = planning.chunk_inputs(plan, chunk, pad=pad)
-    if plan.backend == "mjx":
-        gains, goal, tau, weights = _shard((gains, goal, tau, weights))
-    result = sim.simulate(
-        plan.model,
-        plan.reference,
-        gains,
-        n_steps=plan.n_steps,
-        backend=plan.backend,
-        force=plan.profiles,
-        force_weights=weights,
-        goal=goal,
-        tau=tau,
-    )
-    metrics = {k: np.asarray(v)[: len(ids)] for k, v in result.metrics.items()}
-    return rows(plan, chunk, metrics)
-
-
-def failed(metrics: dict, max_saturation: float) -> np.ndarray:
-    """The sweeps' failure rule: diverged, or a motor at its torque limit in more than
-    ``max_saturation`` of the steps (`bioimp.metrics`' ``saturation``). A failed configuration
-    scores inf."""
-    return np.asarray(metrics["diverged"]) | ~(
-        np.asarray(metrics["saturation"]) <= max_saturation
-    )
-
-
-def rows(plan: planning.Plan, chunk: planning.Chunk, metrics: dict) -> pa.Table:
-    ids = chunk.ids
-    cols = {
-        "config_id": pa.array(ids, pa.int64()),
-        "chunk_id": pa.array(np.full(len(ids), chunk.start), pa.int64()),
-    }
-    for name, values in plan.values.items():
-        cols[name] = pa.array(values[ids], pa.float64())
-    effective = params.effective_columns(
-        planning.gain_fields(plan, ids),
-        [a.param for a in plan.spec.axes],
-        plan.joint_names,
-    )
-    for (
-        name,
-        values,
-    ) in effective.items():  # the gains simulated, e.g. beta after beta.scale
-        cols[name] = pa.array(values, pa.float64())
-    for name in SCALAR_METRICS:
-        v = metrics[name]
-        cols[name] = pa.array(v, pa.bool_() if v.dtype == bool else pa.float64())
-    for name in ("stiffness_mean", "stiffness_final"):
-        for j, joint in enumerate(plan.joint_names):
-            cols[f"{name}.{joint}"] = pa.array(metrics[name][:, j], pa.float64())
-    w = plan.spec.score
-    bad = failed(metrics, w["max_saturation"])
-    score = w["tracking"] * metrics["rmse"].astype(float) + w["effort"] * metrics[
-        "effort"
-    ].astype(float)
-    score = np.where(bad | ~np.isfinite(score), np.inf, score)
-    cols["failed"] = pa.array(bad, pa.bool_())
-    cols["score"] = pa.array(score, pa.float64())
-    return pa.table(cols)
 
 
 def _spec_copy(spec: SweepSpec) -> str | None:

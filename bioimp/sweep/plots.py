@@ -23,7 +23,7 @@ def pareto(table, meta, path) -> str:
     rmse = table["rmse"].to_numpy()
     effort = table["effort"].to_numpy()
     score = table["score"].to_numpy()
-    ok = np.isfinite(score)  # neither diverged nor saturated (`execute.failed`)
+    ok = np.isfinite(score)  # neither diverged nor saturated (`evaluate.failed`)
     front = results.pareto_front(np.where(ok, rmse, np.inf), effort)
     fig, ax = plt.subplots(figsize=(6.5, 4.8))
     ax.scatter(

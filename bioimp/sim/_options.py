@@ -1,0 +1,111 @@
+"""The static settings of a closed-loop run (`SimOptions`) and their allowed values."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from bioimp import adaptation
+from bioimp.errors import BioimpError
+
+COMPENSATIONS = ("bias", "gravity", "none")
+JOINT_LIMITS = ("off", "on")
+STATIC_INDEXING = ("auto", "slices", "gathers")
+DAMPING_SOLVES = ("unrolled", "mjx")
+# Steps per `jax.checkpoint`ed block of the MJX scan under reverse mode: each step alone stores
+# the loop state every step and recomputes each step without stacking its residuals (the fastest
+# gradient measured, within the memory goal; BENCHMARKS.md).
+DEFAULT_CHECKPOINT_EVERY = 1
+DEFAULT_MAX_QVEL = 50.0  # rad/s; far beyond Baxter's 1.5-4 rad/s joint speed limits
+
+
+@dataclasses.dataclass(frozen=True)
+class SimOptions:
+    """Static settings of a closed-loop run (hashable: one compilation per distinct value).
+
+    Attributes:
+      n_steps: control steps (= physics steps; the model's timestep is the control period).
+      compensation: dynamics compensation added to tau_c: ``"bias"`` (MuJoCo's qfrc_bias, gravity +
+        Coriolis/centrifugal at the current state; the default, as the paper assumes the arm
+        dynamics known, Sec. 3.2), ``"gravity"`` (gravity only) or ``"none"``.
+      law: ``"biomimetic"`` or ``"original"`` (`bioimp.adaptation`).
+      trace_every: record the compliant profile (Eq. 15) every this many steps; None for no traces.
+      max_qvel: |q_dot| bound, rad/s, beyond which a run counts as diverged.
+      dmp_scheme: integration scheme of a DMP reference (`bioimp.dmp.step`).
+      joint_limits: ``"off"`` (default) simulates without the model's joint-limit constraints and
+        flags any run whose joints leave their range (metric ``out_of_range``); ``"on"`` keeps them,
+        so MJX runs MuJoCo's iterative constraint solver, whose while-loop `jax.grad` cannot
+        differentiate. The paper's movements stay inside the limits, where both agree exactly.
+      checkpoint_every: MJX only, without traces: run the scan in `jax.checkpoint`ed blocks of this
+        many steps (a tuple nests blocks, outer to inner), so `jax.grad` stores the loop state once
+        per block instead of every step's residuals; None stores all. A block of 1 stores the
+        state every step and recomputes each step alone, without stacking its residuals (see
+        `bioimp.sim._remat.checkpointed_scan`). Forward values unchanged.
+      unroll: MJX only: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
+      static_indexing: MJX only: how MJX's static tree indexing is traced (`_mjx_static_index`):
+        ``"slices"``, ``"gathers"`` (MJX's own) or ``"auto"`` (slices unless JAX's default backend
+        is the CPU). The same values either way.
+      damping_solve: MJX only: Euler's implicit-damping solve ``"unrolled"`` here for small arms
+        (`bioimp.sim._linalg`) or MJX's own (``"mjx"``). The same values to rounding.
+    """
+
+    n_steps: int
+    compensation: str = "bias"
+    law: str = "biomimetic"
+    trace_every: int | None = None
+    max_qvel: float = DEFAULT_MAX_QVEL
+    dmp_scheme: str = "euler"
+    joint_limits: str = "off"
+    checkpoint_every: int | tuple[int, ...] | None = DEFAULT_CHECKPOINT_EVERY
+    unroll: int = 1
+    static_indexing: str = "auto"
+    damping_solve: str = "unrolled"
+
+    def __post_init__(self):
+        if int(self.unroll) != self.unroll or self.unroll < 1:
+            raise BioimpError(
+                f"unroll: must be a positive integer, got {self.unroll!r}"
+            )
+        if int(self.n_steps) != self.n_steps or self.n_steps < 1:
+            raise BioimpError(
+                f"n_steps: must be a positive integer, got {self.n_steps!r}"
+            )
+        if self.compensation not in COMPENSATIONS:
+            raise BioimpError(
+                f"compensation: {self.compensation!r} is not one of {', '.join(COMPENSATIONS)}"
+            )
+        if self.law not in adaptation.LAWS:
+            raise BioimpError(
+                f"law: {self.law!r} is not one of {', '.join(adaptation.LAWS)}"
+            )
+        if self.trace_every is not None:
+            every = self.trace_every
+            if int(every) != every or every < 1 or self.n_steps % every:
+                raise BioimpError(
+                    f"trace_every: must be a positive divisor of n_steps={self.n_steps}, "
+                    f"got {every!r}"
+                )
+        if self.joint_limits not in JOINT_LIMITS:
+            raise BioimpError(
+                f"joint_limits: {self.joint_limits!r} is not one of {', '.join(JOINT_LIMITS)}"
+            )
+        every = self.checkpoint_every
+        sizes = (every,) if isinstance(every, int) else (every or ())
+        if not isinstance(sizes, tuple) or any(
+            not isinstance(k, int) or k < 1 for k in sizes
+        ):
+            raise BioimpError(
+                "checkpoint_every: must be None, a positive integer or a tuple of them "
+                f"(outer to inner), got {every!r}"
+            )
+        if self.static_indexing not in STATIC_INDEXING:
+            raise BioimpError(
+                f"static_indexing: {self.static_indexing!r} is not one of "
+                f"{', '.join(STATIC_INDEXING)}"
+            )
+        if self.damping_solve not in DAMPING_SOLVES:
+            raise BioimpError(
+                f"damping_solve: {self.damping_solve!r} is not one of "
+                f"{', '.join(DAMPING_SOLVES)}"
+            )
+        if not self.max_qvel > 0:
+            raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")
