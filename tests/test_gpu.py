@@ -17,7 +17,9 @@ pytestmark = [
     pytest.mark.gpu,
     pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU"),
 ]
-PARITY_RTOL = 1e-3  # MJX float32 (full-precision products) against the float64 C engine, 1 s
+PARITY_RTOL = (
+    1e-3  # MJX float32 (full-precision products) against the float64 C engine, 1 s
+)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +52,11 @@ def test_mjx_on_the_gpu_matches_the_c_oracle(baxter, reference):
         got = np.asarray(x.metrics[name], float)
         want = np.asarray(want, float)
         np.testing.assert_allclose(
-            got, want, rtol=PARITY_RTOL, atol=PARITY_RTOL * np.abs(want).max(), err_msg=name
+            got,
+            want,
+            rtol=PARITY_RTOL,
+            atol=PARITY_RTOL * np.abs(want).max(),
+            err_msg=name,
         )
 
 
@@ -69,7 +75,9 @@ def test_gradient_on_the_gpu_with_either_indexing(baxter, reference):
     for name in ("pi", "delta", "alpha", "beta"):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         assert np.all(np.isfinite(x)) and np.abs(y).max() > 0, name
-        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-6 * np.abs(y).max(), err_msg=name)
+        np.testing.assert_allclose(
+            x, y, rtol=1e-3, atol=1e-6 * np.abs(y).max(), err_msg=name
+        )
 
 
 def test_a_sweep_on_the_gpu(tmp_path):

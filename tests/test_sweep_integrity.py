@@ -80,6 +80,13 @@ def _assert_same_rows(a, b):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+# a user task file: the neutral posture held for 0.05 s with the sawing gains
+POSTURE_TASK = (
+    "duration = 0.05\n[reference]\n"
+    "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n"
+)
+
+
 @pytest.fixture
 def tiny(tmp_path):
     return _write(tmp_path / "tiny.toml", TINY)
@@ -143,11 +150,7 @@ def test_resume_and_overwrite_from_the_copied_spec(tmp_path, tiny):
 def test_the_copy_of_a_spec_with_a_relative_task_path_resumes(tmp_path):
     work = tmp_path / "project"
     work.mkdir()
-    _write(
-        work / "task.toml",
-        "duration = 0.05\n[reference]\n"
-        "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n",
-    )
+    _write(work / "task.toml", POSTURE_TASK)
     spec_path = _write(
         work / "s.toml", TINY.replace('task = "handover"', 'task = "task.toml"')
     )
@@ -602,11 +605,7 @@ def test_a_changed_mjcf_include_is_refused(tmp_path, capsys):
         xml[:start] + '<include file="act.xml"/>' + xml[end:]
     )
     assert mujoco.MjModel.from_xml_path(str(tmp_path / "robot.xml")).nu == 7
-    _write(
-        tmp_path / "task.toml",
-        "robot = 'robot.xml'\nduration = 0.05\n[reference]\n"
-        "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n",
-    )
+    _write(tmp_path / "task.toml", "robot = 'robot.xml'\n" + POSTURE_TASK)
     spec_path = _write(tmp_path / "s.toml", TINY.replace('"handover"', '"task.toml"'))
     out = tmp_path / "out"
     execute.run(spec.load(spec_path), out, progress=False, stop_after=1)
@@ -636,11 +635,7 @@ def test_the_refusal_says_exactly_what_differs(finished, tmp_path, capsys):
 def test_the_copy_resumes_with_a_quoted_task_key(tmp_path):
     work = tmp_path / "project"
     work.mkdir()
-    _write(
-        work / "task.toml",
-        "duration = 0.05\n[reference]\n"
-        "posture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n[gains]\nbase = 'sawing'\n",
-    )
+    _write(work / "task.toml", POSTURE_TASK)
     spec_path = _write(
         work / "s.toml", TINY.replace('task = "handover"', '"task" = "task.toml"')
     )
