@@ -140,7 +140,9 @@ def make(
         n_dev = jax.local_device_count()
         chunk = -(-chunk // n_dev) * n_dev
     n = len(robots.joint_names(model))
-    base_gains = adaptation.make(n, **{**task.gains, **spec.fixed}, xp=np)
+    base_gains = spec.base_gains
+    if base_gains is None or spec.loaded_task is None:
+        base_gains = adaptation.make(n, **{**task.gains, **spec.fixed}, xp=np)
     plan = Plan(
         spec=spec,
         task=task,

@@ -123,6 +123,8 @@ class SweepSpec:
     # the task as loaded and checked here, carried so that a plan (here, or a Ray worker's)
     # evaluates exactly it without reading its files again
     loaded_task: object = dataclasses.field(default=None, compare=False, repr=False)
+    # the task's gains with [fixed] applied, built (and so checked) once, here
+    base_gains: object = dataclasses.field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict:
         """The resolved spec as plain JSON (what the hash is taken of)."""
@@ -311,7 +313,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         )
     fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
     try:
-        adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)
+        base_gains = adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)
     except BioimpError as err:  # name the table the value came from
         raise BioimpError(str(err).replace("gains.", "fixed.", 1)) from None
 
@@ -390,6 +392,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         source=os.path.abspath(source) if source else "",
         inputs=inputs,
         loaded_task=task,
+        base_gains=base_gains,
     )
 
 
