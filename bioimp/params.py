@@ -135,9 +135,9 @@ def _joint(joint: str, joint_names, where: str) -> str:
 
 
 def gain_fields(
-    base: dict, base_gains: adaptation.Gains, params, values: dict, joint_names
+    base: dict, base_gains: adaptation.Gains, params, values: dict, joint_names, xp=np
 ) -> dict:
-    """The effective gain fields of a batch of configurations, numpy, batch first, unchecked.
+    """The effective gain fields of a batch of configurations, batch first, unchecked.
 
     Args:
       base: the gains every configuration starts from (keyword arguments of
@@ -146,6 +146,7 @@ def gain_fields(
       params: the `Param` s being varied; conditions among them are skipped.
       values: param name -> (c,) values.
       joint_names: the robot's joints, in order.
+      xp: ``numpy`` (sweeps) or ``jax.numpy`` (fits: differentiable in ``values``).
 
     Returns:
       Field name -> (c,) or (c, n) arrays: ``base``, then the params in order, factors last,
@@ -154,38 +155,40 @@ def gain_fields(
     c = len(next(iter(values.values()))) if values else 1
     n = len(joint_names)
     shape = lambda name: (c, n) if name in JOINT_GAINS else (c,)
+    dtype = next(iter(values.values())).dtype if values and xp is not np else float
     fields = {
-        name: np.broadcast_to(np.asarray(base[name], float), shape(name)).copy()
+        name: xp.broadcast_to(xp.asarray(base[name], dtype), shape(name))
         for name in GAINS
         if name in base
     }
     gains = [p for p in params if p.kind == "gain"]
     # factors act last; k_init after K_min, whose (varied) value is k_init's default
     for p in sorted(gains, key=lambda p: (p.factor, p.target == "k_init")):
-        v = np.asarray(values[p.name], float)
+        v = xp.asarray(values[p.name], dtype)
         if p.target == "k_init" and "k_init" not in fields:
-            fields["k_init"] = fields["k_min"].copy()
+            fields["k_init"] = fields["k_min"]
         elif p.target not in fields:  # a default of `adaptation.make` (u_init = 0, ...)
-            default = getattr(base_gains, p.target)
-            fields[p.target] = np.broadcast_to(default, shape(p.target)).copy()
+            default = xp.asarray(getattr(base_gains, p.target), dtype)
+            fields[p.target] = xp.broadcast_to(default, shape(p.target))
+        field = fields[p.target]
         if p.factor:
-            field = fields[p.target]
             fields[p.target] = field * (v[:, None] if field.ndim == 2 else v)
         elif p.joint is not None:
-            fields[p.target][:, list(joint_names).index(p.joint)] = v
+            one = np.arange(n) == list(joint_names).index(p.joint)
+            fields[p.target] = xp.where(one, v[:, None], field)
         elif p.target in JOINT_GAINS:
-            fields[p.target][:] = v[:, None]
+            fields[p.target] = xp.broadcast_to(v[:, None], field.shape)
         else:
-            fields[p.target] = v.copy()
+            fields[p.target] = xp.broadcast_to(v, field.shape)
     if "k_init" not in fields:
-        fields["k_init"] = fields["k_min"].copy()  # K starts at K_min
+        fields["k_init"] = fields["k_min"]  # K starts at K_min
     if "gamma" not in fields:
-        fields["gamma"] = fields["a"].copy()  # `adaptation.make`'s default: gamma = a
+        fields["gamma"] = fields["a"]  # `adaptation.make`'s default: gamma = a
     if "mu" not in fields:
-        fields["mu"] = np.full(c, adaptation.DEFAULT_MU)
+        fields["mu"] = xp.full(c, adaptation.DEFAULT_MU, dtype)
     if "u_init" not in fields:
-        fields["u_init"] = np.zeros((c, n))
-    return fields
+        fields["u_init"] = xp.zeros((c, n), dtype)
+    return {k: (np.array(v) if xp is np else v) for k, v in fields.items()}
 
 
 def first_invalid(fields: dict, params, values: dict, joint_names, offset: int = 0):
