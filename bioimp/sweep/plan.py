@@ -19,9 +19,10 @@ import os
 import numpy as np
 
 from bioimp import adaptation, params, robots, sim, tasks
+from bioimp._fields import digests
 from bioimp.errors import BioimpError
 from bioimp.sweep import design
-from bioimp.sweep.spec import SweepSpec, digests
+from bioimp.sweep.spec import SweepSpec
 
 # The throughput plateau starts at 32768 configurations on the H100 and H200 (BENCHMARKS.md).
 MJX_GPU_CHUNK_MAX = 32768

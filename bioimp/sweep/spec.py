@@ -46,11 +46,9 @@ import hashlib
 import json
 import math
 import os
-import re
 
-import numpy as np
-
-from bioimp import _toml, adaptation, params, provenance
+from bioimp import _fields as fields
+from bioimp import _toml, params
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
@@ -78,9 +76,6 @@ DEFAULT_MAX_SATURATION = 0.05
 # values alone take 80 MB per axis at the limit, and a sweep that large is a cluster's job run as
 # several specs.
 MAX_CONFIGS = 10_000_000
-MAX_SEED = 2**63 - 1
-# A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,36 +159,6 @@ class SweepSpec:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _num(value, where: str, integer: bool = False):
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise BioimpError(f"{where}: must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise BioimpError(f"{where}: must be finite, got {value!r}")
-    if integer and int(value) != value:
-        raise BioimpError(f"{where}: must be an integer, got {value!r}")
-    return int(value) if integer else float(value)
-
-
-def _string(raw: dict, key: str, default=None, allowed=None) -> str | None:
-    value = raw.get(key, default)
-    if value is None:
-        return None
-    if not isinstance(value, str):
-        raise BioimpError(f"{key}: must be a string, got {value!r}")
-    if allowed is not None and value not in allowed:
-        raise BioimpError(f"{key}: {value!r} is not one of {', '.join(allowed)}")
-    return value
-
-
-def _table(raw: dict, key: str, example: str) -> dict:
-    value = raw.get(key, {})
-    if not isinstance(value, dict):
-        raise BioimpError(
-            f"{key}: must be a [{key}] table such as {example}, got {value!r}"
-        )
-    return value
-
-
 def parse_axis(name: str, table, joint_names) -> Axis:
     where = f"axes.{name}"
     if not isinstance(table, dict):
@@ -215,21 +180,21 @@ def parse_axis(name: str, table, joint_names) -> Axis:
     if "values" in table:
         if not isinstance(table["values"], list) or not table["values"]:
             raise BioimpError(f"{where}.values: must be a non-empty list of numbers")
-        values = tuple(_num(v, f"{where}.values") for v in table["values"])
+        values = tuple(fields.number(v, f"{where}.values") for v in table["values"])
         if scale == "log" and min(values) <= 0:
             raise BioimpError(f"{where}.values: a log axis needs positive values")
     else:
         r = table["range"]
         if not isinstance(r, list) or len(r) != 2:
             raise BioimpError(f"{where}.range: must be [lo, hi]")
-        lo, hi = (_num(v, f"{where}.range") for v in r)
+        lo, hi = (fields.number(v, f"{where}.range") for v in r)
         if not lo < hi:
             raise BioimpError(f"{where}.range: needs lo < hi, got [{lo}, {hi}]")
         if scale == "log" and lo <= 0:
             raise BioimpError(f"{where}.range: a log axis needs lo > 0, got {lo}")
         rng = (lo, hi)
         if "num" in table:
-            num = _num(table["num"], f"{where}.num", integer=True)
+            num = fields.number(table["num"], f"{where}.num", integer=True)
             if num < 2:
                 raise BioimpError(f"{where}.num: must be >= 2, got {num}")
     param.check(values or rng, f"{where}.{'values' if values else 'range'}")
@@ -249,25 +214,17 @@ def load(path) -> SweepSpec:
 
 
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
-    from bioimp import robots, tasks
+    from bioimp import robots
 
     extra = sorted(set(raw) - TOP_KEYS)
     if extra:
         raise BioimpError(
             f"spec: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(TOP_KEYS))}"
         )
-    if "task" not in raw:
-        raise BioimpError(
-            f"task: required, a built-in task ({', '.join(tasks.names())}) or a task file"
-        )
-    task_name = _string(raw, "task")
-    if task_name not in tasks.names():
-        task_name = os.path.abspath(os.path.join(base_dir, task_name))
-    task = tasks.get(task_name)
-    inputs = digests(task)
+    task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
 
-    design = _string(raw, "design", "grid", DESIGNS)
+    design = fields.string(raw, "design", "grid", DESIGNS)
     samples = raw.get("samples")
     if design == "grid":
         if samples is not None:
@@ -277,7 +234,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     else:
         if samples is None:
             raise BioimpError(f"samples: required for a {design} design")
-        samples = _num(samples, "samples", integer=True)
+        samples = fields.number(samples, "samples", integer=True)
         if samples < 1:
             raise BioimpError(f"samples: must be >= 1, got {samples}")
         if samples > MAX_CONFIGS:
@@ -285,39 +242,18 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
                 f"samples: {samples:,} configurations is more than the {MAX_CONFIGS:,} "
                 "one sweep may hold; split the design into several specs"
             )
-    seed = _num(raw.get("seed", 0), "seed", integer=True)
-    if not 0 <= seed <= MAX_SEED:
-        raise BioimpError(f"seed: must be an integer in [0, 2^63 - 1], got {seed}")
-    duration = raw.get("duration")
-    if duration is not None:
-        duration = _num(duration, "duration")
-        if not duration > 0:
-            raise BioimpError(f"duration: must be positive (s), got {duration}")
-        if round(duration * task.control_rate) < 1:
-            raise BioimpError(
-                f"duration: {duration:g} s is shorter than one control step "
-                f"({task.dt:g} s at {task.control_rate:g} Hz)"
-            )
+    seed = fields.seed(raw)
+    duration = fields.duration(raw, task)
     chunk = raw.get("chunk_size")
     if chunk is not None:
-        chunk = _num(chunk, "chunk_size", integer=True)
+        chunk = fields.number(chunk, "chunk_size", integer=True)
         if chunk < 1:
             raise BioimpError(f"chunk_size: must be >= 1, got {chunk}")
-    backend = _string(raw, "backend", None, BACKENDS)
+    backend = fields.string(raw, "backend", None, BACKENDS)
 
-    fixed = _table(raw, "fixed", "a = 0.05")
-    unknown = sorted(set(fixed) - set(params.GAINS))
-    if unknown:
-        raise BioimpError(
-            f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
-        )
-    fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
-    try:
-        base_gains = adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)
-    except BioimpError as err:  # name the table the value came from
-        raise BioimpError(str(err).replace("gains.", "fixed.", 1)) from None
+    fixed, base_gains = fields.fixed_gains(raw, task, joint_names)
 
-    axes_raw = _table(raw, "axes", "pi = { range = [1, 1.5] }")
+    axes_raw = fields.table(raw, "axes", "pi = { range = [1, 1.5] }")
     if not axes_raw:
         raise BioimpError(
             "axes: at least one axis is needed, e.g. pi = { range = [1, 1.5] }"
@@ -345,14 +281,14 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         "tracking": 1.0,
         "effort": 0.0,
         "max_saturation": DEFAULT_MAX_SATURATION,
-        **_table(raw, "score", "tracking = 1.0"),
+        **fields.table(raw, "score", "tracking = 1.0"),
     }
     extra = sorted(set(score) - set(SCORE_KEYS))
     if extra:
         raise BioimpError(
             f"score: unknown key(s) {', '.join(extra)}; allowed: {', '.join(SCORE_KEYS)}"
         )
-    score = {k: _num(v, f"score.{k}") for k, v in score.items()}
+    score = {k: fields.number(v, f"score.{k}") for k, v in score.items()}
     if min(score["tracking"], score["effort"]) < 0 or not (
         score["tracking"] or score["effort"]
     ):
@@ -362,14 +298,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
             "score.max_saturation: must be a fraction of the steps in [0, 1], got "
             f"{score['max_saturation']:g}"
         )
-    name = _string(raw, "name") or (
-        os.path.splitext(os.path.basename(source))[0] if source else "sweep"
-    )
-    if not NAME_PATTERN.match(name) or ".." in name:
-        raise BioimpError(
-            f"name: {name!r} must be one plain file name (letters, digits, _ . + -; no path "
-            "separators, not starting with a dot): it names the output directory runs/<name>"
-        )
+    name = fields.run_name(raw, source, "sweep")
     if design == "grid":
         size = design_size(axes, design, samples)
         if size > MAX_CONFIGS:
@@ -401,39 +330,3 @@ def design_size(axes, design: str, samples: int | None) -> int:
     if design == "grid":
         return math.prod(len(a.values) if a.values is not None else a.num for a in axes)
     return samples
-
-
-def digests(task) -> dict:
-    """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`),
-    and of the compiled robot model, which covers what its MJCF includes (files, meshes)."""
-    import mujoco
-
-    from bioimp import robots
-
-    out = {
-        role: {"path": path, "sha256": provenance.file_sha256(path)}
-        for role, path in task.input_files().items()
-    }
-    model = robots.load(task.robot)
-    blob = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
-    mujoco.mj_saveModel(model, None, blob)
-    out["robot model"] = {
-        "path": out["robot"]["path"],
-        "sha256": hashlib.sha256(blob.tobytes()).hexdigest(),
-    }
-    return out
-
-
-def _fixed_value(name: str, value, n_joints: int):
-    """A [fixed] gain as plain floats: a number, or for per-joint gains a list of one per joint."""
-    where = f"fixed.{name}"
-    arr = adaptation.as_numbers(value, where)
-    if name in params.SCALAR_GAINS and arr.ndim:
-        raise BioimpError(
-            f"{where}: {name} is a scalar gain; give one number, got {value!r}"
-        )
-    if arr.ndim > 1 or (arr.ndim == 1 and len(arr) != n_joints):
-        raise BioimpError(
-            f"{where}: give one number or {n_joints} (one per joint), got {value!r}"
-        )
-    return arr.tolist() if arr.ndim else float(arr)

@@ -1,0 +1,157 @@
+"""Reading the fields that every run spec shares (sweep and fit specs): numbers, strings,
+tables, the task and the digests of its files, the seed, the duration, the fixed gains, the name.
+
+Each reader raises `BioimpError` naming the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import re
+
+import numpy as np
+
+from bioimp import adaptation, params, provenance
+from bioimp.errors import BioimpError
+
+MAX_SEED = 2**63 - 1
+# A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
+
+
+def number(value, where: str, integer: bool = False):
+    """A finite TOML number (not a string, not a boolean) as float or int."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise BioimpError(f"{where}: must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise BioimpError(f"{where}: must be finite, got {value!r}")
+    if integer and int(value) != value:
+        raise BioimpError(f"{where}: must be an integer, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def string(raw: dict, key: str, default=None, allowed=None) -> str | None:
+    value = raw.get(key, default)
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise BioimpError(f"{key}: must be a string, got {value!r}")
+    if allowed is not None and value not in allowed:
+        raise BioimpError(f"{key}: {value!r} is not one of {', '.join(allowed)}")
+    return value
+
+
+def table(raw: dict, key: str, example: str) -> dict:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise BioimpError(
+            f"{key}: must be a [{key}] table such as {example}, got {value!r}"
+        )
+    return value
+
+
+def task(raw: dict, base_dir: str):
+    """``(name or absolute path, Task, digests)`` of the spec's ``task`` (relative paths are
+    relative to the spec)."""
+    from bioimp import tasks
+
+    if "task" not in raw:
+        raise BioimpError(
+            f"task: required, a built-in task ({', '.join(tasks.names())}) or a task file"
+        )
+    name = string(raw, "task")
+    if name not in tasks.names():
+        name = os.path.abspath(os.path.join(base_dir, name))
+    loaded = tasks.get(name)
+    return name, loaded, digests(loaded)
+
+
+def digests(task) -> dict:
+    """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`),
+    and of the compiled robot model, which covers what its MJCF includes (files, meshes)."""
+    import mujoco
+
+    from bioimp import robots
+
+    out = {
+        role: {"path": path, "sha256": provenance.file_sha256(path)}
+        for role, path in task.input_files().items()
+    }
+    model = robots.load(task.robot)
+    blob = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, blob)
+    out["robot model"] = {
+        "path": out["robot"]["path"],
+        "sha256": hashlib.sha256(blob.tobytes()).hexdigest(),
+    }
+    return out
+
+
+def seed(raw: dict) -> int:
+    value = number(raw.get("seed", 0), "seed", integer=True)
+    if not 0 <= value <= MAX_SEED:
+        raise BioimpError(f"seed: must be an integer in [0, 2^63 - 1], got {value}")
+    return value
+
+
+def duration(raw: dict, task) -> float | None:
+    """The spec's ``duration`` (s), at least one control step, or None."""
+    value = raw.get("duration")
+    if value is None:
+        return None
+    value = number(value, "duration")
+    if not value > 0:
+        raise BioimpError(f"duration: must be positive (s), got {value}")
+    if round(value * task.control_rate) < 1:
+        raise BioimpError(
+            f"duration: {value:g} s is shorter than one control step "
+            f"({task.dt:g} s at {task.control_rate:g} Hz)"
+        )
+    return value
+
+
+def fixed_gains(raw: dict, task, joint_names):
+    """``(fixed, base_gains)``: the [fixed] table as plain floats, and the task's gains with it
+    built (and so checked) as numpy `bioimp.adaptation.Gains`."""
+    fixed = table(raw, "fixed", "a = 0.05")
+    unknown = sorted(set(fixed) - set(params.GAINS))
+    if unknown:
+        raise BioimpError(
+            f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
+        )
+    fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
+    try:
+        base = adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)
+    except BioimpError as err:  # name the table the value came from
+        raise BioimpError(str(err).replace("gains.", "fixed.", 1)) from None
+    return fixed, base
+
+
+def _fixed_value(name: str, value, n_joints: int):
+    """A [fixed] gain as plain floats: a number, or for per-joint gains a list of one per joint."""
+    where = f"fixed.{name}"
+    arr = adaptation.as_numbers(value, where)
+    if name in params.SCALAR_GAINS and arr.ndim:
+        raise BioimpError(
+            f"{where}: {name} is a scalar gain; give one number, got {value!r}"
+        )
+    if arr.ndim > 1 or (arr.ndim == 1 and len(arr) != n_joints):
+        raise BioimpError(
+            f"{where}: give one number or {n_joints} (one per joint), got {value!r}"
+        )
+    return arr.tolist() if arr.ndim else float(arr)
+
+
+def run_name(raw: dict, source: str, default: str) -> str:
+    """The spec's ``name`` (default: the file's stem): one plain file name."""
+    name = string(raw, "name") or (
+        os.path.splitext(os.path.basename(source))[0] if source else default
+    )
+    if not NAME_PATTERN.match(name) or ".." in name:
+        raise BioimpError(
+            f"name: {name!r} must be one plain file name (letters, digits, _ . + -; no path "
+            "separators, not starting with a dot): it names the output directory runs/<name>"
+        )
+    return name
