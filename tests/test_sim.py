@@ -569,7 +569,8 @@ def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
 
 @pytest.mark.parametrize(
     "steps",
-    [pytest.param(2000, marks=pytest.mark.slow), 500],  # 500: the same check, CI's size
+    # 1000: CI's size (the per-configuration constant weighs more: ~170 B against ~140 at 2000)
+    [pytest.param(2000, marks=pytest.mark.slow), 1000],
 )
 def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     baxter, reach_dmp, steps
@@ -684,11 +685,12 @@ def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_gradient_along_random_directions_in_gain_space(baxter, reach_dmp, seed):
+def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
     """jax.grad w.r.t. every gain field, projected on a random direction, against a central
     difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and
     the law's every term has an effect; the relative error is held to 1e-5."""
     with jax.enable_x64(True):
+        model = bioimp.robots.load("baxter_left")  # a fresh model: a fresh float64 plant
         params = jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, jnp.float64), reach_dmp
         )
@@ -714,7 +716,7 @@ def test_gradient_along_random_directions_in_gain_space(baxter, reach_dmp, seed)
         )
 
         def loss(g):
-            m = bioimp.simulate(baxter, params, g, n_steps=300, backend="mjx").metrics
+            m = bioimp.simulate(model, params, g, n_steps=300, backend="mjx").metrics
             return m["rmse"] + 1e-3 * m["effort"]
 
         grad = jax.grad(loss)(base)
