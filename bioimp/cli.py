@@ -250,6 +250,47 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    """Fit gains by gradient descent through the closed loop; print before/after, write DIR."""
+    from bioimp import fit
+
+    spec = fit.spec.load(args.spec)
+    out = args.out or os.path.join("runs", spec.name)
+    _check_out_dir(out)
+    meta = fit.run.run(
+        spec,
+        out,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        plots=not args.no_plots,
+    )
+    ev = meta["evaluation"]
+    print(
+        f"{spec.name}: {spec.starts} starts x {meta['iterations']} iterations x "
+        f"{meta['n_steps']} steps on {meta['environment']['device']} in {meta['wall_s']:.1f} s "
+        f"(compile {meta['compile_s']:.1f} s), "
+        f"{meta['config_steps_per_s'] or 0:,.0f} configuration-steps of gradient/s"
+    )
+    for label in ("initial", "fitted"):
+        c, m = ev[label]["mujoco"], ev[label]["mjx"]
+        print(
+            f"  {label:>7}: loss {m['loss']:.6g} (MJX float32), {c['loss']:.6g} (C float64); "
+            f"rmse {c['rmse']:.4g} rad, effort {c['effort']:.4g} (N m)^2"
+        )
+    for name, value in meta["fitted_values"].items():
+        print(f"  {name} = {value:.6g} (from {meta['initial_values'][name]:.6g})")
+    if meta["no_gradient"]:
+        print(
+            "no gradient at any iteration (the loss is flat there, e.g. K clipped at K_min): "
+            + ", ".join(meta["no_gradient"])
+            + "; more starts spread over the bounds reach where it is not"
+        )
+    for name in fit.run.OWNED:
+        if os.path.exists(os.path.join(out, name)):
+            print(f"wrote {os.path.join(out, name)}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -425,6 +466,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.add_argument("--no-plots", action="store_true", help="do not write the plots")
     sw.set_defaults(func=_cmd_sweep)
+    ft = sub.add_parser(
+        "fit",
+        help="fit gains by gradient descent through the closed loop (a fit spec, TOML)",
+    )
+    ft.add_argument("spec", help="fit spec, e.g. sweeps/fit_pouring.toml")
+    ft.add_argument(
+        "--out", default=None, help="output directory (default: runs/<name>)"
+    )
+    ft.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier fit in --out"
+    )
+    ft.add_argument("--no-progress", action="store_true", help="no line per iteration")
+    ft.add_argument("--no-plots", action="store_true", help="do not draw the figures")
+    ft.set_defaults(func=_cmd_fit)
     pl = sub.add_parser(
         "plot", help="figures of a finished sweep: Pareto, responses, heatmaps"
     )

@@ -439,20 +439,9 @@ def test_checkpointed_scan_equals_a_plain_scan(every, n_steps, unroll, with_xs):
     np.testing.assert_allclose(got[1], want[1], rtol=1e-5)
 
 
-@pytest.mark.parametrize(
-    "layouts",
-    [
-        pytest.param(
-            ((20, 6), 1, (20, 1)), marks=pytest.mark.slow
-        ),  # ~6 min on 2 cores
-        (
-            (20, 1),
-        ),  # CI's size: blocks with each step alone inside, against the plain scan
-    ],
-)
-def test_checkpointed_blocks_change_neither_values_nor_gradients(
-    baxter, reach_dmp, layouts
-):
+@pytest.mark.slow  # ~6 min of gradient compiles on 2 cores; in CI the toy-body test above
+# checks every layout and the memory test below the default's long horizon
+def test_checkpointed_blocks_change_neither_values_nor_gradients(baxter, reach_dmp):
     """The rematerialised scan only trades memory for recomputation."""
     gains = _random_gains(2, seed=7)
 
@@ -464,7 +453,7 @@ def test_checkpointed_blocks_change_neither_values_nor_gradients(
 
     plain = jax.value_and_grad(lambda g: loss(g, None))(gains)
     # nested blocks; each step alone; each step alone inside blocks
-    for every in layouts:
+    for every in ((20, 6), 1, (20, 1)):
         blocked = jax.value_and_grad(lambda g, every=every: loss(g, every))(gains)
         np.testing.assert_allclose(float(plain[0]), float(blocked[0]), rtol=1e-6)
         for a, b in zip(
@@ -690,7 +679,9 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
     difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and
     the law's every term has an effect; the relative error is held to 1e-5."""
     with jax.enable_x64(True):
-        model = bioimp.robots.load("baxter_left")  # a fresh model: a fresh float64 plant
+        model = bioimp.robots.load(
+            "baxter_left"
+        )  # a fresh model: a fresh float64 plant
         params = jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, jnp.float64), reach_dmp
         )

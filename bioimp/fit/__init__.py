@@ -1,0 +1,27 @@
+"""Gradient-based gain fitting through the differentiable closed loop (MJX, optax).
+
+    problem = bioimp.fit.Problem(task, fit_params, fixed={}, weights=..., n_steps=2000)
+    result = bioimp.fit.fit(problem, init, iterations=100)      # many starts in one call
+
+Modules: `bounds` (the fitted parameters and their unconstrained space), `loss` (what is
+minimised), `optimize` (the loop), `spec` (the TOML spec of ``bioimp fit``), `run` (a fit's
+output directory).
+"""
+
+from bioimp.fit import bounds, loss, optimize, run, spec
+from bioimp.fit.bounds import FitParam
+from bioimp.fit.optimize import FitResult, Problem, evaluate, fit, make_optimizer
+
+__all__ = [
+    "FitParam",
+    "FitResult",
+    "Problem",
+    "bounds",
+    "evaluate",
+    "fit",
+    "loss",
+    "make_optimizer",
+    "optimize",
+    "run",
+    "spec",
+]

@@ -1,0 +1,321 @@
+"""Gradient descent on gains through the differentiable closed loop (MJX), many starts at once.
+
+Every start is a configuration of one batched `bioimp.simulate` call: the loss of each start is
+independent of the others, so the gradient of their sum is each start's own gradient, and one
+compiled `jax.value_and_grad` advances all starts in a step. The optimiser is any optax
+transformation, applied element-wise per start; gradients are clipped per start. A start whose
+loss or gradient goes non-finite is frozen where it was and reported; the run stops early once the
+best loss has not improved for ``patience`` iterations.
+
+Zero gradients: where a joint's stiffness stays clipped at K_min (Eq. 22's clip saturated), the
+loss is locally flat in that joint's beta (and in a, b for the law's increment): the gradient is
+exactly zero, and no descent moves the parameter. The fit records, per parameter, how many
+iterations its gradient was exactly zero on every running start, and names the parameters that
+never had one (`FitResult.no_gradient`). Multi-start is the remedy offered: starts spread over the
+bounds (random in each parameter's scale) reach regions where the clip is inactive.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from bioimp import adaptation, params, robots, sim
+from bioimp.errors import BioimpError
+from bioimp.fit import bounds, loss
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What a fit evaluates: a task's model and reference, the fixed gains, the fitted
+    parameters, the loss weights and the horizon."""
+
+    task: object
+    fit_params: tuple
+    fixed: dict
+    weights: dict
+    n_steps: int
+
+    @property
+    def names(self) -> list[str]:
+        return [p.name for p in self.fit_params]
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Attributes:
+    values: (S, P) each start's best values (lowest loss seen), in the bounds.
+    losses: (S,) those losses.
+    best: the index of the best start.
+    history: one dict per (iteration, start): loss, metrics, values, gradient per parameter.
+    no_gradient: the parameters whose gradient was exactly zero at every iteration.
+    zero_gradient_iterations: name -> iterations with an exactly zero gradient.
+    frozen: start -> the iteration it was frozen at (non-finite loss or gradient).
+    iterations: iterations run; stopped_early: whether the plateau rule stopped them.
+    compile_s, wall_s: the first step's extra time, the whole loop's.
+    config_steps: configuration-steps of gradient computed (starts x steps x iterations).
+    """
+
+    values: np.ndarray
+    losses: np.ndarray
+    best: int
+    history: list
+    no_gradient: list
+    zero_gradient_iterations: dict
+    frozen: dict
+    iterations: int
+    stopped_early: bool
+    compile_s: float
+    wall_s: float
+    config_steps: int
+
+
+def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
+    """An optax transformation by name, e.g. ``("adam", {"learning_rate": 0.1})``; ``schedule``
+    (``{"name": "cosine_decay_schedule", "init_value": 0.1, "decay_steps": 100}``) replaces the
+    learning rate by an optax schedule.
+
+    Raises:
+      BioimpError: an unknown optimiser or schedule, or arguments it does not take.
+    """
+    args = dict(args or {})
+    if schedule is not None:
+        schedule = dict(schedule)
+        kind = schedule.pop("name", None)
+        fn = getattr(optax, str(kind), None) if kind else None
+        if not (callable(fn) and str(kind).endswith("schedule")):
+            raise BioimpError(
+                f"optimizer.schedule.name: {kind!r} is not an optax schedule (e.g. "
+                "cosine_decay_schedule, exponential_decay, linear_schedule)"
+            )
+        try:
+            args["learning_rate"] = fn(**schedule)
+        except TypeError as err:
+            raise BioimpError(f"optimizer.schedule: {err}") from None
+    fn = getattr(optax, str(name), None)
+    if not callable(fn) or str(name).startswith("_"):
+        raise BioimpError(
+            f"optimizer.name: {name!r} is not an optax optimiser (e.g. adam, adamw, sgd, "
+            "lbfgs is not supported: it needs a line search)"
+        )
+    try:
+        opt = fn(**args)
+    except TypeError as err:
+        raise BioimpError(f"optimizer: {name}: {err}") from None
+    if not isinstance(opt, optax.GradientTransformation):
+        raise BioimpError(f"optimizer.name: optax.{name} is not an optimiser")
+    return opt
+
+
+def _setup(problem: Problem):
+    task = problem.task
+    model = task.model()
+    reference = task.reference()
+    joint_names = robots.joint_names(model)
+    base = {**task.gains, **problem.fixed}
+    base_gains = adaptation.make(model.nu, **base, xp=np)
+    wrench = task.wrench()
+    if wrench is not None:
+        wrench = wrench[: problem.n_steps]
+    param_list = [p.param for p in problem.fit_params]
+
+    def gains_of(z):
+        values = bounds.to_values(problem.fit_params, z)
+        by_name = {p.name: values[:, i] for i, p in enumerate(problem.fit_params)}
+        fields = params.gain_fields(
+            base, base_gains, param_list, by_name, joint_names, xp=jnp
+        )
+        return adaptation.Gains(**fields), values
+
+    def losses(z):
+        gains, values = gains_of(z)
+        m = sim.simulate(
+            model,
+            reference,
+            gains,
+            n_steps=problem.n_steps,
+            backend="mjx",
+            force=wrench,
+        ).metrics
+        per_start = loss.of(m, problem.weights, jnp)
+        return jnp.sum(per_start), (per_start, m, values)
+
+    return jax.value_and_grad(losses, has_aux=True)
+
+
+def fit(
+    problem: Problem,
+    init: np.ndarray,
+    *,
+    iterations: int = 100,
+    optimizer: optax.GradientTransformation | None = None,
+    clip: float | None = None,
+    patience: int | None = None,
+    min_delta: float = 1e-6,
+    callback=None,
+) -> FitResult:
+    """Minimise the loss from each row of ``init`` ((S, P) values inside the bounds).
+
+    Args:
+      problem: what is evaluated.
+      init: the starting values, one row per start.
+      iterations: the most optimiser steps.
+      optimizer: an optax transformation (default Adam, learning rate 0.1 in z).
+      clip: clip each start's gradient (in z) to this norm; None for no clipping.
+      patience: stop when the best loss has not dropped by ``min_delta`` (relative) for this
+        many iterations; None runs every iteration.
+      callback: called with (iteration, losses (S,), grad norms (S,)) after each step.
+
+    Returns:
+      A `FitResult`.
+    """
+    if not isinstance(iterations, int) or iterations < 1:
+        raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
+    optimizer = optimizer or optax.adam(0.1)
+    step = jax.jit(_setup(problem))
+    z = jnp.asarray(
+        bounds.to_z(problem.fit_params, np.asarray(init, float)), jnp.float32
+    )
+    state = optimizer.init(z)
+    update = jax.jit(optimizer.update)
+    n_starts, n_params = z.shape
+    names = problem.names
+    best_loss = np.full(n_starts, np.inf)
+    best_values = np.asarray(init, float).copy()
+    frozen: dict[int, int] = {}
+    zero_iters = {n: 0 for n in names}
+    history = []
+    overall, since = np.inf, 0
+    compile_s, t0, stopped = 0.0, time.perf_counter(), False
+    it = 0
+    for it in range(iterations):
+        t = time.perf_counter()
+        (_, (per_start, metrics, values)), grad = step(z)
+        per_start, grad, values = (
+            np.asarray(per_start),
+            np.asarray(grad),
+            np.asarray(values),
+        )
+        if it == 0:
+            compile_s = time.perf_counter() - t
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        ok = np.isfinite(per_start) & np.all(np.isfinite(grad), axis=1)
+        for s in np.flatnonzero(~ok):
+            frozen.setdefault(int(s), it)
+        running = np.array([s not in frozen for s in range(n_starts)])
+        if not running.any():
+            if it == 0:
+                raise BioimpError(
+                    "fit: the loss or its gradient is not finite at the start for every "
+                    "start (the closed loop diverges there); narrow the bounds"
+                )
+            break
+        improved = running & (per_start < best_loss)
+        best_loss[improved] = per_start[improved]
+        best_values[improved] = values[improved]
+        for i, n in enumerate(names):
+            if np.all(grad[running, i] == 0):
+                zero_iters[n] += 1
+        norms = np.linalg.norm(grad, axis=1)
+        for s in range(n_starts):
+            history.append(
+                {
+                    "iteration": it,
+                    "start": s,
+                    "loss": float(per_start[s]),
+                    "frozen": not running[s],
+                    **{m: float(metrics[m][s]) for m in _HISTORY_METRICS},
+                    **{n: float(values[s, i]) for i, n in enumerate(names)},
+                    **{f"grad.{n}": float(grad[s, i]) for i, n in enumerate(names)},
+                    "grad_norm": float(norms[s]),
+                }
+            )
+        if callback is not None:
+            callback(it, per_start, norms)
+        current = float(np.min(best_loss))
+        if (
+            current < overall - min_delta * abs(overall)
+            if np.isfinite(overall)
+            else True
+        ):
+            overall, since = current, 0
+        else:
+            since += 1
+            if patience is not None and since >= patience:
+                stopped = True
+                break
+        g = np.where(running[:, None], grad, 0.0)
+        if clip is not None:
+            g = (
+                g
+                * np.minimum(1.0, clip / np.maximum(np.linalg.norm(g, axis=1), 1e-30))[
+                    :, None
+                ]
+            )
+        updates, state = update(jnp.asarray(g, z.dtype), state, z)
+        z = jnp.where(jnp.asarray(running)[:, None], optax.apply_updates(z, updates), z)
+    wall = time.perf_counter() - t0
+    n_iter = it + 1
+    best = int(np.argmin(best_loss))
+    return FitResult(
+        values=best_values,
+        losses=best_loss,
+        best=best,
+        history=history,
+        no_gradient=[n for n in names if zero_iters[n] == n_iter],
+        zero_gradient_iterations=zero_iters,
+        frozen=frozen,
+        iterations=n_iter,
+        stopped_early=stopped,
+        compile_s=compile_s,
+        wall_s=wall,
+        config_steps=n_starts * problem.n_steps * n_iter,
+    )
+
+
+_HISTORY_METRICS = ("rmse", "effort", "max_abs_error", "saturation")
+
+
+def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
+    """`bioimp.adaptation.Gains` of (S, P) fitted values (the rest as the problem fixes them)."""
+    task = problem.task
+    model = task.model()
+    base = {**task.gains, **problem.fixed}
+    base_gains = adaptation.make(model.nu, **base, xp=np)
+    by_name = {n: np.asarray(values[:, i], float) for i, n in enumerate(problem.names)}
+    fields = params.gain_fields(
+        base,
+        base_gains,
+        [p.param for p in problem.fit_params],
+        by_name,
+        robots.joint_names(model),
+    )
+    if xp is np:
+        return adaptation.make(model.nu, **fields, batch_shape=(len(values),), xp=np)
+    return adaptation.make(
+        model.nu, **fields, batch_shape=(len(values),), dtype=dtype or jnp.float32
+    )
+
+
+def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
+    """The metrics and loss of (S, P) values by the forward simulator: ``"mjx"`` (float32, as
+    fitted) or ``"mujoco"`` (the C engine, float64)."""
+    task = problem.task
+    model = task.model()
+    reference = task.reference()
+    wrench = task.wrench()
+    if wrench is not None:
+        wrench = wrench[: problem.n_steps]
+    xp = np if backend == "mujoco" else jnp
+    gains = gains_for(problem, values, xp=xp)
+    m = sim.simulate(
+        model, reference, gains, n_steps=problem.n_steps, backend=backend, force=wrench
+    ).metrics
+    m = {k: np.asarray(v) for k, v in m.items()}
+    m["loss"] = np.asarray(loss.of(m, problem.weights, np))
+    return m

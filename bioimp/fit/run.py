@@ -1,0 +1,279 @@
+"""A fit's output directory (`bioimp fit SPEC --out DIR`).
+
+    OUT/fit.json         spec, hash, versions, device, timings, gradient report, and the best
+                         start's initial and fitted gains re-evaluated by the forward simulator on
+                         MJX (float32, as fitted) and on the C engine (float64)
+    OUT/fitted.toml      the best start's gains as a [fixed] table (the same lines serve a task
+                         file's [gains])
+    OUT/history.parquet  one row per iteration and start: loss, metrics, values, gradients
+    OUT/loss.png         loss against iteration, every start
+    OUT/before.png, OUT/after.png   the task's reproduction figure with the initial and the
+                         fitted gains (the layout of the paper's Figs. 3-5)
+    OUT/spec.toml        the spec as given
+
+The directory rules are the sweep's (`bioimp.sweep.store`): a directory is used only if it is new,
+empty, or a fit directory (it has fit.json) and ``overwrite`` is given; only the files above are
+replaced; one writer at a time (the same lock); every file is written atomically. A fit is not
+resumed: rerunning one replaces it (with ``overwrite``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from bioimp import figures, provenance, reproduce
+from bioimp.errors import BioimpError
+from bioimp.fit import optimize
+from bioimp.fit.spec import FitSpec, _optimizer_args, initial_values
+from bioimp.sweep import store
+
+OWNED = (
+    "fit.json",
+    "fitted.toml",
+    "history.parquet",
+    "loss.png",
+    "before.png",
+    "after.png",
+    "spec.toml",
+)
+
+
+def problem_of(spec: FitSpec) -> optimize.Problem:
+    task = spec.loaded_task
+    if spec.duration is not None:
+        n = round(spec.duration * task.control_rate)
+    else:
+        n = task.n_steps
+    return optimize.Problem(task, spec.parameters, spec.fixed, spec.loss, n)
+
+
+def _check_dir(out_dir: str, overwrite: bool) -> None:
+    if os.path.islink(out_dir) and not os.path.exists(out_dir):
+        raise BioimpError(f"out: {out_dir} is a symbolic link to nothing")
+    if not os.path.exists(out_dir):
+        return
+    if not os.path.isdir(out_dir):
+        raise BioimpError(f"out: {out_dir} exists and is not a directory")
+    entries = sorted(e for e in os.listdir(out_dir) if e != store.LOCK)
+    if not entries:
+        return
+    if "fit.json" not in entries:
+        raise BioimpError(
+            f"out: {out_dir} is not empty and is not a bioimp fit directory (no fit.json); "
+            "use another --out"
+        )
+    foreign = [
+        e
+        for e in entries
+        if e not in OWNED
+        or not os.path.isfile(os.path.join(out_dir, e))
+        or os.path.islink(os.path.join(out_dir, e))
+    ]
+    if foreign:
+        raise BioimpError(
+            f"out: {out_dir} also holds {', '.join(foreign[:5])}, which a fit did not write; "
+            "move them away or use another --out"
+        )
+    if not overwrite:
+        raise BioimpError(
+            f"out: {out_dir} holds a finished fit; --overwrite replaces it, or use another --out"
+        )
+
+
+def fitted_fields(problem: optimize.Problem, values: np.ndarray) -> dict:
+    """The gain fields the fitted parameters set, for one start ((P,) values): name -> float or
+    per-joint list."""
+    gains = optimize.gains_for(problem, values[None, :])
+    out = {}
+    for p in problem.fit_params:
+        value = np.asarray(getattr(gains, p.param.target))[0]
+        out[p.param.target] = value.tolist() if value.ndim else float(value)
+    return out
+
+
+def _toml_lines(fields: dict) -> str:
+    def fmt(v):
+        return (
+            "[" + ", ".join(f"{x:.10g}" for x in v) + "]"
+            if isinstance(v, list)
+            else f"{v:.10g}"
+        )
+
+    return "".join(f"{k} = {fmt(v)}\n" for k, v in fields.items())
+
+
+def run(
+    spec: FitSpec,
+    out_dir,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    log=None,
+) -> dict:
+    """Fit, then write the directory above; returns what fit.json holds.
+
+    Raises:
+      BioimpError: a refused directory or bad input, before any compute or file.
+    """
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    log = log or (lambda message: print(message, file=sys.stderr, flush=True))
+    _check_dir(out_dir, overwrite)
+    problem = problem_of(spec)
+    init = initial_values(spec)
+    opt_args = _optimizer_args(spec.optimizer)
+    optimizer = optimize.make_optimizer(**opt_args)
+    created = not os.path.exists(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    try:
+        with store.Lock(out_dir):
+            _check_dir(out_dir, overwrite)
+            return _run_locked(
+                spec, problem, init, optimizer, out_dir, progress, plots, log
+            )
+    except BioimpError:
+        if created and not os.listdir(out_dir):
+            os.rmdir(out_dir)
+        raise
+
+
+def _run_locked(spec, problem, init, optimizer, out_dir, progress, plots, log):
+    started = store.now()
+
+    def report(it, losses, norms):
+        if progress:
+            finite = losses[np.isfinite(losses)]
+            print(
+                f"{spec.name}: iteration {it + 1}/{spec.iterations}, best loss "
+                f"{np.min(finite) if finite.size else float('nan'):.6g}, median "
+                f"{np.median(finite) if finite.size else float('nan'):.6g}, gradient norm "
+                f"{np.median(norms):.3g}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    result = optimize.fit(
+        problem,
+        init,
+        iterations=spec.iterations,
+        optimizer=optimizer,
+        clip=spec.optimizer.get("clip"),
+        patience=spec.optimizer.get("patience"),
+        callback=report,
+    )
+    best = result.best
+    evaluation = {}
+    for label, values in (
+        ("initial", init[best : best + 1]),
+        ("fitted", result.values[best : best + 1]),
+    ):
+        evaluation[label] = {
+            backend: {
+                k: np.asarray(v)[0]
+                for k, v in optimize.evaluate(problem, values, backend).items()
+            }
+            for backend in ("mjx", "mujoco")
+        }
+    fitted = fitted_fields(problem, result.values[best])
+    meta = {
+        "status": "complete",
+        "spec_hash": spec.hash(),
+        "spec": spec.to_json(),
+        "inputs": spec.inputs,
+        "seed": spec.seed,
+        "task": problem.task.settings(),
+        "n_steps": problem.n_steps,
+        "started": started,
+        "ended": store.now(),
+        "iterations": result.iterations,
+        "stopped_early": result.stopped_early,
+        "best_start": best,
+        "initial_values": dict(zip(problem.names, map(float, init[best]), strict=True)),
+        "fitted_values": dict(
+            zip(problem.names, map(float, result.values[best]), strict=True)
+        ),
+        "fitted_gains": fitted,
+        "loss": {
+            "initial": float(evaluation["initial"]["mjx"]["loss"]),
+            "fitted": float(result.losses[best]),
+        },
+        "evaluation": evaluation,
+        "no_gradient": result.no_gradient,
+        "zero_gradient_iterations": result.zero_gradient_iterations,
+        "frozen_starts": {str(k): v for k, v in result.frozen.items()},
+        "compile_s": result.compile_s,
+        "wall_s": result.wall_s,
+        "config_steps": result.config_steps,
+        "config_steps_per_s": result.config_steps / result.wall_s
+        if result.wall_s
+        else None,
+        "config_steps_per_s_after_compile": (
+            result.config_steps
+            * (result.iterations - 1)
+            / result.iterations
+            / (result.wall_s - result.compile_s)
+            if result.iterations > 1 and result.wall_s > result.compile_s
+            else None
+        ),
+        "environment": provenance.environment(),
+    }
+    if spec.text:
+        provenance.write_text(os.path.join(out_dir, "spec.toml"), spec.text)
+    table = pa.Table.from_pylist(result.history)
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    provenance.write_bytes(os.path.join(out_dir, "history.parquet"), buffer.getvalue())
+    provenance.write_text(
+        os.path.join(out_dir, "fitted.toml"),
+        f"# bioimp fit {spec.name} (spec hash {meta['spec_hash']}): best of {spec.starts} "
+        f"starts, loss {meta['loss']['initial']:.6g} -> {meta['loss']['fitted']:.6g}\n"
+        "# a sweep spec's [fixed] table; the same lines serve a task file's [gains]\n"
+        "[fixed]\n" + _toml_lines(fitted),
+    )
+    if plots:
+        _loss_plot(table, spec, os.path.join(out_dir, "loss.png"))
+        for label, values in (("before", init[best]), ("after", result.values[best])):
+            gains = {
+                **problem.task.gains,
+                **spec.fixed,
+                **fitted_fields(problem, values),
+            }
+            task = dataclasses.replace(problem.task, gains=gains)
+            if problem.n_steps != task.n_steps:
+                task = _shortened(task, problem.n_steps)
+            fig = figures.reproduction(reproduce.run(task, backend="mujoco"))
+            figures.save(fig, os.path.join(out_dir, f"{label}.png"))
+    provenance.write_json(os.path.join(out_dir, "fit.json"), meta)
+    return meta
+
+
+def _shortened(task, n_steps: int):
+    force = None if task.force is None else task.force[:n_steps]
+    return dataclasses.replace(task, duration=n_steps / task.control_rate, force=force)
+
+
+def _loss_plot(table: pa.Table, spec: FitSpec, path: str) -> str:
+    plt = figures.plt
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    it = table["iteration"].to_numpy()
+    start = table["start"].to_numpy()
+    value = table["loss"].to_numpy()
+    for s in np.unique(start):
+        sel = start == s
+        ax.plot(it[sel], value[sel], lw=1, alpha=0.7)
+    ax.set_yscale("log" if np.all(value[np.isfinite(value)] > 0) else "linear")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.set_title(
+        f"{spec.name}: loss of each of {len(np.unique(start))} starts", fontsize=10
+    )
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return figures.save(fig, path)

@@ -1,0 +1,260 @@
+"""Fit specs: a TOML file naming the task, the fixed gains, the parameters to fit and the loss.
+
+    name = "fit_pouring"
+    task = "pouring"               # built-in task or a task file (relative to this spec)
+    duration = 1.0                 # optional: fit on the first seconds of the task
+    seed = 0                       # the random starts
+    starts = 8                     # starts optimised at once (the first from each init)
+    iterations = 100
+    init = "runs/quickstart"       # optional: start from a finished sweep's best rows
+
+    [fixed]                        # gain overrides, as in a sweep spec
+    a = 0.05
+
+    [parameters]                   # named as sweep axes (`bioimp.params`); gains only
+    "alpha.S0" = { bounds = [1.0, 20.0] }                 # scale: the parameter's natural one
+    pi = { bounds = [0.5, 3.0], init = 1.2, scale = "linear" }
+
+    [loss]                         # `bioimp.fit.loss`: tracking, effort, max_error, stiffness,
+    tracking = 1.0                 # saturation (weights >= 0)
+    effort = 0.005
+
+    [optimizer]                    # any optax optimiser by name, with its arguments
+    name = "adam"
+    learning_rate = 0.1
+    clip = 1.0                     # per-start gradient norm clip (in the unconstrained space)
+    patience = 25                  # stop after this many iterations without improvement
+    schedule = { name = "cosine_decay_schedule", init_value = 0.1, decay_steps = 100 }
+
+Starts: the first takes every parameter's ``init`` (where given; the others random), the rest
+are drawn uniformly in each parameter's scale within its bounds, seeded; with ``init = DIR`` the
+starts are that sweep's best rows (by score) for the parameters it swept, in order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+
+import numpy as np
+
+from bioimp import _fields as fields
+from bioimp import _toml, params, robots
+from bioimp.errors import BioimpError
+from bioimp.fit import bounds, loss
+
+TOP_KEYS = {
+    "name",
+    "task",
+    "duration",
+    "seed",
+    "starts",
+    "iterations",
+    "init",
+    "fixed",
+    "parameters",
+    "loss",
+    "optimizer",
+}
+PARAM_KEYS = {"bounds", "init", "scale"}
+OPTIMIZER_KEYS = {
+    "name",
+    "clip",
+    "patience",
+    "schedule",
+}  # and the optimiser's own arguments
+MAX_STARTS = 65536
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSpec:
+    name: str
+    task: str
+    duration: float | None
+    seed: int
+    starts: int
+    iterations: int
+    init: str | None
+    fixed: dict
+    parameters: tuple  # of `bioimp.fit.FitParam`
+    loss: dict
+    optimizer: dict
+    source: str = ""
+    text: str = ""
+    inputs: dict = dataclasses.field(default_factory=dict)
+    loaded_task: object = dataclasses.field(default=None, compare=False, repr=False)
+
+    def to_json(self) -> dict:
+        return {
+            "name": self.name,
+            "task": self.task,
+            "duration": self.duration,
+            "seed": self.seed,
+            "starts": self.starts,
+            "iterations": self.iterations,
+            "init": self.init,
+            "fixed": self.fixed,
+            "parameters": [
+                {
+                    "name": p.name,
+                    "bounds": [p.lo, p.hi],
+                    "scale": p.scale,
+                    "init": p.init,
+                }
+                for p in self.parameters
+            ],
+            "loss": self.loss,
+            "optimizer": self.optimizer,
+        }
+
+    def hash(self) -> str:
+        """SHA-256 (16 hex digits) of the resolved spec, the task's file digests and bioimp's
+        version."""
+        from bioimp import __version__
+
+        blob = self.to_json()
+        if self.inputs.get("task file"):
+            blob["task"] = "<task file>"
+        blob["inputs"] = {r: f["sha256"] for r, f in sorted(self.inputs.items())}
+        blob["bioimp"] = __version__
+        return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[
+            :16
+        ]
+
+
+def load(path) -> FitSpec:
+    """Read and check a fit spec; raises `BioimpError` naming the field for anything wrong."""
+    path = os.fspath(path)
+    text = _toml.read_text(path, "spec", "fit spec")
+    raw = _toml.parse(text, path, "spec")
+    spec = from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
+    return dataclasses.replace(spec, text=text)
+
+
+def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
+    extra = sorted(set(raw) - TOP_KEYS)
+    if extra:
+        raise BioimpError(
+            f"spec: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(TOP_KEYS))}"
+        )
+    task_name, task, inputs = fields.task(raw, base_dir)
+    joint_names = robots.joint_names(task.model())
+    duration = fields.duration(raw, task)
+    if duration is not None and duration > task.duration:
+        raise BioimpError(
+            f"duration: {duration:g} s is longer than the task ({task.duration:g} s)"
+        )
+    seed = fields.seed(raw)
+    starts = fields.number(raw.get("starts", 4), "starts", integer=True)
+    if not 1 <= starts <= MAX_STARTS:
+        raise BioimpError(f"starts: must be in [1, {MAX_STARTS}], got {starts}")
+    iterations = fields.number(raw.get("iterations", 100), "iterations", integer=True)
+    if iterations < 1:
+        raise BioimpError(f"iterations: must be >= 1, got {iterations}")
+    init = fields.string(raw, "init")
+    if init is not None:
+        init = os.path.abspath(os.path.join(base_dir, init))
+        if not os.path.isfile(os.path.join(init, "sweep.json")):
+            raise BioimpError(
+                f"init: {init} is not a sweep output directory (it has no sweep.json)"
+            )
+    fixed, _ = fields.fixed_gains(raw, task, joint_names)
+
+    table = fields.table(raw, "parameters", '"alpha.S0" = { bounds = [1, 20] }')
+    if not table:
+        raise BioimpError(
+            'parameters: at least one is needed, e.g. "alpha.S0" = { bounds = [1, 20] }'
+        )
+    fit_params = tuple(_parameter(n, t, joint_names) for n, t in table.items())
+    targets = [(p.param.target, p.param.joint, p.param.factor) for p in fit_params]
+    if len(set(targets)) != len(targets):
+        raise BioimpError("parameters: a gain (or one joint of it) is named twice")
+
+    weights = loss.weights(fields.table(raw, "loss", "tracking = 1.0"))
+    optimizer = dict(fields.table(raw, "optimizer", 'name = "adam"'))
+    optimizer.setdefault("name", "adam")
+    if "learning_rate" not in optimizer and "schedule" not in optimizer:
+        optimizer["learning_rate"] = 0.1
+    for key in ("clip",):
+        if key in optimizer:
+            optimizer[key] = fields.number(optimizer[key], f"optimizer.{key}")
+            if not optimizer[key] > 0:
+                raise BioimpError(f"optimizer.{key}: must be > 0")
+    if "patience" in optimizer:
+        optimizer["patience"] = fields.number(
+            optimizer["patience"], "optimizer.patience", integer=True
+        )
+        if optimizer["patience"] < 1:
+            raise BioimpError("optimizer.patience: must be >= 1")
+    from bioimp.fit import optimize
+
+    optimize.make_optimizer(**_optimizer_args(optimizer))  # refuse a bad one now
+    return FitSpec(
+        name=fields.run_name(raw, source, "fit"),
+        task=task_name,
+        duration=duration,
+        seed=seed,
+        starts=starts,
+        iterations=iterations,
+        init=init,
+        fixed=fixed,
+        parameters=fit_params,
+        loss=weights,
+        optimizer=optimizer,
+        source=os.path.abspath(source) if source else "",
+        inputs=inputs,
+        loaded_task=task,
+    )
+
+
+def _optimizer_args(optimizer: dict) -> dict:
+    """``make_optimizer``'s keyword arguments from the [optimizer] table."""
+    own = {k: v for k, v in optimizer.items() if k not in OPTIMIZER_KEYS}
+    return {
+        "name": optimizer["name"],
+        "args": own,
+        "schedule": optimizer.get("schedule"),
+    }
+
+
+def _parameter(name: str, table, joint_names) -> bounds.FitParam:
+    where = f"parameters.{name}"
+    if not isinstance(table, dict):
+        raise BioimpError(f"{where}: must be a table such as {{ bounds = [lo, hi] }}")
+    extra = sorted(set(table) - PARAM_KEYS)
+    if extra:
+        raise BioimpError(
+            f"{where}: unknown key(s) {', '.join(extra)}; allowed: "
+            f"{', '.join(sorted(PARAM_KEYS))}"
+        )
+    param = params.parse(name, joint_names, where)
+    b = table.get("bounds")
+    if not isinstance(b, list) or len(b) != 2:
+        raise BioimpError(f"{where}.bounds: required, [lo, hi]")
+    lo, hi = (fields.number(v, f"{where}.bounds") for v in b)
+    scale = table.get("scale", param.natural_scale)
+    init = table.get("init")
+    if init is not None:
+        init = fields.number(init, f"{where}.init")
+    return bounds.FitParam(param, lo, hi, scale, init)
+
+
+def initial_values(spec: FitSpec) -> np.ndarray:
+    """(starts, P) starting values (see the module docstring)."""
+    values = bounds.random_values(spec.parameters, spec.starts, spec.seed)
+    if spec.init is not None:
+        from bioimp.sweep import results
+
+        table = results.load(spec.init)
+        best = results.best(table, spec.starts)
+        for i, p in enumerate(spec.parameters):
+            if p.name in best.column_names:
+                column = np.asarray(best[p.name].to_numpy(), float)
+                values[: len(column), i] = np.clip(column, p.lo, p.hi)
+        return values
+    for i, p in enumerate(spec.parameters):
+        if p.init is not None:
+            values[0, i] = p.init
+    return values
