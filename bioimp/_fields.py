@@ -21,6 +21,28 @@ MAX_SEED = 2**63 - 1
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 
 
+def load(path, what: str, from_dict):
+    """A spec read once from ``path``: ``from_dict(raw, base_dir=, source=)`` with the file's
+    text kept in the spec's ``text`` (so the copy beside the results never needs the file)."""
+    import dataclasses
+
+    from bioimp import _toml
+
+    path = os.fspath(path)
+    text = _toml.read_text(path, "spec", what)
+    raw = _toml.parse(text, path, "spec")
+    spec = from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
+    return dataclasses.replace(spec, text=text)
+
+
+def known_keys(raw: dict, allowed, where: str = "spec") -> None:
+    extra = sorted(set(raw) - set(allowed))
+    if extra:
+        raise BioimpError(
+            f"{where}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}"
+        )
+
+
 def number(value, where: str, integer: bool = False):
     """A finite TOML number (not a string, not a boolean) as float or int."""
     if isinstance(value, bool) or not isinstance(value, int | float):

@@ -41,7 +41,7 @@ import os
 import numpy as np
 
 from bioimp import _fields as fields
-from bioimp import _toml, params, robots
+from bioimp import params, robots
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 
@@ -126,19 +126,11 @@ class FitSpec:
 
 def load(path) -> FitSpec:
     """Read and check a fit spec; raises `BioimpError` naming the field for anything wrong."""
-    path = os.fspath(path)
-    text = _toml.read_text(path, "spec", "fit spec")
-    raw = _toml.parse(text, path, "spec")
-    spec = from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
-    return dataclasses.replace(spec, text=text)
+    return fields.load(path, "fit spec", from_dict)
 
 
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
-    extra = sorted(set(raw) - TOP_KEYS)
-    if extra:
-        raise BioimpError(
-            f"spec: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(TOP_KEYS))}"
-        )
+    fields.known_keys(raw, TOP_KEYS)
     task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
     duration = fields.duration(raw, task)
@@ -223,12 +215,7 @@ def _parameter(name: str, table, joint_names) -> bounds.FitParam:
     where = f"parameters.{name}"
     if not isinstance(table, dict):
         raise BioimpError(f"{where}: must be a table such as {{ bounds = [lo, hi] }}")
-    extra = sorted(set(table) - PARAM_KEYS)
-    if extra:
-        raise BioimpError(
-            f"{where}: unknown key(s) {', '.join(extra)}; allowed: "
-            f"{', '.join(sorted(PARAM_KEYS))}"
-        )
+    fields.known_keys(table, PARAM_KEYS, where)
     param = params.parse(name, joint_names, where)
     b = table.get("bounds")
     if not isinstance(b, list) or len(b) != 2:

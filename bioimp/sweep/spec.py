@@ -48,7 +48,7 @@ import math
 import os
 
 from bioimp import _fields as fields
-from bioimp import _toml, params
+from bioimp import params
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
@@ -206,21 +206,13 @@ def load(path) -> SweepSpec:
 
     The file is read once: the spec keeps its text, so the copy written beside the results never
     needs the file again (a spec may be resumed from that very copy)."""
-    path = os.fspath(path)
-    text = _toml.read_text(path, "spec", "sweep spec")
-    raw = _toml.parse(text, path, "spec")
-    spec = from_dict(raw, base_dir=os.path.dirname(os.path.abspath(path)), source=path)
-    return dataclasses.replace(spec, text=text)
+    return fields.load(path, "sweep spec", from_dict)
 
 
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     from bioimp import robots
 
-    extra = sorted(set(raw) - TOP_KEYS)
-    if extra:
-        raise BioimpError(
-            f"spec: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(TOP_KEYS))}"
-        )
+    fields.known_keys(raw, TOP_KEYS)
     task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
 
