@@ -135,6 +135,7 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
         "spec.toml",
     ):
         assert (out / name).stat().st_size > 0, name
+    assert not (out / "checkpoint.pkl").exists()  # a finished fit keeps no checkpoint
     meta = json.loads((out / "fit.json").read_text())
     assert meta["loss"]["fitted"] <= meta["loss"]["initial"]
     for label in ("initial", "fitted"):
@@ -175,3 +176,39 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     (other / "data.csv").write_text("1")
     assert cli.main(["fit", str(path), "--out", str(other)]) == 2
     assert os.listdir(other) == ["data.csv"]
+
+
+def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
+    """The loop's state after iteration 1, resumed for iterations 2-3: the same values, losses
+    and history as three iterations in one go (one compiled step serves both runs)."""
+    from bioimp.fit import optimize, run
+
+    spec = fit_spec.load(_write(tmp_path, TINY))
+    problem = run.problem_of(spec)
+    init = fit_spec.initial_values(spec)
+    opt = lambda: make_optimizer("adam", {"learning_rate": 0.2})
+    states = []
+    whole = optimize.fit(
+        problem, init, iterations=3, optimizer=opt(), checkpoint=states.append
+    )
+    assert [s["iteration"] for s in states] == [1, 2, 3]
+    resumed = optimize.fit(
+        problem, init, iterations=3, optimizer=opt(), resume=states[0]
+    )
+    np.testing.assert_array_equal(resumed.values, whole.values)
+    np.testing.assert_array_equal(resumed.losses, whole.losses)
+    assert resumed.history == whole.history and resumed.iterations == 3
+    assert (
+        resumed.config_steps == 2 * 2 * problem.n_steps
+    )  # two iterations computed here
+    # a saved state of another spec is refused, a damaged one is said and dropped
+    path = tmp_path / "checkpoint.pkl"
+    run._write_checkpoint(str(path), spec, states[0])
+    assert run._read_checkpoint(str(path), spec, print)["iteration"] == 1
+    other = fit_spec.load(
+        _write(tmp_path, TINY.replace("seed = 1", "seed = 2"), "o.toml")
+    )
+    with pytest.raises(BioimpError, match="interrupted fit of another spec"):
+        run._read_checkpoint(str(path), other, print)
+    path.write_bytes(path.read_bytes()[:-40])
+    assert run._read_checkpoint(str(path), spec, print) is None and not path.exists()

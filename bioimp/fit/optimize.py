@@ -18,6 +18,7 @@ bounds (random in each parameter's scale) reach regions where the clip is inacti
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -45,6 +46,11 @@ class Problem:
     def names(self) -> list[str]:
         return [p.name for p in self.fit_params]
 
+    @functools.cached_property
+    def step(self):
+        """The compiled ``value_and_grad`` of the summed loss, built once per problem."""
+        return jax.jit(_setup(self))
+
 
 @dataclasses.dataclass
 class FitResult:
@@ -56,9 +62,10 @@ class FitResult:
     no_gradient: the parameters whose gradient was exactly zero at every iteration.
     zero_gradient_iterations: name -> iterations with an exactly zero gradient.
     frozen: start -> the iteration it was frozen at (non-finite loss or gradient).
-    iterations: iterations run; stopped_early: whether the plateau rule stopped them.
-    compile_s, wall_s: the first step's extra time, the whole loop's.
-    config_steps: configuration-steps of gradient computed (starts x steps x iterations).
+    iterations: iterations run, resumed ones included; stopped_early: whether the plateau rule
+      stopped them.
+    compile_s, wall_s: the first step's time (with the compile), the loop's, in this call.
+    config_steps: configuration-steps of gradient computed in this call.
     """
 
     values: np.ndarray
@@ -158,6 +165,8 @@ def fit(
     patience: int | None = None,
     min_delta: float = 1e-6,
     callback=None,
+    resume: dict | None = None,
+    checkpoint=None,
 ) -> FitResult:
     """Minimise the loss from each row of ``init`` ((S, P) values inside the bounds).
 
@@ -170,6 +179,10 @@ def fit(
       patience: stop when the best loss has not dropped by ``min_delta`` (relative) for this
         many iterations; None runs every iteration.
       callback: called with (iteration, losses (S,), grad norms (S,)) after each step.
+      resume: a state ``checkpoint`` was given earlier: the loop goes on from it (the same
+        problem, starts and optimiser), and the result is the one an unbroken run gives.
+      checkpoint: called with the loop's state (plain numpy and Python values) after every
+        iteration; a caller saves it to resume from.
 
     Returns:
       A `FitResult`.
@@ -177,7 +190,7 @@ def fit(
     if not isinstance(iterations, int) or iterations < 1:
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     optimizer = optimizer or optax.adam(0.1)
-    step = jax.jit(_setup(problem))
+    step = problem.step
     z = jnp.asarray(
         bounds.to_z(problem.fit_params, np.asarray(init, float)), jnp.float32
     )
@@ -190,10 +203,20 @@ def fit(
     frozen: dict[int, int] = {}
     zero_iters = {n: 0 for n in names}
     history = []
-    overall, since = np.inf, 0
+    overall, since, first = np.inf, 0, 0
+    if resume is not None:
+        z = jnp.asarray(resume["z"])
+        state = jax.tree_util.tree_map(jnp.asarray, resume["opt_state"])
+        best_loss, best_values = (
+            resume["best_loss"].copy(),
+            resume["best_values"].copy(),
+        )
+        frozen, zero_iters = dict(resume["frozen"]), dict(resume["zero_iters"])
+        history = list(resume["history"])
+        overall, since, first = resume["overall"], resume["since"], resume["iteration"]
     compile_s, t0, stopped = 0.0, time.perf_counter(), False
-    it = 0
-    for it in range(iterations):
+    it = first - 1
+    for it in range(first, iterations):
         t = time.perf_counter()
         (_, (per_start, metrics, values)), grad = step(z)
         per_start, grad, values = (
@@ -201,7 +224,7 @@ def fit(
             np.asarray(grad),
             np.asarray(values),
         )
-        if it == 0:
+        if it == first:
             compile_s = time.perf_counter() - t
         metrics = {k: np.asarray(v) for k, v in metrics.items()}
         ok = np.isfinite(per_start) & np.all(np.isfinite(grad), axis=1)
@@ -259,8 +282,24 @@ def fit(
             )
         updates, state = update(jnp.asarray(g, z.dtype), state, z)
         z = jnp.where(jnp.asarray(running)[:, None], optax.apply_updates(z, updates), z)
+        if checkpoint is not None:
+            checkpoint(
+                {
+                    "iteration": it + 1,
+                    "z": np.asarray(z),
+                    "opt_state": jax.tree_util.tree_map(np.asarray, state),
+                    "best_loss": best_loss.copy(),
+                    "best_values": best_values.copy(),
+                    "frozen": dict(frozen),
+                    "zero_iters": dict(zero_iters),
+                    "history": list(history),
+                    "overall": overall,
+                    "since": since,
+                }
+            )
     wall = time.perf_counter() - t0
     n_iter = it + 1
+    done_here = n_iter - first
     best = int(np.argmin(best_loss))
     return FitResult(
         values=best_values,
@@ -274,7 +313,7 @@ def fit(
         stopped_early=stopped,
         compile_s=compile_s,
         wall_s=wall,
-        config_steps=n_starts * problem.n_steps * n_iter,
+        config_steps=n_starts * problem.n_steps * done_here,
     )
 
 

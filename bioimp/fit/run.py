@@ -13,15 +13,19 @@
 
 The directory rules are the sweep's (`bioimp.sweep.store`): a directory is used only if it is new,
 empty, or a fit directory (it has fit.json) and ``overwrite`` is given; only the files above are
-replaced; one writer at a time (the same lock); every file is written atomically. A fit is not
-resumed: rerunning one replaces it (with ``overwrite``).
+replaced; one writer at a time (the same lock); every file is written atomically. While a fit
+runs, OUT/checkpoint.pkl holds the loop's state after each iteration (with the spec's hash and a
+checksum); rerunning an interrupted fit goes on from it, and gives what an unbroken run gives.
+The checkpoint is a pickle: resume only from directories you wrote.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import os
+import pickle
 import sys
 
 import numpy as np
@@ -29,12 +33,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bioimp import figures, provenance, reproduce
-from bioimp.errors import BioimpError
+from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
 from bioimp.fit.spec import FitSpec, _optimizer_args, initial_values
 from bioimp.sweep import store
 
+CHECKPOINT = (
+    "checkpoint.pkl"  # the loop's state after each iteration, until the fit ends
+)
 OWNED = (
+    CHECKPOINT,
     "fit.json",
     "fitted.toml",
     "history.parquet",
@@ -64,7 +72,7 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
     entries = sorted(e for e in os.listdir(out_dir) if e != store.LOCK)
     if not entries:
         return
-    if "fit.json" not in entries:
+    if "fit.json" not in entries and CHECKPOINT not in entries:
         raise BioimpError(
             f"out: {out_dir} is not empty and is not a bioimp fit directory (no fit.json); "
             "use another --out"
@@ -81,7 +89,7 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
             f"out: {out_dir} also holds {', '.join(foreign[:5])}, which a fit did not write; "
             "move them away or use another --out"
         )
-    if not overwrite:
+    if not overwrite and "fit.json" in entries:
         raise BioimpError(
             f"out: {out_dir} holds a finished fit; --overwrite replaces it, or use another --out"
         )
@@ -136,7 +144,7 @@ def run(
         with store.Lock(out_dir):
             _check_dir(out_dir, overwrite)
             return _run_locked(
-                spec, problem, init, optimizer, out_dir, progress, plots, log
+                spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log
             )
     except BioimpError:
         if created and not os.listdir(out_dir):
@@ -144,7 +152,7 @@ def run(
         raise
 
 
-def _run_locked(spec, problem, init, optimizer, out_dir, progress, plots, log):
+def _run_locked(spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log):
     started = store.now()
 
     def report(it, losses, norms):
@@ -159,15 +167,35 @@ def _run_locked(spec, problem, init, optimizer, out_dir, progress, plots, log):
                 flush=True,
             )
 
-    result = optimize.fit(
-        problem,
-        init,
-        iterations=spec.iterations,
-        optimizer=optimizer,
-        clip=spec.optimizer.get("clip"),
-        patience=spec.optimizer.get("patience"),
-        callback=report,
-    )
+    path = os.path.join(out_dir, CHECKPOINT)
+    if overwrite:  # `_check_dir` found only a fit's own files
+        for name in OWNED:
+            if os.path.exists(os.path.join(out_dir, name)):
+                os.unlink(os.path.join(out_dir, name))
+    resume = _read_checkpoint(path, spec, log)
+    done = [0 if resume is None else resume["iteration"]]
+
+    def save(state):
+        _write_checkpoint(path, spec, state)
+        done[0] = state["iteration"]
+
+    try:
+        result = optimize.fit(
+            problem,
+            init,
+            iterations=spec.iterations,
+            optimizer=optimizer,
+            clip=spec.optimizer.get("clip"),
+            patience=spec.optimizer.get("patience"),
+            callback=report,
+            resume=resume,
+            checkpoint=save,
+        )
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"{done[0]} of {spec.iterations} iterations are saved in {path}; run the same "
+            "command again to go on"
+        ) from None
     best = result.best
     evaluation = {}
     for label, values in (
@@ -251,7 +279,50 @@ def _run_locked(spec, problem, init, optimizer, out_dir, progress, plots, log):
             fig = figures.reproduction(reproduce.run(task, backend="mujoco"))
             figures.save(fig, os.path.join(out_dir, f"{label}.png"))
     provenance.write_json(os.path.join(out_dir, "fit.json"), meta)
+    if os.path.exists(path):
+        os.unlink(path)  # finished: fit.json and history.parquet hold everything
     return meta
+
+
+def _write_checkpoint(path: str, spec: FitSpec, state: dict) -> None:
+    payload = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+    wrapped = {
+        "spec_hash": spec.hash(),
+        "sha256": hashlib.sha256(payload).hexdigest(),
+        "payload": payload,
+    }
+    provenance.write_bytes(
+        path, pickle.dumps(wrapped, protocol=pickle.HIGHEST_PROTOCOL)
+    )
+
+
+def _read_checkpoint(path: str, spec: FitSpec, log) -> dict | None:
+    """The saved loop state of an interrupted run of this spec, verified, or None.
+
+    Raises:
+      BioimpError: the checkpoint belongs to another spec (the directory is left alone).
+    """
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path, "rb") as fh:
+            wrapped = pickle.load(fh)
+        payload = wrapped["payload"]
+        ok = hashlib.sha256(payload).hexdigest() == wrapped["sha256"]
+    except (OSError, pickle.UnpicklingError, KeyError, TypeError, EOFError, ValueError):
+        wrapped, ok = {}, False
+    if ok and wrapped.get("spec_hash") != spec.hash():
+        raise BioimpError(
+            f"out: {path} is an interrupted fit of another spec (hash "
+            f"{wrapped.get('spec_hash')}, this one is {spec.hash()}); use another --out"
+        )
+    if not ok:
+        log(f"{path} is damaged (checksum); starting the fit from the beginning")
+        os.unlink(path)
+        return None
+    state = pickle.loads(payload)
+    log(f"resuming {spec.name} after iteration {state['iteration']} ({path})")
+    return state
 
 
 def _shortened(task, n_steps: int):
