@@ -7,6 +7,7 @@ Each reader raises `BioimpError` naming the field and what is allowed.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import re
@@ -109,6 +110,30 @@ def digests(task) -> dict:
         "sha256": hashlib.sha256(blob.tobytes()).hexdigest(),
     }
     return out
+
+
+def identity(resolved: dict, inputs: dict, **extra) -> dict:
+    """What makes two runs' results exchangeable: the resolved spec (a task file by its
+    content, not its path), the digest of every file the task reads, bioimp's version (a new
+    release may compute other numbers) and ``extra`` (e.g. the backend)."""
+    from bioimp import __version__
+
+    resolved = dict(resolved)
+    if inputs.get("task file"):
+        resolved["task"] = "<task file>"
+    return {
+        **resolved,
+        "inputs": {role: f["sha256"] for role, f in sorted(inputs.items())},
+        **extra,
+        "bioimp": __version__,
+    }
+
+
+def digest(identity: dict) -> str:
+    """SHA-256 of an `identity`, 16 hex digits."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[
+        :16
+    ]
 
 
 def seed(raw: dict) -> int:

@@ -152,7 +152,9 @@ def run(
         raise
 
 
-def _run_locked(spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log):
+def _run_locked(
+    spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log
+):
     started = store.now()
 
     def report(it, losses, norms):

@@ -34,8 +34,6 @@ starts are that sweep's best rows (by score) for the parameters it swept, in ord
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 
 import numpy as np
@@ -112,16 +110,7 @@ class FitSpec:
     def hash(self) -> str:
         """SHA-256 (16 hex digits) of the resolved spec, the task's file digests and bioimp's
         version."""
-        from bioimp import __version__
-
-        blob = self.to_json()
-        if self.inputs.get("task file"):
-            blob["task"] = "<task file>"
-        blob["inputs"] = {r: f["sha256"] for r, f in sorted(self.inputs.items())}
-        blob["bioimp"] = __version__
-        return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[
-            :16
-        ]
+        return fields.digest(fields.identity(self.to_json(), self.inputs))
 
 
 def load(path) -> FitSpec:

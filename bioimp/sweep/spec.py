@@ -42,8 +42,6 @@ fields (K_min <= K_max, a factor times its base) is checked per configuration by
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import os
 
@@ -137,26 +135,15 @@ class SweepSpec:
         }
 
     def identity(self, backend: str) -> dict:
-        """What makes two runs' results exchangeable: the resolved spec, the content of every file
-        the task reads (not their paths), the backend and bioimp's version (a new release may
-        compute other numbers). The chunking is not part of it: rows are keyed by config id."""
-        from bioimp import __version__
-
+        """`bioimp._fields.identity` of the resolved spec and the backend. The chunking is not
+        part of it: rows are keyed by config id."""
         resolved = self.to_json()
         del resolved["chunk_size"]  # how the work is cut, not what it computes
-        if self.inputs.get("task file"):
-            resolved["task"] = "<task file>"
-        return {
-            **resolved,
-            "inputs": {role: f["sha256"] for role, f in sorted(self.inputs.items())},
-            "backend": backend,
-            "bioimp": __version__,
-        }
+        return fields.identity(resolved, self.inputs, backend=backend)
 
     def hash(self, backend: str) -> str:
         """SHA-256 of `identity`, 16 hex digits."""
-        blob = json.dumps(self.identity(backend), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return fields.digest(self.identity(backend))
 
 
 def parse_axis(name: str, table, joint_names) -> Axis:
