@@ -13,6 +13,11 @@
 #                                                  # (50, 1); forward slices against gathers
 #   bash scripts/device_bench.sh "$OUT" headline   # README's rows: forward 32768, gradient 4096,
 #                                                  # the host's CPUs, compile
+#   bash scripts/device_bench.sh "$OUT" fit-compare  # the pouring fit against the 4,096-configuration
+#                                                  # Sobol sweep of the same 14 parameters (wall
+#                                                  # times in one run)
+#   bash scripts/device_bench.sh "$OUT" fit-bench  # fit throughput at 4,096 starts beside
+#                                                  # simulate's gradient; truncation's bias
 #   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 # A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
@@ -28,7 +33,29 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out
 bench() { python3 -m bioimp.cli bench "$@" 2>&1 | grep --line-buffered -v "import warp"; }
 # CUDA graphs for whole while loops: WHILE, CONDITIONAL added to XLA's default set
 cmdbuf="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"
+timed() {  # timed SECONDS_FILE CMD...: the command's wall time, process start to exit
+  local file=$1; shift; local t0; t0=$(date +%s.%N)
+  "$@" 2>&1 | grep --line-buffered -v "import warp"
+  python3 -c "import sys; print(float(sys.argv[2]) - float(sys.argv[1]))" "$t0" "$(date +%s.%N)" \
+    > "$file"
+}
 case "$what" in
+  fit-compare)
+    # the sweep's and the fit's wall times on the same machine, each from a cold process
+    timed "$out/sweep14.s" python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
+      --out "$out/sweep14" --no-progress
+    timed "$out/fit.s" timeout -s INT 470 python3 -m bioimp.cli fit fits/pouring.toml --out "$out/fit" --no-progress
+    python3 scripts/fit_vs_sweep.py "$out/sweep14" "$out/fit" --sweep-wall "$(cat "$out/sweep14.s")" \
+      --fit-wall "$(cat "$out/fit.s")" --json "$out/fit_vs_sweep.json"
+    ;;
+  fit-bench)
+    # fit throughput at 4,096 starts x 2,000 steps (both gradient modes) beside simulate's
+    # gradient, in one process
+    bench --suite --parts gradient-variants,fit --variants '[{}]' --steps 2000 \
+      --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
+    # the truncated gradient's bias against the full one
+    python3 scripts/truncation_bias.py --json "$out/truncation.json"
+    ;;
   suite)
     bench --suite --parts parity,compile,forward,gradient --steps 2000 \
       --json "$out/gpu_suite.json" --markdown "$out/gpu_suite.md"

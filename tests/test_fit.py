@@ -197,7 +197,11 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
     )
     np.testing.assert_array_equal(resumed.values, whole.values)
     np.testing.assert_array_equal(resumed.losses, whole.losses)
-    assert resumed.history == whole.history and resumed.iterations == 3
+    untimed = lambda h: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in h]
+    assert untimed(resumed.history) == untimed(whole.history)
+    assert resumed.iterations == 3
+    elapsed = [r["elapsed_s"] for r in resumed.history]
+    assert elapsed == sorted(elapsed) and elapsed[-1] > states[0]["elapsed_s"]
     assert (
         resumed.config_steps == 2 * 2 * problem.n_steps
     )  # two iterations computed here
@@ -212,3 +216,154 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
         run._read_checkpoint(str(path), other, print)
     path.write_bytes(path.read_bytes()[:-40])
     assert run._read_checkpoint(str(path), spec, print) is None and not path.exists()
+
+
+def _frozen_problem(tmp_path, losses_of):
+    """The tiny problem with its compiled step replaced by ``losses_of(iteration) -> (S,)``: the
+    fit loop's bookkeeping without a simulation."""
+    import jax.numpy as jnp
+
+    from bioimp.fit import run
+
+    problem = run.problem_of(fit_spec.load(_write(tmp_path, TINY)))
+    calls = []
+
+    def step(z):
+        per_start = jnp.asarray(losses_of(len(calls)), z.dtype)
+        calls.append(1)
+        grad = jnp.where(jnp.isfinite(per_start)[:, None], jnp.ones_like(z), jnp.nan)
+        m = {
+            k: jnp.zeros(len(z))
+            for k in ("rmse", "effort", "max_abs_error", "saturation")
+        }
+        values = bounds.to_values(problem.fit_params, z)
+        return (jnp.sum(per_start), (per_start, m, values)), grad
+
+    problem.__dict__["step"] = step  # the cached compiled step, replaced
+    return problem
+
+
+def test_a_loss_not_finite_at_the_start_for_every_start_is_a_named_error(tmp_path):
+    from bioimp.fit import optimize
+
+    problem = _frozen_problem(tmp_path, lambda it: [np.nan, np.inf])
+    init = np.array([[5.0, 0.3, 1.2], [6.0, 0.4, 1.0]])
+    with pytest.raises(BioimpError, match="not finite at the start for every start"):
+        optimize.fit(problem, init, iterations=3)
+
+
+def test_a_start_that_goes_non_finite_is_frozen_and_never_updated(tmp_path):
+    from bioimp.fit import optimize
+
+    problem = _frozen_problem(
+        tmp_path, lambda it: [1.0 / (it + 1), np.nan if it >= 1 else 0.5]
+    )
+    init = np.array([[5.0, 0.3, 1.2], [6.0, 0.4, 1.0]])
+    result = optimize.fit(problem, init, iterations=4)
+    assert result.frozen == {1: 1}
+    rows = [r for r in result.history if r["start"] == 1]
+    assert [r["frozen"] for r in rows] == [False, True, True, True]
+    # its best values are those of iteration 0, and it was not moved after it froze
+    np.testing.assert_allclose(result.values[1], init[1], rtol=1e-6)
+    assert {r["alpha.S0"] for r in rows[1:]} == {rows[1]["alpha.S0"]}
+    assert result.losses[1] == 0.5 and result.best == 0
+
+
+@pytest.fixture(scope="module")
+def tiny_gradients(tmp_path_factory):
+    """The tiny problem over 60 steps: its z, and the reverse-mode gradient and losses."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from bioimp.fit import run
+
+    spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), TINY))
+    problem = dataclasses.replace(run.problem_of(spec), n_steps=60)
+    z = jnp.asarray(
+        bounds.to_z(problem.fit_params, fit_spec.initial_values(spec)), jnp.float32
+    )
+    (_, (per_start, _, _)), grad = problem.step(z)
+    return problem, z, np.asarray(per_start), np.asarray(grad)
+
+
+def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
+    """`gradient = "forward"` (one jvp per parameter) against reverse mode, float32: the same
+    losses bitwise, the same gradient to float rounding."""
+    import dataclasses
+
+    problem, z, losses, grad = tiny_gradients
+    forward = dataclasses.replace(problem, gradient="forward")
+    (_, (per_start, _, _)), got = forward.step(z)
+    np.testing.assert_array_equal(np.asarray(per_start), losses)
+    assert np.count_nonzero(grad) > grad.size // 2
+    np.testing.assert_allclose(
+        np.asarray(got), grad, rtol=1e-4, atol=1e-6 * abs(grad).max()
+    )
+
+
+def test_truncated_backpropagation_keeps_the_values_and_cuts_the_gradient(
+    tiny_gradients,
+):
+    """A window of 15 steps (4 windows over 60): the losses are unchanged bitwise; the gradient
+    is finite and another one. (How far it is from the full gradient depends on the window
+    against the horizon: here, 15 of 60 steps, it even points elsewhere; BENCHMARKS.md has the
+    measured cosines.)"""
+    import dataclasses
+
+    problem, z, losses, grad = tiny_gradients
+    cut = dataclasses.replace(problem, truncate_every=15)
+    (_, (per_start, _, _)), got = cut.step(z)
+    got = np.asarray(got)
+    np.testing.assert_array_equal(np.asarray(per_start), losses)
+    assert np.all(np.isfinite(got)) and np.count_nonzero(got) > got.size // 2
+    assert not np.allclose(got, grad, rtol=0.05)
+
+
+@pytest.mark.slow
+def test_the_starts_split_over_two_devices_give_one_devices_fit(tmp_path):
+    """3 starts on 2 simulated CPU devices (padded to 4) against one device: the same losses
+    and fitted values to float32 rounding of the differently partitioned program."""
+    import subprocess
+    import sys
+
+    text = TINY.replace("duration = 0.1", "duration = 0.02").replace(
+        "starts = 2", "starts = 3"
+    )
+    path = _write(tmp_path, text)
+    got = {}
+    for n_dev in (1, 2):
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "")
+            + f" --xla_force_host_platform_device_count={n_dev}"
+        )
+        out = tmp_path / f"dev{n_dev}"
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "bioimp.cli",
+                "fit",
+                str(path),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--no-plots",
+            ],
+            env=env,
+            check=True,
+            capture_output=True,
+        )
+        meta = json.loads((out / "fit.json").read_text())
+        assert meta["environment"]["n_devices"] == n_dev
+        got[n_dev] = pq.read_table(out / "history.parquet")
+    assert got[2].num_rows == got[1].num_rows == 3 * 3
+    for column in ("loss", "alpha.S0", "beta.S0", "pi", "grad.pi"):
+        np.testing.assert_allclose(
+            got[2][column].to_numpy(),
+            got[1][column].to_numpy(),
+            rtol=1e-4,
+            atol=1e-7,
+            err_msg=column,
+        )

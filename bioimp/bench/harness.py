@@ -43,8 +43,9 @@ SUITE_PARTS = (
     "forward-variants",
     "gradient-variants",
     "profile",
+    "fit",
 )
-DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu")
+DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu", "fit")
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
 GRAD_BATCH = 4096
 C_BATCH = 1024
@@ -58,6 +59,13 @@ WARM_RUNS = 3  # timed repeats of a compiled program; rows report their median
 WARM_BUDGET_S = 20.0  # ... fewer where one run is long
 # run as a child process, so each compile-cache row starts from a fresh interpreter
 FIRST_RESULT_MODULE = "bioimp.bench.first_result"
+FIT_TASK = (
+    "pouring"  # the fit rows' problem: fits/pouring.toml's 14 parameters and loss
+)
+FIT_BOUNDS = {"alpha": (1.0, 40.0), "beta": (0.05, 5.0)}
+FIT_EFFORT_WEIGHT = 0.005
+FIT_ITERATIONS = 3  # timed optimiser iterations after the first (compiling) one
+FIT_GRADIENTS = ("reverse", "forward")
 # simulate's arguments that a row fixes itself
 _FIXED = {"model", "reference", "gains", "n_steps", "backend"}
 
@@ -357,6 +365,76 @@ def gradient_row(
     return row
 
 
+def fit_problem(steps: int, gradient: str = "reverse"):
+    """The fit rows' problem: alpha and beta of every joint of the pouring task (log scale in
+    `FIT_BOUNDS`), from the published gains, scored as the quickstart sweep scores.
+
+    Returns:
+      ``(problem, init)``: a `bioimp.fit.Problem` and the published values, (P,).
+    """
+    from bioimp import params as named
+    from bioimp import tasks
+    from bioimp.fit import FitParam, Problem, loss
+
+    task = tasks.get(FIT_TASK)
+    joints = robots.joint_names(task.model())
+    fit_params, init = [], []
+    for field, (lo, hi) in FIT_BOUNDS.items():
+        for i, joint in enumerate(joints):
+            param = named.parse(f"{field}.{joint}", joints, "bench")
+            fit_params.append(FitParam(param, lo, hi, "log"))
+            init.append(float(np.asarray(task.gains[field])[i]))
+    weights = loss.weights({"effort": FIT_EFFORT_WEIGHT})
+    problem = Problem(task, tuple(fit_params), {}, weights, steps, gradient=gradient)
+    return problem, np.asarray(init)
+
+
+def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
+    """The gain fit's throughput, per gradient mode: the compiled step alone (``fit-gradient``:
+    the loss and its gradient through `bioimp.simulate`, the program the fit runs) and the fit's
+    loop (``fit``: that step, the host's bookkeeping and the optax update) over
+    `FIT_ITERATIONS` iterations after the first, both in configuration-steps of gradient per
+    second, ``batch`` starts near the published gains.
+
+    Yields:
+      Two rows per mode.
+    """
+    from bioimp.fit import bounds, make_optimizer
+    from bioimp.fit import fit as run_fit
+
+    for gradient in gradients:
+        problem, published = fit_problem(steps, gradient)
+        rng = np.random.default_rng(0)
+        init = published * np.exp(rng.uniform(-0.5, 0.5, (batch, len(published))))
+        init = np.clip(
+            init, [p.lo for p in problem.fit_params], [p.hi for p in problem.fit_params]
+        )
+        z = jax.numpy.asarray(bounds.to_z(problem.fit_params, init), jax.numpy.float32)
+        _, compile_s, run_s, runs = warm_runs(problem.step, z)
+        options = {"gradient": gradient, "task": FIT_TASK, "parameters": len(published)}
+        yield _row(
+            "mjx", "fit-gradient", batch, steps, run_s, compile_s, options, runs_s=runs
+        )
+        result = run_fit(
+            problem,
+            init,
+            iterations=1 + FIT_ITERATIONS,
+            optimizer=make_optimizer("adam", {"learning_rate": 0.1}),
+        )
+        elapsed = sorted({r["elapsed_s"] for r in result.history})
+        per_iteration = np.diff(elapsed)
+        yield _row(
+            "mjx",
+            "fit",
+            batch,
+            steps,
+            float(np.median(per_iteration)),
+            0.0,
+            options,
+            runs_s=[float(t) for t in per_iteration],
+        )
+
+
 def relative_errors(got: dict, ref: dict) -> dict:
     """Per metric: the largest |got - ref| over the batch over the largest |ref|.
 
@@ -574,6 +652,8 @@ def _suite_rows(
             yield from profile_rows(
                 model, params, grad_batch, profile_steps, profile_dir, **options
             )
+    if "fit" in parts:
+        yield from fit_rows(grad_batch, steps)
     if "cpu" in parts:  # this host's CPUs: MuJoCo C with the controller, naive, engine
         yield simulate_row(model, params, c_batch, steps, "mujoco")
         yield naive_row(model, params, steps)
@@ -600,7 +680,8 @@ def suite(
     (at ``grad_batch``, and the program without checkpoints compiled only), ``cpu`` (the C
     backend, the naive loop and the engine alone at ``c_batch``), ``forward-variants`` and
     ``gradient-variants`` (each of ``variants`` at ``variant_batch`` and ``grad_batch``),
-    ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults).
+    ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults),
+    ``fit`` (the gain fit's gradient and loop at ``grad_batch`` starts, `fit_rows`).
 
     Besides its ``options``, each row records ``XLA_FLAGS`` under ``env`` where it is set: XLA
     settings change the program without being simulate options. The process's JAX gets a

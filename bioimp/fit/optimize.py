@@ -2,7 +2,8 @@
 
 Every start is a configuration of one batched `bioimp.simulate` call: the loss of each start is
 independent of the others, so the gradient of their sum is each start's own gradient, and one
-compiled `jax.value_and_grad` advances all starts in a step. The optimiser is any optax
+compiled gradient advances all starts in a step (reverse or forward mode, `Problem.gradient`),
+the starts split over the local devices as a sweep's chunk is. The optimiser is any optax
 transformation, applied element-wise per start; gradients are clipped per start. A start whose
 loss or gradient goes non-finite is frozen where it was and reported; the run stops early once the
 best loss has not improved for ``patience`` iterations.
@@ -29,6 +30,9 @@ import optax
 from bioimp import adaptation, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
+from bioimp.sim import _devices
+
+GRADIENTS = ("reverse", "forward")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +45,14 @@ class Problem:
     fixed: dict
     weights: dict
     n_steps: int
+    gradient: str = "reverse"
+    truncate_every: int | None = None
+
+    def __post_init__(self):
+        if self.gradient not in GRADIENTS:
+            raise BioimpError(
+                f"gradient: {self.gradient!r} is not one of {', '.join(GRADIENTS)}"
+            )
 
     @property
     def names(self) -> list[str]:
@@ -119,7 +131,8 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
     return opt
 
 
-def _setup(problem: Problem):
+def _per_start_losses(problem: Problem, truncate_every=None):
+    """``z (S, P) -> (losses (S,), (metrics, values))``: one batched `bioimp.simulate` call."""
     task = problem.task
     model = task.model()
     reference = task.reference()
@@ -148,11 +161,42 @@ def _setup(problem: Problem):
             n_steps=problem.n_steps,
             backend="mjx",
             force=wrench,
+            truncate_every=problem.truncate_every,
         ).metrics
-        per_start = loss.of(m, problem.weights, jnp)
-        return jnp.sum(per_start), (per_start, m, values)
+        return loss.of(m, problem.weights, jnp), (m, values)
 
-    return jax.value_and_grad(losses, has_aux=True)
+    return losses
+
+
+def _setup(problem: Problem):
+    """``z -> ((sum, (losses, metrics, values)), grad (S, P))`` by ``problem.gradient``.
+
+    Reverse mode differentiates the summed loss (each start's gradient is its own row, the
+    starts being independent). Forward mode pushes one tangent per parameter, the same one-hot
+    direction for every start, through the loop (`jax.jvp`, vmapped over the P tangents): no
+    reverse pass and no checkpoints, at P times the forward work, which pays where a few starts
+    leave a GPU idle (BENCHMARKS.md). Both give the same gradient to float rounding (tests).
+    """
+    losses = _per_start_losses(problem)
+
+    if problem.gradient == "reverse":
+
+        def summed(z):
+            per_start, (m, values) = losses(z)
+            return jnp.sum(per_start), (per_start, m, values)
+
+        return jax.value_and_grad(summed, has_aux=True)
+
+    def forward(z):
+        n_starts, n_params = z.shape
+        basis = jnp.broadcast_to(
+            jnp.eye(n_params, dtype=z.dtype)[:, None, :], (n_params, n_starts, n_params)
+        )
+        push = lambda t: jax.jvp(losses, (z,), (t,), has_aux=True)
+        per_start, d_loss, (m, values) = jax.vmap(push, out_axes=(None, 0, None))(basis)
+        return (jnp.sum(per_start), (per_start, m, values)), d_loss.T
+
+    return forward
 
 
 def fit(
@@ -203,7 +247,7 @@ def fit(
     frozen: dict[int, int] = {}
     zero_iters = {n: 0 for n in names}
     history = []
-    overall, since, first = np.inf, 0, 0
+    overall, since, first, elapsed0 = np.inf, 0, 0, 0.0
     if resume is not None:
         z = jnp.asarray(resume["z"])
         state = jax.tree_util.tree_map(jnp.asarray, resume["opt_state"])
@@ -214,19 +258,20 @@ def fit(
         frozen, zero_iters = dict(resume["frozen"]), dict(resume["zero_iters"])
         history = list(resume["history"])
         overall, since, first = resume["overall"], resume["since"], resume["iteration"]
+        elapsed0 = resume.get("elapsed_s", 0.0)
     compile_s, t0, stopped = 0.0, time.perf_counter(), False
     it = first - 1
     for it in range(first, iterations):
         t = time.perf_counter()
-        (_, (per_start, metrics, values)), grad = step(z)
+        (_, (per_start, metrics, values)), grad = step(_on_devices(z))
         per_start, grad, values = (
-            np.asarray(per_start),
-            np.asarray(grad),
-            np.asarray(values),
+            np.asarray(per_start)[:n_starts],
+            np.asarray(grad)[:n_starts],
+            np.asarray(values)[:n_starts],
         )
         if it == first:
             compile_s = time.perf_counter() - t
-        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        metrics = {k: np.asarray(v)[:n_starts] for k, v in metrics.items()}
         ok = np.isfinite(per_start) & np.all(np.isfinite(grad), axis=1)
         for s in np.flatnonzero(~ok):
             frozen.setdefault(int(s), it)
@@ -245,6 +290,7 @@ def fit(
             if np.all(grad[running, i] == 0):
                 zero_iters[n] += 1
         norms = np.linalg.norm(grad, axis=1)
+        elapsed = elapsed0 + time.perf_counter() - t0  # the compile included
         for s in range(n_starts):
             history.append(
                 {
@@ -256,6 +302,7 @@ def fit(
                     **{n: float(values[s, i]) for i, n in enumerate(names)},
                     **{f"grad.{n}": float(grad[s, i]) for i, n in enumerate(names)},
                     "grad_norm": float(norms[s]),
+                    "elapsed_s": elapsed,
                 }
             )
         if callback is not None:
@@ -295,6 +342,7 @@ def fit(
                     "history": list(history),
                     "overall": overall,
                     "since": since,
+                    "elapsed_s": elapsed,
                 }
             )
     wall = time.perf_counter() - t0
@@ -315,6 +363,15 @@ def fit(
         wall_s=wall,
         config_steps=n_starts * problem.n_steps * done_here,
     )
+
+
+def _on_devices(z):
+    """The starts padded (with copies of the first) to a multiple of the local devices and
+    split over them; the caller keeps the first ``len(z)`` rows of what comes back."""
+    n = _devices.padded(len(z))
+    if n > len(z):
+        z = jnp.concatenate([z, jnp.broadcast_to(z[:1], (n - len(z),) + z.shape[1:])])
+    return _devices.shard(z)
 
 
 _HISTORY_METRICS = ("rmse", "effort", "max_abs_error", "saturation")

@@ -5,7 +5,8 @@
                          MJX (float32, as fitted) and on the C engine (float64)
     OUT/fitted.toml      the best start's gains as a [fixed] table (the same lines serve a task
                          file's [gains])
-    OUT/history.parquet  one row per iteration and start: loss, metrics, values, gradients
+    OUT/history.parquet  one row per iteration and start: loss, metrics, values, gradients, and
+                         the seconds since the fit began (its compile included)
     OUT/loss.png         loss against iteration, every start
     OUT/before.png, OUT/after.png   the task's reproduction figure with the initial and the
                          fitted gains (the layout of the paper's Figs. 3-5)
@@ -14,8 +15,9 @@
 The directory rules are the sweep's (`bioimp.sweep.store`): a directory is used only if it is new,
 empty, or a fit directory (it has fit.json) and ``overwrite`` is given; only the files above are
 replaced; one writer at a time (the same lock); every file is written atomically. While a fit
-runs, OUT/checkpoint.pkl holds the loop's state after each iteration (with the spec's hash and a
-checksum); rerunning an interrupted fit goes on from it, and gives what an unbroken run gives.
+runs, OUT/checkpoint.pkl holds the loop's state after every ``checkpoint_every`` iterations (the
+spec's key, default 1; with the spec's hash and a checksum; it holds the whole history, so fits of
+thousands of starts save every few iterations); rerunning an interrupted fit goes on from it, and gives what an unbroken run gives.
 The checkpoint is a pickle: resume only from directories you wrote.
 """
 
@@ -59,7 +61,15 @@ def problem_of(spec: FitSpec) -> optimize.Problem:
         n = round(spec.duration * task.control_rate)
     else:
         n = task.n_steps
-    return optimize.Problem(task, spec.parameters, spec.fixed, spec.loss, n)
+    return optimize.Problem(
+        task,
+        spec.parameters,
+        spec.fixed,
+        spec.loss,
+        n,
+        gradient=spec.gradient,
+        truncate_every=spec.truncate_every,
+    )
 
 
 def _check_dir(out_dir: str, overwrite: bool) -> None:
@@ -178,8 +188,9 @@ def _run_locked(
     done = [0 if resume is None else resume["iteration"]]
 
     def save(state):
-        _write_checkpoint(path, spec, state)
-        done[0] = state["iteration"]
+        if state["iteration"] % spec.checkpoint_every == 0:
+            _write_checkpoint(path, spec, state)
+            done[0] = state["iteration"]
 
     try:
         result = optimize.fit(

@@ -7,6 +7,9 @@
     starts = 8                     # starts optimised at once (the first from each init)
     iterations = 100
     init = "runs/quickstart"       # optional: start from a finished sweep's best rows
+    gradient = "reverse"           # or "forward" (`bioimp.fit.optimize`: which is quicker where)
+    truncate_every = 2000          # optional: truncated backpropagation (`bioimp.SimOptions`)
+    checkpoint_every = 1           # save the loop's state every this many iterations (resume)
 
     [fixed]                        # gain overrides, as in a sweep spec
     a = 0.05
@@ -51,6 +54,9 @@ TOP_KEYS = {
     "starts",
     "iterations",
     "init",
+    "gradient",
+    "truncate_every",
+    "checkpoint_every",
     "fixed",
     "parameters",
     "loss",
@@ -79,6 +85,11 @@ class FitSpec:
     parameters: tuple  # of `bioimp.fit.FitParam`
     loss: dict
     optimizer: dict
+    gradient: str = "reverse"
+    truncate_every: int | None = None
+    checkpoint_every: int = dataclasses.field(
+        default=1, compare=False
+    )  # not in the hash
     source: str = ""
     text: str = ""
     inputs: dict = dataclasses.field(default_factory=dict)
@@ -105,6 +116,8 @@ class FitSpec:
             ],
             "loss": self.loss,
             "optimizer": self.optimizer,
+            "gradient": self.gradient,
+            "truncate_every": self.truncate_every,
         }
 
     def hash(self) -> str:
@@ -141,6 +154,19 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
             raise BioimpError(
                 f"init: {init} is not a sweep output directory (it has no sweep.json)"
             )
+    from bioimp.fit import optimize
+
+    gradient = fields.string(raw, "gradient", "reverse", optimize.GRADIENTS)
+    truncate_every = raw.get("truncate_every")
+    if truncate_every is not None:
+        truncate_every = fields.number(truncate_every, "truncate_every", integer=True)
+        if truncate_every < 1:
+            raise BioimpError(f"truncate_every: must be >= 1, got {truncate_every}")
+    checkpoint_every = fields.number(
+        raw.get("checkpoint_every", 1), "checkpoint_every", integer=True
+    )
+    if checkpoint_every < 1:
+        raise BioimpError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
     fixed, _ = fields.fixed_gains(raw, task, joint_names)
 
     table = fields.table(raw, "parameters", '"alpha.S0" = { bounds = [1, 20] }')
@@ -169,8 +195,6 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         )
         if optimizer["patience"] < 1:
             raise BioimpError("optimizer.patience: must be >= 1")
-    from bioimp.fit import optimize
-
     optimize.make_optimizer(**_optimizer_args(optimizer))  # refuse a bad one now
     return FitSpec(
         name=fields.run_name(raw, source, "fit"),
@@ -184,6 +208,9 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         parameters=fit_params,
         loss=weights,
         optimizer=optimizer,
+        gradient=gradient,
+        truncate_every=truncate_every,
+        checkpoint_every=checkpoint_every,
         source=os.path.abspath(source) if source else "",
         inputs=inputs,
         loaded_task=task,

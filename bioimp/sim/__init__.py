@@ -146,6 +146,7 @@ def simulate(
     unroll: int = 1,
     static_indexing: str = "auto",
     damping_solve: str = "unrolled",
+    truncate_every: int | None = None,
     nthread: int = 0,
 ) -> SimResult:
     """Run the closed loop for one configuration or a batch of them.
@@ -176,6 +177,8 @@ def simulate(
       unroll: MJX: loop steps per compiled iteration (`jax.lax.scan` unroll).
       static_indexing: MJX: ``"auto"``, ``"slices"`` or ``"gathers"`` (see `SimOptions`).
       damping_solve: MJX: ``"unrolled"`` or ``"mjx"`` (see `SimOptions`).
+      truncate_every: MJX: truncated backpropagation, the loop state's gradient cut every this
+        many steps (see `SimOptions`); no effect on the values.
       nthread: C backend threads (0: all CPUs).
 
     Returns:
@@ -216,6 +219,7 @@ def simulate(
         unroll=unroll,
         static_indexing=static_indexing,
         damping_solve=damping_solve,
+        truncate_every=truncate_every,
     )
     wrench = external_force(force, opts.n_steps)
     batch_shape = gains.batch_shape

@@ -46,6 +46,15 @@ class SimOptions:
         is the CPU). The same values either way.
       damping_solve: MJX only: Euler's implicit-damping solve ``"unrolled"`` here for small arms
         (`bioimp.sim._linalg`) or MJX's own (``"mjx"``). The same values to rounding.
+      truncate_every: MJX only: truncated backpropagation through time. Every this many steps
+        the loop state (the arm's position and velocity, the law's K and u) passes through
+        `jax.lax.stop_gradient`, so a gain's derivative only follows its effect on the state
+        over the last ``truncate_every`` steps or fewer; the metrics still sum every step. None
+        (default) differentiates the whole run. The values are unchanged; the gradient is
+        biased: it leaves out how a gain's earlier effect on K, u and the arm's state carries
+        on beyond the window (measured in BENCHMARKS.md against the full gradient). It bounds
+        how far sensitivities compound over long horizons; it saves no compute or memory
+        (reverse mode still runs every step).
     """
 
     n_steps: int
@@ -59,6 +68,7 @@ class SimOptions:
     unroll: int = 1
     static_indexing: str = "auto"
     damping_solve: str = "unrolled"
+    truncate_every: int | None = None
 
     def __post_init__(self):
         if int(self.unroll) != self.unroll or self.unroll < 1:
@@ -106,6 +116,13 @@ class SimOptions:
             raise BioimpError(
                 f"damping_solve: {self.damping_solve!r} is not one of "
                 f"{', '.join(DAMPING_SOLVES)}"
+            )
+        every = self.truncate_every
+        if every is not None and (
+            isinstance(every, bool) or not isinstance(every, int) or every < 1
+        ):
+            raise BioimpError(
+                f"truncate_every: must be None or a positive integer, got {every!r}"
             )
         if not self.max_qvel > 0:
             raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")

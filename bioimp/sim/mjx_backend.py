@@ -175,6 +175,8 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
             if force_weights is None
             else jnp.asarray(force_weights, dtype)
         )
+    if opts.truncate_every is not None:
+        xs["k"] = jnp.arange(opts.n_steps, dtype=jnp.int32)
     d0 = plant.d0
     # The scan carries only the state the next step needs, not MJX's whole Data: the position,
     # velocity, time, and the solver's warm start where a constraint solver runs. Everything else
@@ -192,6 +194,13 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
     def step(carry, x):
         physics, ref_state, adapt, acc = carry
         x = x or {}
+        if (
+            "k" in x
+        ):  # truncated backpropagation: the state's gradient stops at a window start
+            cut = (x["k"] % opts.truncate_every == 0) & (x["k"] > 0)
+            physics, adapt = jax.tree_util.tree_map(
+                lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), (physics, adapt)
+            )
         d = d0.replace(qpos=physics.qpos, qvel=physics.qvel, time=physics.time)
         if plant.has_constraints:
             d = d.replace(qacc_warmstart=physics.warmstart)

@@ -11,6 +11,7 @@ import pyarrow as pa
 
 from bioimp import metrics as loop_metrics
 from bioimp import params, sim
+from bioimp.sim import _devices
 from bioimp.sweep import plan as planning
 
 SCALAR_METRICS = (
@@ -18,25 +19,12 @@ SCALAR_METRICS = (
 )  # a column each
 
 
-def _shard(tree):
-    """Put the configuration axis of every leaf across all local devices (no-op with one)."""
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = jax.local_devices()
-    if len(devices) == 1:
-        return tree
-    mesh = Mesh(np.array(devices), ("config",))
-    sharding = NamedSharding(mesh, PartitionSpec("config"))
-    return jax.tree_util.tree_map(lambda a: jax.device_put(a, sharding), tree)
-
-
 def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
     """Simulate ``chunk`` and return its rows (real configurations only)."""
     pad = plan.backend == "mjx"
     ids, gains, goal, tau, weights = planning.chunk_inputs(plan, chunk, pad=pad)
     if plan.backend == "mjx":
-        gains, goal, tau, weights = _shard((gains, goal, tau, weights))
+        gains, goal, tau, weights = _devices.shard((gains, goal, tau, weights))
     result = sim.simulate(
         plan.model,
         plan.reference,

@@ -136,10 +136,9 @@ def make(
     chunk = chunk_size or spec.chunk_size or default_chunk_size(backend, n_configs)
     chunk = min(int(chunk), n_configs)  # a padded MJX chunk never outgrows the design
     if backend == "mjx":  # a multiple of the devices the chunk is sharded over
-        import jax
+        from bioimp.sim import _devices
 
-        n_dev = jax.local_device_count()
-        chunk = -(-chunk // n_dev) * n_dev
+        chunk = _devices.padded(chunk)
     n = len(robots.joint_names(model))
     base_gains = spec.base_gains
     if base_gains is None or spec.loaded_task is None:
