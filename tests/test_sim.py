@@ -677,7 +677,9 @@ def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
 def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
     """jax.grad w.r.t. every gain field, projected on a random direction, against a central
     difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and
-    the law's every term has an effect; the relative error is held to 1e-5."""
+    the law's every term has an effect; the relative error is held to 1e-5. Along the first
+    direction the float32 gradient (the precision fits run at) is held to 1e-2 of the float64
+    difference."""
     with jax.enable_x64(True):
         model = bioimp.robots.load(
             "baxter_left"
@@ -736,3 +738,31 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
         # exp(-|eps|) = 1, i.e. to zero, whatever it was
         assert float(jnp.abs(grad.u_init).max()) == 0.0
     np.testing.assert_allclose(along, fd, rtol=1e-5)
+    if (
+        seed == 0
+    ):  # float32, as fits run: its autodiff against the float64 central difference
+        base32, direction32 = (
+            jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), t)
+            for t in (base, direction)
+        )
+        model32 = bioimp.robots.load("baxter_left")  # a fresh model: a float32 plant
+        params32 = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float32), reach_dmp
+        )
+
+        def loss32(g):
+            m = bioimp.simulate(
+                model32, params32, g, n_steps=300, backend="mjx"
+            ).metrics
+            return m["rmse"] + 1e-3 * m["effort"]
+
+        grad32 = jax.grad(loss32)(base32)
+        along32 = sum(
+            float(jnp.sum(gv * dv))
+            for gv, dv in zip(
+                jax.tree_util.tree_leaves(grad32),
+                jax.tree_util.tree_leaves(direction32),
+                strict=True,
+            )
+        )
+        np.testing.assert_allclose(along32, fd, rtol=1e-2)
