@@ -11,7 +11,14 @@ A parameter name is one of::
     task.goal_offset, task.goal_offset.E1 rad added to every joint's (one joint's) DMP goal
     task.tau                              the DMP's temporal constant (Eq. 3), s
     task.force_scale                      a factor on the task's external force
-    task.payload_mass                     kg held at the end effector
+    task.payload_mass                     kg held at the end effector (its weight, a wrench)
+    model.mass_scale, model.mass_scale.<body>   the simulated arm's plant (the controller keeps
+    model.damping, model.damping.<joint>        compensating with the nominal model,
+    model.armature, model.armature.<joint>      `bioimp.sim.plant_params`): a factor on every
+    model.friction, model.friction.<joint>      body's (one body's) mass and inertia; joint
+    model.payload_mass                          damping N m s/rad, armature kg m^2, smooth
+                                                Coulomb friction N m; kg added at the end
+                                                effector's body (mass and inertia)
 
 This module owns the grammar (`parse`), each parameter's valid values (`Param.bound`) and natural
 scale (log for positive gains), and how a batch of values becomes the effective gain fields of a
@@ -34,6 +41,16 @@ JOINT_GAINS = adaptation.JOINT_FIELDS
 GAINS = SCALAR_GAINS + JOINT_GAINS
 CONDITIONS = ("goal_offset", "tau", "force_scale", "payload_mass")
 # What a task condition's values may be: tau > 0 (Eq. 3), a mass >= 0 kg.
+# The plant's parameters (`bioimp.sim.plant_params`): what each is and may be.
+MODEL_FIELDS = ("mass_scale", "damping", "armature", "friction", "payload_mass")
+MODEL_BOUNDS = {
+    "mass_scale": adaptation.Bound(0.0, lo_open=True),
+    "damping": adaptation.Bound(0.0),
+    "armature": adaptation.Bound(0.0),
+    "friction": adaptation.Bound(0.0),
+    "payload_mass": adaptation.Bound(0.0),
+}
+MODEL_PER_JOINT = ("damping", "armature", "friction")
 CONDITION_BOUNDS = {
     "goal_offset": adaptation.Bound(),
     "tau": adaptation.Bound(0.0, lo_open=True),
@@ -51,9 +68,10 @@ class Param:
 
     Attributes:
       name: as written, e.g. ``"beta.W2"``.
-      kind: ``"gain"`` or ``"condition"``.
-      target: the gain field or the task condition.
-      joint: a joint name, or None for all joints (or a scalar).
+      kind: ``"gain"``, ``"condition"`` or ``"model"`` (the plant).
+      target: the gain field, the task condition or the plant parameter.
+      joint: a joint name (a body name for ``model.mass_scale.<body>``), or None for all
+        joints or bodies (or a scalar).
       factor: True for ``<gain>.scale``.
     """
 
@@ -68,12 +86,16 @@ class Param:
         """The values this parameter may take."""
         if self.kind == "condition":
             return CONDITION_BOUNDS[self.target]
+        if self.kind == "model":
+            return MODEL_BOUNDS[self.target]
         return FACTOR_BOUND if self.factor else adaptation.BOUNDS[self.target]
 
     @property
     def natural_scale(self) -> str:
         """``"log"`` for factors and positive gains, else ``"linear"``."""
         if self.kind == "gain" and (self.factor or self.target in LOG_SCALE):
+            return "log"
+        if self.kind == "model" and self.target == "mass_scale":
             return "log"
         return "linear"
 
@@ -86,12 +108,15 @@ class Param:
                 )
 
 
-def parse(name: str, joint_names, where: str | None = None) -> Param:
-    """The `Param` of a name; ``where`` (default ``name``) starts every error message."""
+def parse(name: str, joint_names, where: str | None = None, body_names=()) -> Param:
+    """The `Param` of a name; ``where`` (default ``name``) starts every error message;
+    ``body_names`` are the robot's bodies (for ``model.mass_scale.<body>``)."""
     where = where or name
     if not isinstance(name, str) or not name:
         raise BioimpError(f"{where}: a parameter name must be a non-empty string")
     parts = name.split(".")
+    if parts[0] == "model":
+        return _model_param(name, parts, joint_names, body_names, where)
     if parts[0] == "task":
         if len(parts) < 2 or parts[1] not in CONDITIONS:
             raise BioimpError(
@@ -109,8 +134,8 @@ def parse(name: str, joint_names, where: str | None = None) -> Param:
     target = parts[0]
     if target not in GAINS:
         raise BioimpError(
-            f"{where}: {target!r} is not a gain; one of {', '.join(GAINS)} or "
-            "task.<condition>"
+            f"{where}: {target!r} is not a gain; one of {', '.join(GAINS)}, "
+            "task.<condition> or model.<plant parameter>"
         )
     if len(parts) == 1:
         return Param(name, "gain", target)
@@ -123,6 +148,74 @@ def parse(name: str, joint_names, where: str | None = None) -> Param:
             f"{where}: {target} is a scalar gain; only {target}.scale can qualify it"
         )
     return Param(name, "gain", target, _joint(parts[1], joint_names, where))
+
+
+def _model_param(name, parts, joint_names, body_names, where) -> Param:
+    if len(parts) < 2 or parts[1] not in MODEL_FIELDS:
+        raise BioimpError(
+            f"{where}: unknown plant parameter; one of "
+            + ", ".join(f"model.{f}" for f in MODEL_FIELDS)
+        )
+    field = parts[1]
+    if len(parts) == 2:
+        return Param(name, "model", field)
+    if len(parts) > 3 or field == "payload_mass":
+        raise BioimpError(
+            f"{where}: model.{field} takes "
+            + (
+                "no qualifier"
+                if field == "payload_mass"
+                else "one joint (model.damping.W2) or body (model.mass_scale.left_hand)"
+            )
+        )
+    if field == "mass_scale":
+        bodies = [b for b in body_names[1:]]  # the world has no mass
+        if parts[2] not in bodies:
+            raise BioimpError(
+                f"{where}: unknown body {parts[2]!r}; the robot's bodies are "
+                f"{', '.join(bodies)}"
+            )
+        return Param(name, "model", field, parts[2])
+    return Param(name, "model", field, _joint(parts[2], joint_names, where))
+
+
+def plant_inputs(params, values: dict, joint_names, body_names, defaults) -> dict:
+    """Keyword arguments of `bioimp.sim.plant_params` for a batch of configurations.
+
+    Args:
+      params: the `Param` s varied; only ``model`` ones are used.
+      values: param name -> (c,) values.
+      joint_names, body_names: the robot's joints and bodies, in order.
+      defaults: the nominal model's per-joint ``damping`` and ``armature`` (n,) arrays.
+
+    Returns:
+      {} when no plant parameter is varied, else ``mass_scale`` (c, nbody), ``damping``,
+      ``armature``, ``friction`` (c, n) and ``payload_mass`` (c,), each only where varied.
+    """
+    plant = [p for p in params if p.kind == "model"]
+    if not plant:
+        return {}
+    c = len(values[plant[0].name])
+    n, nbody = len(joint_names), len(body_names)
+    out = {}
+    for p in plant:
+        v = np.asarray(values[p.name], float)
+        if p.target == "payload_mass":
+            out["payload_mass"] = v
+        elif p.target == "mass_scale":
+            scale = out.setdefault("mass_scale", np.ones((c, nbody)))
+            if p.joint is None:
+                scale *= v[:, None]
+            else:
+                scale[:, list(body_names).index(p.joint)] *= v
+        else:
+            base = defaults.get(p.target, np.zeros(n))
+            field = out.setdefault(p.target, np.tile(np.asarray(base, float), (c, 1)))
+            if p.joint is None:
+                field[:] = v[:, None]
+            else:
+                field[:, list(joint_names).index(p.joint)] = v
+    return out
 
 
 def _joint(joint: str, joint_names, where: str) -> str:

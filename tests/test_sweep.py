@@ -174,7 +174,7 @@ def test_chunk_inputs_apply_each_axis_kind(tmp_path):
         "'task.tau' = { values = [1.0, 1.5] }\n'task.payload_mass' = { values = [2.0] }",
     )
     p = plan.make(s, backend="mujoco")
-    ids, g, goal, tau, w = plan.chunk_inputs(p, p.chunks()[0], pad=False)
+    ids, g, goal, tau, w, _ = plan.chunk_inputs(p, p.chunks()[0], pad=False)
     assert len(ids) == 4 and g.batch_shape == (4,)
     paper = adaptation.PAPER_GAINS["handover"]
     np.testing.assert_allclose(

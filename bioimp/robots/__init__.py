@@ -131,6 +131,14 @@ def joint_names(model: mujoco.MjModel) -> list[str]:
     return names
 
 
+def body_names(model: mujoco.MjModel) -> list[str]:
+    """The model's bodies in order, the world (body 0) first."""
+    return [
+        mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}"
+        for i in range(model.nbody)
+    ]
+
+
 def end_effector_site(model: mujoco.MjModel) -> int | None:
     """The id of the site named ``end_effector``, else of the last site, else None."""
     i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, END_EFFECTOR_SITE)

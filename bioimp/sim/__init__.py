@@ -27,7 +27,7 @@ import numpy as np
 
 from bioimp import adaptation, dmp
 from bioimp.errors import BioimpError
-from bioimp.sim import mjx_backend, mujoco_backend
+from bioimp.sim import _plant, mjx_backend, mujoco_backend
 from bioimp.sim._control import TRACE_FIELDS
 from bioimp.sim._inputs import (
     check_dmp_reference,
@@ -43,18 +43,22 @@ from bioimp.sim._options import (
     JOINT_LIMITS,
     SimOptions,
 )
+from bioimp.sim._plant import FRICTION_VELOCITY, PlantParams, plant_params
 
 BACKENDS = ("mjx", "mujoco")
 __all__ = [
     "BACKENDS",
     "COMPENSATIONS",
+    "FRICTION_VELOCITY",
     "JOINT_LIMITS",
+    "PlantParams",
     "TRACE_FIELDS",
     "SimOptions",
     "SimResult",
     "default_backend",
     "device_name",
     "physics_model",
+    "plant_params",
     "simulate",
 ]
 
@@ -147,6 +151,7 @@ def simulate(
     static_indexing: str = "auto",
     damping_solve: str = "unrolled",
     truncate_every: int | None = None,
+    plant: PlantParams | None = None,
     nthread: int = 0,
 ) -> SimResult:
     """Run the closed loop for one configuration or a batch of them.
@@ -179,6 +184,10 @@ def simulate(
       damping_solve: MJX: ``"unrolled"`` or ``"mjx"`` (see `SimOptions`).
       truncate_every: MJX: truncated backpropagation, the loop state's gradient cut every this
         many steps (see `SimOptions`); no effect on the values.
+      plant: None (the simulated arm is ``model``, which the controller compensates exactly), or
+        the simulated arm's parameters, `PlantParams` with the gains' batch shape
+        (`plant_params` builds them): the physics runs with them while the compensation stays
+        ``model``'s at the measured state (`bioimp.sim._plant`).
       nthread: C backend threads (0: all CPUs).
 
     Returns:
@@ -227,10 +236,14 @@ def simulate(
         force_weights, None if wrench is None else wrench.shape[1], batch_shape
     )
     ref, ref_batched = _with_conditions(ref, goal, tau, batch_shape, n)
+    if plant is not None:
+        _plant.check(plant, model, batch_shape)
     if backend == "mjx":
-        return _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt)
+        return _simulate_mjx(
+            model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
+        )
     return _simulate_mujoco(
-        model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread
+        model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread, plant
     )
 
 
@@ -271,8 +284,8 @@ def _dmp_batch_axes():
     return dmp.DMPParams(**{**axes, "goal": 0, "tau": 0})
 
 
-def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
-    plant, compiled = _plant_and_cache(model, opts.joint_limits)
+def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, plant):
+    mjx_plant, compiled = _plant_and_cache(model, opts.joint_limits)
     batch_ndim = len(gains.batch_shape)
     per_config_mix = weights is not None and weights.ndim > 1
     key = (
@@ -283,15 +296,17 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
         None if wrench is None else wrench.shape[1],
         weights is None,
         per_config_mix,
+        plant is None,
     )
     if key not in compiled:
         compiled[key] = jax.jit(
             mjx_backend.batched(
-                plant,
+                mjx_plant,
                 opts,
                 batch_ndim,
                 _dmp_batch_axes() if ref_batched else None,
                 0 if per_config_mix else None,
+                None if plant is None else 0,
             )
         )
     dtype = gains.alpha.dtype
@@ -299,7 +314,9 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt):
         ref = tuple(jax.numpy.asarray(a, dtype) for a in ref)
     force = None if wrench is None else jax.numpy.asarray(wrench, dtype)
     weights = None if weights is None else jax.numpy.asarray(weights, dtype)
-    metrics, traces = compiled[key](gains, ref, force, weights)
+    if plant is not None:
+        plant = jax.tree_util.tree_map(lambda a: jax.numpy.asarray(a, dtype), plant)
+    metrics, traces = compiled[key](gains, ref, force, weights, plant)
     return SimResult(metrics, traces, "mjx", mjx_backend.device_name(), dt)
 
 
@@ -320,7 +337,7 @@ def _dmp_reference_f64(ref, ref_batched, opts, dt):
 
 
 def _simulate_mujoco(
-    model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread
+    model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread, plant
 ):
     batch_shape = gains.batch_shape
     if isinstance(ref, dmp.DMPParams):
@@ -330,8 +347,15 @@ def _simulate_mujoco(
     )
     if weights is not None and weights.ndim > 1:
         weights = weights.reshape(-1, weights.shape[-1])
+    if plant is not None:
+        plant = jax.tree_util.tree_map(
+            lambda a: np.asarray(a, np.float64).reshape(
+                (-1,) + np.shape(a)[len(batch_shape) :]
+            ),
+            plant,
+        )
     metrics, traces = mujoco_backend.rollout(
-        model, opts, flat, ref[0], ref[1], wrench, weights, nthread=nthread
+        model, opts, flat, ref[0], ref[1], wrench, weights, nthread=nthread, plant=plant
     )
     unflat = lambda a: a.reshape(batch_shape + a.shape[1:])
     metrics = {k: unflat(v) for k, v in metrics.items()}

@@ -30,6 +30,7 @@ from bioimp.sim import _linalg, _mjx_static_index
 from bioimp.sim._control import account, command, wrench_at_site
 from bioimp.sim._model import joint_range, physics_model
 from bioimp.sim._options import SimOptions
+from bioimp.sim._plant import FRICTION_VELOCITY
 from bioimp.sim._remat import checkpointed_scan
 
 MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
@@ -41,7 +42,36 @@ def _gravity_torque(mx, d):
     return mjx.rne(mx, still).qfrc_bias
 
 
-def _physics_step(plant, d, ctrl, xfrc, damping_solve="unrolled"):
+def _nominal_compensation(mx, d, compensation: str):
+    """The compensation of the nominal model ``mx`` at the measured state of ``d`` (whose
+    derived fields are the plant's): its kinematics and centres of mass, then the bias force
+    (or gravity alone)."""
+    if compensation == "none":
+        return jnp.zeros_like(d.qfrc_bias)
+    nominal = mjx.com_pos(mx, mjx.kinematics(mx, d))
+    if compensation == "gravity":
+        return _gravity_torque(mx, nominal)
+    return mjx.rne(mx, mjx.com_vel(mx, nominal)).qfrc_bias
+
+
+def plant_model(plant: Plant, params):
+    """The device model of the simulated arm (`bioimp.sim._plant.PlantParams`, unbatched), and
+    its copy for `_physics_step`'s damped advance."""
+    dtype = plant.mx.body_mass.dtype
+    mx = plant.mx.replace(
+        body_mass=jnp.asarray(params.body_mass, dtype),
+        body_inertia=jnp.asarray(params.body_inertia, dtype),
+        body_ipos=jnp.asarray(params.body_ipos, dtype),
+        dof_damping=jnp.asarray(params.dof_damping, dtype),
+        dof_armature=jnp.asarray(params.dof_armature, dtype),
+    )
+    advance = None if plant.mx_advance is None else mx.replace(opt=plant.mx_advance.opt)
+    return mx, advance
+
+
+def _physics_step(
+    plant, mx, mx_advance, d, ctrl, xfrc, qfrc=None, damping_solve="unrolled"
+):
     """Actuation, acceleration, constraint solve where there are rows, Euler (`mjx.euler`).
 
     Where the model has joint damping, Euler integrates it implicitly: MuJoCo solves
@@ -51,19 +81,22 @@ def _physics_step(plant, d, ctrl, xfrc, damping_solve="unrolled"):
     with it. As in MuJoCo (and `mjx.euler`), ``qacc`` and the solver's next warm start stay the
     undamped (constrained) acceleration. Without constraints
     nothing else reads ``qacc_smooth``, so its solve and the factorisation of M are dead code that
-    XLA removes. Results equal `mjx.euler`'s up to float rounding (tests).
+    XLA removes. Results equal `mjx.euler`'s up to float rounding (tests). ``mx`` and
+    ``mx_advance`` are the plant's (the nominal model's unless the plant differs); ``qfrc`` an
+    applied joint force (the plant's friction) or None.
     """
-    mx = plant.mx
     d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    if qfrc is not None:
+        d = d.replace(qfrc_applied=qfrc)
     d = mjx.fwd_actuation(mx, d)
     d = mjx.fwd_acceleration(mx, d)
     d = mjx.solve(mx, d) if plant.has_constraints else d.replace(qacc=d.qacc_smooth)
-    if plant.mx_advance is None or damping_solve == "mjx":
+    if mx_advance is None or damping_solve == "mjx":
         return mjx.euler(mx, d)
     h = mx.opt.timestep
     m_damped = mjx.full_m(mx, d) + jnp.diag(h * mx.dof_damping)
     qfrc = d.qfrc_smooth + d.qfrc_constraint if plant.has_constraints else d.qfrc_smooth
-    out = mjx.euler(plant.mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc)))
+    out = mjx.euler(mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc)))
     return out.replace(qacc=d.qacc, qacc_warmstart=d.qacc)
 
 
@@ -119,7 +152,13 @@ class Plant:
 
 
 def rollout(
-    plant: Plant, opts: SimOptions, gains, reference, force=None, force_weights=None
+    plant: Plant,
+    opts: SimOptions,
+    gains,
+    reference,
+    force=None,
+    force_weights=None,
+    plant_params=None,
 ):
     """One closed-loop run from rest at the reference's start. Pure; vmap it over ``gains``.
 
@@ -138,6 +177,9 @@ def rollout(
         (n_steps, n) arrays.
       force: None or (n_steps, K, 6) world-frame wrench profiles at the end-effector site.
       force_weights: None (each profile at weight 1) or (K,) weights of the profiles' mix.
+      plant_params: None (the plant is the nominal model), or the simulated arm's
+        `bioimp.sim._plant.PlantParams`: the physics steps with them, the compensation stays the
+        nominal model's at the measured state, and their friction acts at the joints.
 
     Returns:
       ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
@@ -147,11 +189,17 @@ def rollout(
         jax.default_matmul_precision(MATMUL_PRECISION),
         _mjx_static_index.patched(opts.static_indexing),
     ):
-        return _rollout(plant, opts, gains, reference, force, force_weights)
+        return _rollout(
+            plant, opts, gains, reference, force, force_weights, plant_params
+        )
 
 
-def _rollout(plant, opts, gains, reference, force, force_weights):
+def _rollout(plant, opts, gains, reference, force, force_weights, plant_params):
     mx, limits = plant.mx, jnp.asarray(plant.limits, gains.alpha.dtype)
+    if plant_params is None:
+        mx_plant, mx_advance = mx, plant.mx_advance
+    else:
+        mx_plant, mx_advance = plant_model(plant, plant_params)
     q_range = jnp.asarray(plant.q_range, gains.alpha.dtype)
     use_dmp = isinstance(reference, dmp.DMPParams)
     dtype = gains.alpha.dtype
@@ -204,7 +252,7 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
         d = d0.replace(qpos=physics.qpos, qvel=physics.qvel, time=physics.time)
         if plant.has_constraints:
             d = d.replace(qacc_warmstart=physics.warmstart)
-        d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
+        d = mjx.fwd_velocity(mx_plant, mjx.fwd_position(mx_plant, d))
         if use_dmp:
             x_r, x_r_dot = ref_state.x, dmp.velocity(reference, ref_state)
             ref_state = dmp.step(
@@ -212,7 +260,13 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
             )
         else:
             x_r, x_r_dot = x["x_r"], x["x_r_dot"]
-        if opts.compensation == "bias":
+        qfrc = None
+        if plant_params is not None:  # the controller knows only the nominal model
+            comp = _nominal_compensation(mx, d, opts.compensation)
+            qfrc = -jnp.asarray(plant_params.friction, d.qvel.dtype) * jnp.tanh(
+                d.qvel / FRICTION_VELOCITY
+            )
+        elif opts.compensation == "bias":
             comp = d.qfrc_bias
         elif opts.compensation == "gravity":
             comp = _gravity_torque(mx, d)
@@ -227,7 +281,14 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
             )
             xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(
-            plant, d, cmd.tau.astype(d.ctrl.dtype), xfrc, opts.damping_solve
+            plant,
+            mx_plant,
+            mx_advance,
+            d,
+            cmd.tau.astype(d.ctrl.dtype),
+            xfrc,
+            qfrc,
+            opts.damping_solve,
         )
         physics = _PhysicsState.of(d, plant.has_constraints)
         acc, record = account(
@@ -281,19 +342,26 @@ def _rollout(plant, opts, gains, reference, force, force_weights):
 
 
 def batched(
-    plant: Plant, opts: SimOptions, batch_ndim: int, reference_axes, weights_axis
+    plant: Plant,
+    opts: SimOptions,
+    batch_ndim: int,
+    reference_axes,
+    weights_axis,
+    plant_axis=None,
 ):
     """`rollout` vmapped over ``batch_ndim`` leading axes of the gains.
 
     ``reference_axes`` is None (one reference for the batch) or a `bioimp.dmp.DMPParams` of 0/None
     saying which of its leaves (goal, tau) carry the batch axes too; ``weights_axis`` is 0 when each
-    configuration has its own force mix, else None. The force profiles are always shared.
+    configuration has its own force mix, else None; ``plant_axis`` is 0 when each configuration
+    has its own plant (`PlantParams`, vmapped inputs of the one program), else None. The force
+    profiles are always shared.
     """
-    fn = lambda gains, reference, force, weights: rollout(
-        plant, opts, gains, reference, force, weights
+    fn = lambda gains, reference, force, weights, plant_params: rollout(
+        plant, opts, gains, reference, force, weights, plant_params
     )
     for _ in range(batch_ndim):
-        fn = jax.vmap(fn, in_axes=(0, reference_axes, None, weights_axis))
+        fn = jax.vmap(fn, in_axes=(0, reference_axes, None, weights_axis, plant_axis))
     return fn
 
 

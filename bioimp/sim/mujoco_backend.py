@@ -19,6 +19,7 @@ from bioimp.errors import BioimpError
 from bioimp.sim._control import TRACE_FIELDS, account, command, wrench_at_site
 from bioimp.sim._model import joint_range, physics_model
 from bioimp.sim._options import SimOptions
+from bioimp.sim._plant import FRICTION_VELOCITY
 
 VEL_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)
 
@@ -32,6 +33,7 @@ def rollout(
     force: np.ndarray | None = None,
     force_weights: np.ndarray | None = None,
     nthread: int = 0,
+    plant=None,
 ):
     """Run a batch of configurations (the gains' single leading axis) against one reference.
 
@@ -44,6 +46,10 @@ def rollout(
       force: None or (n_steps, K, 6) world-frame wrench profiles at the end-effector site.
       force_weights: None (each profile at weight 1), (K,) or (B, K) weights of their mix.
       nthread: threads for the batch (0: all CPUs).
+      plant: None, or (B,)-batched `bioimp.sim._plant.PlantParams`: each simulation steps with
+        its own masses, inertias, damping, armature and friction (the batch's per-simulation
+        model fields, their derived constants recomputed), while the compensation is the
+        nominal model's at the measured state (a second batch of ``model``).
 
     Returns:
       ``(metrics, traces)`` as numpy arrays, with the layout of `bioimp.sim.mjx_backend.rollout`.
@@ -55,8 +61,24 @@ def rollout(
     q_range = joint_range(model)
     model = physics_model(model, opts.joint_limits)
     sims = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
-    gravity = None
-    if opts.compensation == "gravity":
+    gravity = nominal = friction = None
+    if plant is not None:
+        for name in (
+            "body_mass",
+            "body_inertia",
+            "body_ipos",
+            "dof_damping",
+            "dof_armature",
+        ):
+            sims.expand(name)[:] = getattr(plant, name)
+        sims.set_const()  # subtree masses and the other constants the masses feed
+        friction = np.asarray(plant.friction, np.float64)
+        qfrc_applied = sims.bind("qfrc_applied")
+        if opts.compensation != "none":
+            nominal = mj_batch.Batch(
+                model, nsim=n_sim, nthread=nthread, persistent=True
+            )
+    elif opts.compensation == "gravity":
         gravity = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
     sims.reset()
     sims.qpos[:] = x_r[0]  # (n,) or (B, n)
@@ -79,7 +101,14 @@ def rollout(
     records = {name: [] for name in TRACE_FIELDS} if every else None
     for i in range(opts.n_steps):
         q, q_dot = qpos.copy(), qvel.copy()
-        if opts.compensation == "bias":
+        if nominal is not None:  # the controller knows only the nominal model
+            nominal.qpos[:] = q
+            nominal.qvel[:] = q_dot if opts.compensation == "bias" else 0.0
+            nominal.forward(stage=VEL_STAGE)
+            comp = nominal.bind("qfrc_bias")
+        elif plant is not None:
+            comp = 0.0
+        elif opts.compensation == "bias":
             comp = bias
         elif opts.compensation == "gravity":
             gravity.qpos[:] = q
@@ -93,6 +122,8 @@ def rollout(
         )
         adapt = cmd.adapt
         ctrl[:] = cmd.tau
+        if friction is not None:
+            qfrc_applied[:] = -friction * np.tanh(q_dot / FRICTION_VELOCITY)
         if force is not None:
             xfrc[:, body] = wrench_at_site(
                 mix @ force[i], site_xpos[:, site], xipos[:, body], np

@@ -22,9 +22,11 @@ SCALAR_METRICS = (
 def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
     """Simulate ``chunk`` and return its rows (real configurations only)."""
     pad = plan.backend == "mjx"
-    ids, gains, goal, tau, weights = planning.chunk_inputs(plan, chunk, pad=pad)
+    ids, gains, goal, tau, weights, plant = planning.chunk_inputs(plan, chunk, pad=pad)
     if plan.backend == "mjx":
-        gains, goal, tau, weights = _devices.shard((gains, goal, tau, weights))
+        gains, goal, tau, weights, plant = _devices.shard(
+            (gains, goal, tau, weights, plant)
+        )
     result = sim.simulate(
         plan.model,
         plan.reference,
@@ -35,6 +37,7 @@ def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
         force_weights=weights,
         goal=goal,
         tau=tau,
+        plant=plant,
     )
     metrics = {k: np.asarray(v)[: len(ids)] for k, v in result.metrics.items()}
     return rows(plan, chunk, metrics)

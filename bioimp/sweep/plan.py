@@ -225,7 +225,8 @@ def gain_fields(plan: Plan, rows: np.ndarray) -> dict:
 
 
 def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
-    """The batched inputs of ``chunk``: ``(ids, gains, goal, tau, weights)``.
+    """The batched inputs of ``chunk``: ``(ids, gains, goal, tau, weights, plant)``; ``plant``
+    is None unless the spec varies the simulated arm (``model.*`` axes: `bioimp.sim.PlantParams`).
 
     With ``pad`` the chunk is filled up to ``chunk_size`` by repeating its last configuration,
     so every chunk has the same shape and the compiled program is reused; ``ids`` lists only the
@@ -262,4 +263,15 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
         for k, name in enumerate(plan.profile_axes):
             if name in plan.values:
                 weights[:, k] = plan.values[name][rows]
-    return ids, gains, goal, tau, weights
+    plant = None
+    kwargs = params.plant_inputs(
+        [a.param for a in plan.spec.axes],
+        {name: v[rows] for name, v in plan.values.items()},
+        plan.joint_names,
+        robots.body_names(plan.model),
+        {"damping": plan.model.dof_damping, "armature": plan.model.dof_armature},
+    )
+    if kwargs:
+        dtype = np.float32 if plan.backend == "mjx" else np.float64
+        plant = sim.plant_params(plan.model, (c,), **kwargs, dtype=dtype)
+    return ids, gains, goal, tau, weights, plant

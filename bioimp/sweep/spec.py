@@ -146,7 +146,7 @@ class SweepSpec:
         return fields.digest(self.identity(backend))
 
 
-def parse_axis(name: str, table, joint_names) -> Axis:
+def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
     where = f"axes.{name}"
     if not isinstance(table, dict):
         raise BioimpError(f"{where}: must be a table such as {{ range = [lo, hi] }}")
@@ -155,7 +155,7 @@ def parse_axis(name: str, table, joint_names) -> Axis:
         raise BioimpError(
             f"{where}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(AXIS_KEYS))}"
         )
-    param = params.parse(name, joint_names, where)
+    param = params.parse(name, joint_names, where, body_names)
     scale = table.get("scale", "linear")
     if scale not in SCALES:
         raise BioimpError(f"{where}.scale: {scale!r} is not one of {', '.join(SCALES)}")
@@ -237,7 +237,8 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         raise BioimpError(
             "axes: at least one axis is needed, e.g. pi = { range = [1, 1.5] }"
         )
-    axes = tuple(parse_axis(n, t, joint_names) for n, t in axes_raw.items())
+    body_names = robots.body_names(task.model())
+    axes = tuple(parse_axis(n, t, joint_names, body_names) for n, t in axes_raw.items())
     if design == "grid":
         for a in axes:
             if a.values is None and a.num is None:

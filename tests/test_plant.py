@@ -1,0 +1,202 @@
+"""A simulated arm that differs from the model the controller compensates with (`sim.plant_params`)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import bioimp
+from bioimp import adaptation, robots, sim, tasks
+from bioimp.errors import BioimpError
+
+B, STEPS = 4, 400
+
+
+@pytest.fixture(scope="module")
+def pouring():
+    task = tasks.get("pouring")
+    return task.model(), task.reference(), task.gains
+
+
+def _random_plants(model, seed=0):
+    rng = np.random.default_rng(seed)
+    return dict(
+        mass_scale=rng.uniform(0.8, 1.25, (B, model.nbody)),
+        damping=rng.uniform(0.3, 1.5, (B, model.nv)),
+        armature=rng.uniform(0.01, 0.06, (B, model.nv)),
+        friction=rng.uniform(0.0, 0.5, (B, model.nv)),
+        payload_mass=rng.uniform(0.0, 1.0, B),
+    )
+
+
+def test_the_nominal_plant_gives_todays_results(pouring):
+    """No perturbation given as a plant: bitwise the run without one on the C backend (the
+    compensation from a second batch of the same model is the same arithmetic); on MJX within
+    float32 rounding of the other program."""
+    model, ref, gains = pouring
+    g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)
+    plain = sim.simulate(model, ref, g, n_steps=STEPS, backend="mujoco").metrics
+    same = sim.simulate(
+        model,
+        ref,
+        g,
+        n_steps=STEPS,
+        backend="mujoco",
+        plant=sim.plant_params(model, (B,)),
+    ).metrics
+    for name in plain:
+        np.testing.assert_array_equal(plain[name], same[name], err_msg=name)
+    g32 = adaptation.make(model.nu, **gains, batch_shape=(B,), dtype=np.float32)
+    nominal32 = sim.plant_params(model, (B,), dtype=np.float32)
+    mjx_plain = sim.simulate(model, ref, g32, n_steps=STEPS, backend="mjx").metrics
+    mjx_same = sim.simulate(
+        model, ref, g32, n_steps=STEPS, backend="mjx", plant=nominal32
+    ).metrics
+    for name in ("rmse", "effort", "max_abs_error"):
+        np.testing.assert_allclose(
+            np.asarray(mjx_same[name]),
+            np.asarray(mjx_plain[name]),
+            rtol=1e-5,
+            err_msg=name,
+        )
+
+
+def test_parity_mjx_vs_c_with_random_plants(pouring):
+    """Every plant field perturbed at random, one plant per configuration: MJX (float32) against
+    the C engine (float64), as strict as the nominal parity test (1e-3 relative)."""
+    model, ref, gains = pouring
+    kwargs = _random_plants(model)
+    g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)
+    g32 = adaptation.make(model.nu, **gains, batch_shape=(B,), dtype=np.float32)
+    c = sim.simulate(
+        model,
+        ref,
+        g,
+        n_steps=STEPS,
+        backend="mujoco",
+        plant=sim.plant_params(model, (B,), **kwargs),
+    ).metrics
+    m = sim.simulate(
+        model,
+        ref,
+        g32,
+        n_steps=STEPS,
+        backend="mjx",
+        plant=sim.plant_params(model, (B,), **kwargs, dtype=np.float32),
+    ).metrics
+    nominal = sim.simulate(model, ref, g, n_steps=STEPS, backend="mujoco").metrics
+    assert np.all(np.abs(c["rmse"] / nominal["rmse"] - 1) > 0.1)  # the plants matter
+    for name in ("rmse", "effort", "max_abs_error", "effort_feedforward"):
+        np.testing.assert_allclose(
+            np.asarray(m[name]), c[name], rtol=1e-3, err_msg=name
+        )
+
+
+def test_a_payload_the_controller_does_not_know_is_held_by_k_e_plus_u(pouring):
+    """0.5 kg at the hand in the plant only, a fixed posture, 30 s for the loop to settle (C,
+    float64): the controller's torque K e + u balances the missing gravity torque J^T m g on every
+    joint (to 1e-6 of the largest), and u sits at Eq. 26's fixed point alpha eps = exp(-|eps|) u
+    (to 1e-9 N m)."""
+    model, ref, gains = pouring
+    posture = np.asarray(ref.x0, float)
+    g = adaptation.make(model.nu, **gains, batch_shape=(1,), xp=np)
+    mass = 0.5
+    run = sim.simulate(
+        model,
+        posture,
+        g,
+        n_steps=60_000,
+        backend="mujoco",
+        plant=sim.plant_params(model, (1,), payload_mass=mass),
+        trace_every=1000,
+    )
+    last = {k: v[0, -1] for k, v in run.traces.items()}
+    assert np.abs(last["q_dot"]).max() < 1e-6  # settled
+    data = mujoco.MjData(model)
+    data.qpos[:] = last["q"]
+    mujoco.mj_forward(model, data)
+    body = int(model.site_bodyid[robots.end_effector_site(model)])
+    jac = np.zeros((3, model.nv))
+    mujoco.mj_jacBodyCom(model, data, jac, None, body)
+    missing = jac.T @ (mass * -model.opt.gravity)
+    e = posture - last["q"]
+    held = last["k"] * e + last["u"]
+    np.testing.assert_allclose(held, missing, atol=1e-6 * np.abs(missing).max())
+    eps = g.pi[0] * (e + g.delta[0] * (0.0 - last["q_dot"]))
+    np.testing.assert_allclose(
+        g.alpha[0] * eps, np.exp(-np.abs(eps)) * last["u"], atol=1e-9
+    )
+
+
+def test_gradient_with_a_perturbed_plant_matches_finite_differences():
+    """jax.grad w.r.t. beta and alpha through MJX with a heavier, more damped, rubbing plant, in
+    float64, against central differences along a random direction (1e-5 relative)."""
+    task = tasks.get("pouring")
+    with jax.enable_x64(True):
+        model = bioimp.robots.load("baxter_left")  # a fresh model: a float64 plant
+        ref = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), task.reference()
+        )
+        base = adaptation.make(
+            model.nu,
+            **{**task.gains, "beta": np.multiply(task.gains["beta"], 10.0)},
+            dtype=jnp.float64,
+        )
+        plant = sim.plant_params(
+            model,
+            mass_scale=1.2,
+            damping=1.0,
+            friction=0.2,
+            payload_mass=0.5,
+            dtype=jnp.float64,
+        )
+        rng = np.random.default_rng(3)
+        d_alpha = jnp.asarray(rng.normal(size=model.nu) * 0.05 * np.asarray(base.alpha))
+        d_beta = jnp.asarray(rng.normal(size=model.nu) * 0.05 * np.asarray(base.beta))
+
+        def loss(t):
+            g = dataclasses.replace(
+                base, alpha=base.alpha + t * d_alpha, beta=base.beta + t * d_beta
+            )
+            m = sim.simulate(
+                model, ref, g, n_steps=300, backend="mjx", plant=plant
+            ).metrics
+            return m["rmse"] + 1e-3 * m["effort"]
+
+        grad = float(jax.grad(loss)(0.0))
+        h = 1e-4
+        fd = (float(loss(h)) - float(loss(-h))) / (2 * h)
+    assert grad != 0.0
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"mass_scale": 0.0}, "mass_scale: must be finite and > 0"),
+        ({"damping": -1.0}, "damping: must be finite and >= 0"),
+        ({"friction": np.ones(3)}, "friction: expected a shape among"),
+        ({"payload_mass": np.nan}, "payload_mass: must be finite"),
+    ],
+)
+def test_bad_plant_values_are_named(pouring, kwargs, message):
+    model, _, _ = pouring
+    with pytest.raises(BioimpError, match=message):
+        sim.plant_params(model, (B,), **kwargs)
+
+
+def test_a_plant_of_another_batch_is_refused(pouring):
+    model, ref, gains = pouring
+    g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)
+    with pytest.raises(BioimpError, match=r"plant.body_mass: expected \(4, 10\)"):
+        sim.simulate(
+            model,
+            ref,
+            g,
+            n_steps=10,
+            backend="mujoco",
+            plant=sim.plant_params(model, (2,)),
+        )
