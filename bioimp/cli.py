@@ -134,12 +134,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from bioimp import reproduce, tasks
 
     _check_out_dir(args.out)
+    mismatch = (
+        None if args.mismatch is None else reproduce.parse_mismatch(args.mismatch)
+    )
     task = tasks.get(args.task)
     print(
         f"task {task.name} ({task.source}): {task.duration:g} s at {task.control_rate:g} Hz, "
         f"{task.n_steps} steps"
     )
-    rep = reproduce.run(task, backend=args.backend)
+    if mismatch:
+        print(
+            "simulated arm differs from the compensated model: "
+            + ", ".join(f"{k} = {v:g}" for k, v in mismatch.items())
+        )
+    rep = reproduce.run(task, backend=args.backend, mismatch=mismatch)
     paths = reproduce.write(rep, args.out)
     m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}
     if rep.dmp_fit_rmse is not None:
@@ -420,6 +428,15 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("mjx", "mujoco"),
         default=None,
         help="physics backend (default: mjx with a GPU, else mujoco)",
+    )
+    rep.add_argument(
+        "--mismatch",
+        default=None,
+        metavar="KEY=VALUE,...",
+        help="simulate an arm that differs from the model the controller compensates with: "
+        "mass_scale (every link's mass and inertia), damping (N m s/rad), armature (kg m^2), "
+        "friction (N m, smooth Coulomb), payload_mass (kg at the hand), e.g. "
+        "mass_scale=1.2,payload_mass=0.5",
     )
     rep.set_defaults(func=_cmd_reproduce)
     sw = sub.add_parser(

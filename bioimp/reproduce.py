@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from bioimp import dmp, figures, provenance, robots, sim
+from bioimp.errors import BioimpError
 from bioimp.tasks import Task
 
 MAX_TRACE_ROWS = 5000
@@ -39,6 +40,9 @@ class Reproduction:
     wrench: np.ndarray | None  # (R, 6) the external wrench at those instants
     dmp_fit_rmse: float | None  # rad, DMP rollout vs the demonstration
     wall_s: float
+    mismatch: dict | None = (
+        None  # the plant's perturbations (`bioimp.sim.plant_params`)
+    )
 
 
 def trace_every(n_steps: int, max_rows: int = MAX_TRACE_ROWS) -> int:
@@ -49,8 +53,46 @@ def trace_every(n_steps: int, max_rows: int = MAX_TRACE_ROWS) -> int:
     return every
 
 
-def run(task: Task, backend: str | None = None) -> Reproduction:
-    """Fit the task's reference and run its published gains once, with traces."""
+# `bioimp reproduce --mismatch`'s perturbations, scalars each (`bioimp.sim.plant_params`)
+MISMATCH_KEYS = ("mass_scale", "damping", "armature", "friction", "payload_mass")
+
+
+def parse_mismatch(text: str) -> dict:
+    """``"mass_scale=1.2,payload_mass=0.5"`` -> {"mass_scale": 1.2, "payload_mass": 0.5}.
+
+    Raises:
+      BioimpError: an unknown key, a value that is not a number, or a key given twice.
+    """
+    out = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in MISMATCH_KEYS:
+            raise BioimpError(
+                f"--mismatch: {item!r} is not KEY=VALUE with KEY one of "
+                f"{', '.join(MISMATCH_KEYS)}"
+            )
+        if key in out:
+            raise BioimpError(f"--mismatch: {key} is given twice")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise BioimpError(f"--mismatch: {key}: {value!r} is not a number") from None
+    if not out:
+        raise BioimpError(
+            "--mismatch: give at least one KEY=VALUE, e.g. mass_scale=1.2"
+        )
+    return out
+
+
+def run(
+    task: Task, backend: str | None = None, mismatch: dict | None = None
+) -> Reproduction:
+    """Fit the task's reference and run its published gains once, with traces.
+
+    ``mismatch`` (keyword arguments of `bioimp.sim.plant_params`, e.g. ``{"mass_scale": 1.2}``)
+    makes the simulated arm differ from the model the controller compensates with.
+    """
     t0 = time.perf_counter()
     model = task.model()
     reference = task.reference()
@@ -61,6 +103,7 @@ def run(task: Task, backend: str | None = None) -> Reproduction:
         fit_rmse = float(np.sqrt(np.mean((np.asarray(x) - task.demonstration) ** 2)))
     wrench = task.wrench()
     every = trace_every(task.n_steps)
+    plant = None if not mismatch else sim.plant_params(model, **mismatch)
     result = sim.simulate(
         model,
         reference,
@@ -69,6 +112,7 @@ def run(task: Task, backend: str | None = None) -> Reproduction:
         backend=backend,
         force=wrench,
         trace_every=every,
+        plant=plant,
     )
     return Reproduction(
         task=task,
@@ -78,6 +122,7 @@ def run(task: Task, backend: str | None = None) -> Reproduction:
         wrench=None if wrench is None else wrench[::every],
         dmp_fit_rmse=fit_rmse,
         wall_s=time.perf_counter() - t0,
+        mismatch=dict(mismatch) if mismatch else None,
     )
 
 
@@ -112,6 +157,7 @@ def summary(rep: Reproduction) -> dict:
         "task": rep.task.settings(),
         "metrics": metrics,
         "dmp_fit_rmse_rad": rep.dmp_fit_rmse,
+        "plant_mismatch": rep.mismatch,
         "joints": list(rep.joint_names),
         "backend": rep.result.backend,
         "device": rep.result.device,

@@ -200,3 +200,43 @@ def test_a_plant_of_another_batch_is_refused(pouring):
             backend="mujoco",
             plant=sim.plant_params(model, (2,)),
         )
+
+
+def test_reproduce_with_a_mismatch_writes_its_figure_and_records_it(tmp_path, capsys):
+    """`bioimp reproduce pouring --mismatch ...` on the C backend: the files, the mismatch in
+    metrics.json, and heavier links than compensated make the shoulder work harder."""
+    import json
+
+    from bioimp import cli
+
+    out = tmp_path / "m"
+    argv = ["reproduce", "pouring", "--out", str(out), "--backend", "mujoco"]
+    assert cli.main(argv + ["--mismatch", "mass_scale=1.2,payload_mass=0.5"]) == 0
+    meta = json.loads((out / "metrics.json").read_text())
+    assert meta["plant_mismatch"] == {"mass_scale": 1.2, "payload_mass": 0.5}
+    assert (out / "figure.png").stat().st_size > 0
+    assert (
+        cli.main(
+            [
+                "reproduce",
+                "pouring",
+                "--out",
+                str(tmp_path / "n"),
+                "--backend",
+                "mujoco",
+            ]
+        )
+        == 0
+    )
+    nominal = json.loads((tmp_path / "n" / "metrics.json").read_text())
+    assert meta["metrics"]["effort"] > 10 * nominal["metrics"]["effort"]
+    assert nominal["plant_mismatch"] is None
+    capsys.readouterr()
+    for bad, message in (
+        ("mass=1.2", "is not KEY=VALUE with KEY one of"),
+        ("mass_scale=heavy", "mass_scale: 'heavy' is not a number"),
+        ("mass_scale=0", "mass_scale: must be finite and > 0"),
+    ):
+        assert cli.main(argv[:3] + [str(tmp_path / "bad"), "--mismatch", bad]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())

@@ -44,6 +44,7 @@ SUITE_PARTS = (
     "gradient-variants",
     "profile",
     "fit",
+    "plant",
 )
 DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu", "fit")
 SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
@@ -202,7 +203,9 @@ def _check_not_diverged(metrics) -> None:
         raise RuntimeError("the benchmark workload diverged")
 
 
-def simulate_row(model, params, batch: int, steps: int, backend: str) -> dict:
+def simulate_row(
+    model, params, batch: int, steps: int, backend: str, plant: bool = False
+) -> dict:
     """`bioimp.simulate` end to end on one backend: a first call and one warm call.
 
     Args:
@@ -211,15 +214,41 @@ def simulate_row(model, params, batch: int, steps: int, backend: str) -> dict:
       batch: configurations.
       steps: control steps.
       backend: ``"mjx"`` or ``"mujoco"``.
+      plant: give every configuration its own simulated arm (`random_plants`), compensated
+        with the nominal model (mode ``forward-plant``).
 
     Returns:
       A forward row.
     """
     g = gains(model.nu, batch)
-    run = lambda: sim.simulate(model, params, g, n_steps=steps, backend=backend).metrics
+    extra = {}
+    if plant:
+        dtype = np.float32 if backend == "mjx" else np.float64
+        extra["plant"] = random_plants(model, batch, dtype)
+    run = lambda: (
+        sim.simulate(model, params, g, n_steps=steps, backend=backend, **extra).metrics
+    )
     metrics, compile_s, run_s, _ = warm_runs(run, reps=1)
     _check_not_diverged(metrics)
-    return _row(backend, "forward", batch, steps, run_s, compile_s)
+    mode = "forward-plant" if plant else "forward"
+    return _row(backend, mode, batch, steps, run_s, compile_s)
+
+
+def random_plants(model, batch: int, dtype=np.float64, seed: int = 0):
+    """One simulated arm per configuration: every body's mass and inertia scaled by U(0.8, 1.25),
+    joint damping U(0.3, 1.5) N m s/rad, armature U(0.01, 0.06) kg m^2, friction U(0, 0.5) N m,
+    a payload U(0, 1) kg (`bioimp.sim.plant_params`)."""
+    rng = np.random.default_rng(seed)
+    return sim.plant_params(
+        model,
+        (batch,),
+        mass_scale=rng.uniform(0.8, 1.25, (batch, model.nbody)),
+        damping=rng.uniform(0.3, 1.5, (batch, model.nv)),
+        armature=rng.uniform(0.01, 0.06, (batch, model.nv)),
+        friction=rng.uniform(0.0, 0.5, (batch, model.nv)),
+        payload_mass=rng.uniform(0.0, 1.0, batch),
+        dtype=dtype,
+    )
 
 
 def naive_row(model, params, steps: int) -> dict:
@@ -654,6 +683,10 @@ def _suite_rows(
             )
     if "fit" in parts:
         yield from fit_rows(grad_batch, steps)
+    if "plant" in parts:  # nominal and per-configuration plants, each beside the other
+        for backend, batch in (("mujoco", c_batch), ("mjx", batches[0])):
+            yield simulate_row(model, params, batch, steps, backend)
+            yield simulate_row(model, params, batch, steps, backend, plant=True)
     if "cpu" in parts:  # this host's CPUs: MuJoCo C with the controller, naive, engine
         yield simulate_row(model, params, c_batch, steps, "mujoco")
         yield naive_row(model, params, steps)
@@ -681,7 +714,9 @@ def suite(
     backend, the naive loop and the engine alone at ``c_batch``), ``forward-variants`` and
     ``gradient-variants`` (each of ``variants`` at ``variant_batch`` and ``grad_batch``),
     ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults),
-    ``fit`` (the gain fit's gradient and loop at ``grad_batch`` starts, `fit_rows`).
+    ``fit`` (the gain fit's gradient and loop at ``grad_batch`` starts, `fit_rows`),
+    ``plant`` (the C backend at ``c_batch`` and MJX at the first of ``batches``, each with the
+    nominal plant and with one random plant per configuration, `random_plants`).
 
     Besides its ``options``, each row records ``XLA_FLAGS`` under ``env`` where it is set: XLA
     settings change the program without being simulate options. The process's JAX gets a

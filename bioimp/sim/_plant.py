@@ -5,7 +5,6 @@ computed from the nominal model, the robot as given, at the measured state. `Pla
 physical parameters of the arm that is actually simulated, one set per configuration:
 
 - ``body_mass`` (nbody,), kg, and ``body_inertia`` (nbody, 3), kg m^2 (principal moments);
-- ``body_ipos`` (nbody, 3), m: each body's centre of mass in its own frame;
 - ``dof_damping`` and ``dof_armature`` (nv,): joint damping, N m s/rad, and rotor inertia, kg m^2
   (the damping integrated implicitly, as MuJoCo's Euler does);
 - ``friction`` (nv,), N m: Coulomb friction at the joints in a smooth form,
@@ -16,7 +15,9 @@ physical parameters of the arm that is actually simulated, one set per configura
 `plant_params` builds them from the perturbations sweeps name (``model.*`` parameters,
 `bioimp.params`). A scale on a body's mass scales its inertia with it (the same shape, denser);
 a payload is a point mass at the end effector's body's centre of mass, so it adds mass and leaves
-that body's inertia about its centre of mass as it was.
+that body's inertia about its centre of mass as it was. The kinematics (link lengths, joint axes,
+where each centre of mass sits) are the nominal model's: the plant and the controller agree on
+where the arm is, and differ in what moving it takes.
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ FRICTION_VELOCITY = 0.1
 FIELDS = (
     "body_mass",
     "body_inertia",
-    "body_ipos",
     "dof_damping",
     "dof_armature",
     "friction",
@@ -51,7 +51,6 @@ class PlantParams:
 
     body_mass: jax.Array
     body_inertia: jax.Array
-    body_ipos: jax.Array
     dof_damping: jax.Array
     dof_armature: jax.Array
     friction: jax.Array
@@ -66,7 +65,6 @@ def nominal(model, batch_shape=(), xp=np, dtype=None) -> PlantParams:
     values = {
         "body_mass": model.body_mass,
         "body_inertia": model.body_inertia,
-        "body_ipos": model.body_ipos,
         "dof_damping": model.dof_damping,
         "dof_armature": model.dof_armature,
         "friction": np.zeros(model.nv),
@@ -178,7 +176,6 @@ def check(plant: PlantParams, model, batch_shape) -> None:
     sizes = {
         "body_mass": (model.nbody,),
         "body_inertia": (model.nbody, 3),
-        "body_ipos": (model.nbody, 3),
         "dof_damping": (model.nv,),
         "dof_armature": (model.nv,),
         "friction": (model.nv,),

@@ -44,11 +44,12 @@ def _gravity_torque(mx, d):
 
 def _nominal_compensation(mx, d, compensation: str):
     """The compensation of the nominal model ``mx`` at the measured state of ``d`` (whose
-    derived fields are the plant's): its kinematics and centres of mass, then the bias force
-    (or gravity alone)."""
+    derived fields are the plant's): its centres of mass and composite inertias, then the bias
+    force (or gravity alone). The kinematics are shared: a plant differs from the nominal model
+    in its masses, inertias and joints, not its geometry (`bioimp.sim._plant`)."""
     if compensation == "none":
         return jnp.zeros_like(d.qfrc_bias)
-    nominal = mjx.com_pos(mx, mjx.kinematics(mx, d))
+    nominal = mjx.com_pos(mx, d)
     if compensation == "gravity":
         return _gravity_torque(mx, nominal)
     return mjx.rne(mx, mjx.com_vel(mx, nominal)).qfrc_bias
@@ -61,7 +62,6 @@ def plant_model(plant: Plant, params):
     mx = plant.mx.replace(
         body_mass=jnp.asarray(params.body_mass, dtype),
         body_inertia=jnp.asarray(params.body_inertia, dtype),
-        body_ipos=jnp.asarray(params.body_ipos, dtype),
         dof_damping=jnp.asarray(params.dof_damping, dtype),
         dof_armature=jnp.asarray(params.dof_armature, dtype),
     )
