@@ -367,3 +367,87 @@ def test_the_starts_split_over_two_devices_give_one_devices_fit(tmp_path):
             atol=1e-7,
             err_msg=column,
         )
+
+
+def test_the_robust_aggregates():
+    from bioimp.fit import robust
+
+    per = np.array([[1.0, 4.0, 2.0, 3.0], [0.5, 0.5, 0.5, 0.7]])
+    np.testing.assert_allclose(robust.reduce(per, "mean", 0.25, np), [2.5, 0.55])
+    np.testing.assert_allclose(robust.reduce(per, "worst", 0.25, np), [4.0, 0.7])
+    np.testing.assert_allclose(robust.reduce(per, "cvar", 0.5, np), [3.5, 0.6])
+    np.testing.assert_allclose(robust.reduce(per, "cvar", 0.1, np), [4.0, 0.7])
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        (
+            'plants = 0\n"model.mass_scale" = { range = [0.8, 1.2] }',
+            r"robust.plants: must be in \[1,",
+        ),
+        (
+            'aggregate = "median"\n"model.mass_scale" = { range = [0.8, 1.2] }',
+            "robust.aggregate: 'median' is not one of",
+        ),
+        (
+            '"model.mass_scale" = { range = [0.0, 1.2] }',
+            "robust.model.mass_scale.range: 0 is not allowed",
+        ),
+        (
+            "pi = { range = [1, 2] }",
+            r"robust.pi: only plant parameters \(model.\*\) are sampled",
+        ),
+        ("plants = 2", "robust: name at least one plant parameter"),
+        (
+            'cvar_alpha = 0\n"model.armature" = { range = [0.01, 0.05] }',
+            r"robust.cvar_alpha: must be in \(0, 1\]",
+        ),
+    ],
+)
+def test_bad_robust_tables_are_refused_by_name(tmp_path, table, message):
+    with pytest.raises(BioimpError, match=message):
+        fit_spec.load(_write(tmp_path, TINY + "[robust]\n" + table + "\n"))
+
+
+def test_a_robust_fit_end_to_end(tmp_path, capsys):
+    """Two sampled plants (heavier links, an unmodelled payload), the worst case: the CLI fits,
+    fit.json records the draws, and every reported loss is the worst of its per-plant losses, on
+    MJX and on the C engine alike."""
+    text = (
+        TINY.replace("duration = 0.1", "duration = 0.05").replace(
+            "iterations = 3", 'iterations = 2\ngradient = "forward"'
+        )
+        + '[robust]\nplants = 2\naggregate = "worst"\n'
+        + '"model.mass_scale" = { range = [1.0, 1.3] }\n'
+        + '"model.payload_mass" = { range = [0.2, 1.0] }\n'
+    )
+    out = tmp_path / "out"
+    args = [
+        "fit",
+        str(_write(tmp_path, text)),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-plots",
+    ]
+    assert cli.main(args) == 0
+    meta = json.loads((out / "fit.json").read_text())
+    drawn = meta["spec"]["robust"]["values"]
+    assert len(drawn["model.payload_mass"]) == 2 and 0.2 <= min(
+        drawn["model.payload_mass"]
+    )
+    for label in ("initial", "fitted"):
+        for backend in ("mjx", "mujoco"):
+            got = meta["evaluation"][label][backend]
+            per = np.asarray(got["loss_per_plant"])
+            assert per.shape == (2,) and per[0] != per[1]
+            np.testing.assert_allclose(got["loss"], per.max())
+        np.testing.assert_allclose(
+            meta["evaluation"][label]["mjx"]["loss"],
+            meta["evaluation"][label]["mujoco"]["loss"],
+            rtol=1e-3,
+        )
+    np.testing.assert_allclose(
+        meta["evaluation"]["fitted"]["mjx"]["loss"], meta["loss"]["fitted"], rtol=1e-5
+    )

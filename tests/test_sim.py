@@ -285,6 +285,7 @@ def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
             )
 
 
+@pytest.mark.slow  # every field, along random directions, runs in CI below
 def test_gradient_matches_finite_differences(baxter, reach_dmp):
     """jax.grad through bioimp.simulate (MJX), against central differences, in float64."""
     with jax.enable_x64(True):
@@ -596,7 +597,11 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
     for solve in ("unrolled", "mjx"):
         d = plant.d0.replace(qpos=jnp.asarray(q, plant.d0.qpos.dtype))
         d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
-        out.append(mjx_backend._physics_step(plant, d, ctrl, d.xfrc_applied, solve))
+        out.append(
+            mjx_backend._physics_step(
+                plant, plant.mx, plant.mx_advance, d, ctrl, d.xfrc_applied, None, solve
+            )
+        )
     a, b = out
     assert float(jnp.abs(b.qacc).max()) > 1.0  # the limits push back
     for name in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):

@@ -4,11 +4,11 @@
     result = bioimp.fit.fit(problem, init, iterations=100)      # many starts in one call
 
 Modules: `bounds` (the fitted parameters and their unconstrained space), `loss` (what is
-minimised), `optimize` (the loop), `spec` (the TOML spec of ``bioimp fit``), `run` (a fit's
-output directory).
+minimised), `robust` (the loss over sampled plants), `optimize` (the loop), `spec` (the TOML spec
+of ``bioimp fit``), `run` (a fit's output directory).
 """
 
-from bioimp.fit import bounds, loss, optimize, run, spec
+from bioimp.fit import bounds, loss, optimize, robust, run, spec
 from bioimp.fit.bounds import FitParam
 from bioimp.fit.optimize import FitResult, Problem, evaluate, fit, make_optimizer
 
@@ -22,6 +22,7 @@ __all__ = [
     "loss",
     "make_optimizer",
     "optimize",
+    "robust",
     "run",
     "spec",
 ]

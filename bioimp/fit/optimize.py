@@ -30,6 +30,7 @@ import optax
 from bioimp import adaptation, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
+from bioimp.fit import robust as robust_mod
 from bioimp.sim import _devices
 
 GRADIENTS = ("reverse", "forward")
@@ -38,7 +39,8 @@ GRADIENTS = ("reverse", "forward")
 @dataclasses.dataclass(frozen=True)
 class Problem:
     """What a fit evaluates: a task's model and reference, the fixed gains, the fitted
-    parameters, the loss weights and the horizon."""
+    parameters, the loss weights and the horizon; with ``robust``, each start's loss is
+    aggregated over a fixed sample of plants (`bioimp.fit.robust`)."""
 
     task: object
     fit_params: tuple
@@ -47,6 +49,7 @@ class Problem:
     n_steps: int
     gradient: str = "reverse"
     truncate_every: int | None = None
+    robust: object = None  # a `bioimp.fit.robust.Robust`: the loss over sampled plants
 
     def __post_init__(self):
         if self.gradient not in GRADIENTS:
@@ -152,8 +155,16 @@ def _per_start_losses(problem: Problem, truncate_every=None):
         )
         return adaptation.Gains(**fields), values
 
+    robust = problem.robust
+    plants = None
+    if robust is not None:
+        plants = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float32), robust.plants
+        )
+
     def losses(z):
         gains, values = gains_of(z)
+        gains, plant = _with_plants(gains, plants, z.shape[0])
         m = sim.simulate(
             model,
             reference,
@@ -162,10 +173,40 @@ def _per_start_losses(problem: Problem, truncate_every=None):
             backend="mjx",
             force=wrench,
             truncate_every=problem.truncate_every,
+            plant=plant,
         ).metrics
-        return loss.of(m, problem.weights, jnp), (m, values)
+        per = loss.of(m, problem.weights, jnp)
+        if robust is not None:
+            per, m = _over_plants(per, m, robust, z.shape[0], jnp)
+        return per, (m, values)
 
     return losses
+
+
+def _with_plants(gains, plants, n_starts: int, xp=jnp):
+    """Every start's gains once per plant (start-major), and the plants once per start."""
+    if plants is None:
+        return gains, None
+    n_plants = plants.batch_shape[0]
+    gains = jax.tree_util.tree_map(lambda a: xp.repeat(a, n_plants, axis=0), gains)
+    plant = jax.tree_util.tree_map(
+        lambda a: xp.tile(a, (n_starts,) + (1,) * (a.ndim - 1)), plants
+    )
+    return gains, plant
+
+
+def _over_plants(per, m, robust, n_starts: int, xp):
+    """(S * M,) losses and metrics -> (S,): the losses by ``robust.aggregate``, the metrics as
+    their mean over the plants."""
+    shape = (n_starts, robust.n_plants)
+    total = robust_mod.reduce(
+        per.reshape(shape), robust.aggregate, robust.cvar_alpha, xp
+    )
+    mean = {
+        k: xp.mean(xp.reshape(v, shape + v.shape[1:]).astype(per.dtype), axis=1)
+        for k, v in m.items()
+    }
+    return total, mean
 
 
 def _setup(problem: Problem):
@@ -400,7 +441,8 @@ def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
 
 def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
     """The metrics and loss of (S, P) values by the forward simulator: ``"mjx"`` (float32, as
-    fitted) or ``"mujoco"`` (the C engine, float64)."""
+    fitted) or ``"mujoco"`` (the C engine, float64). With sampled plants the metrics are their
+    mean over the plants, ``loss`` the aggregate, and ``loss_per_plant`` (S, M) each plant's."""
     task = problem.task
     model = task.model()
     reference = task.reference()
@@ -409,9 +451,27 @@ def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
         wrench = wrench[: problem.n_steps]
     xp = np if backend == "mujoco" else jnp
     gains = gains_for(problem, values, xp=xp)
+    robust = problem.robust
+    plants = None
+    if robust is not None:
+        dtype = np.float64 if backend == "mujoco" else jnp.float32
+        plants = jax.tree_util.tree_map(lambda a: xp.asarray(a, dtype), robust.plants)
+    gains, plant = _with_plants(gains, plants, len(values), xp)
     m = sim.simulate(
-        model, reference, gains, n_steps=problem.n_steps, backend=backend, force=wrench
+        model,
+        reference,
+        gains,
+        n_steps=problem.n_steps,
+        backend=backend,
+        force=wrench,
+        plant=plant,
     ).metrics
     m = {k: np.asarray(v) for k, v in m.items()}
-    m["loss"] = np.asarray(loss.of(m, problem.weights, np))
+    per = np.asarray(loss.of(m, problem.weights, np))
+    if robust is None:
+        m["loss"] = per
+        return m
+    total, m = _over_plants(per, m, robust, len(values), np)
+    m["loss"] = total
+    m["loss_per_plant"] = per.reshape(len(values), robust.n_plants)
     return m

@@ -69,6 +69,7 @@ def problem_of(spec: FitSpec) -> optimize.Problem:
         n,
         gradient=spec.gradient,
         truncate_every=spec.truncate_every,
+        robust=spec.robust,
     )
 
 

@@ -22,6 +22,11 @@
     tracking = 1.0                 # saturation (weights >= 0)
     effort = 0.005
 
+    [robust]                       # optional: the loss over sampled plants (`bioimp.fit.robust`)
+    plants = 8
+    aggregate = "cvar"
+    "model.mass_scale" = { range = [0.8, 1.25] }
+
     [optimizer]                    # any optax optimiser by name, with its arguments
     name = "adam"
     learning_rate = 0.1
@@ -61,6 +66,7 @@ TOP_KEYS = {
     "parameters",
     "loss",
     "optimizer",
+    "robust",
 }
 PARAM_KEYS = {"bounds", "init", "scale"}
 OPTIMIZER_KEYS = {
@@ -87,6 +93,7 @@ class FitSpec:
     optimizer: dict
     gradient: str = "reverse"
     truncate_every: int | None = None
+    robust: object = None  # `bioimp.fit.robust.Robust`
     checkpoint_every: int = dataclasses.field(
         default=1, compare=False
     )  # not in the hash
@@ -118,6 +125,7 @@ class FitSpec:
             "optimizer": self.optimizer,
             "gradient": self.gradient,
             "truncate_every": self.truncate_every,
+            "robust": None if self.robust is None else self.robust.to_json(),
         }
 
     def hash(self) -> str:
@@ -168,6 +176,11 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     if checkpoint_every < 1:
         raise BioimpError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
     fixed, _ = fields.fixed_gains(raw, task, joint_names)
+    robust = None
+    if "robust" in raw:
+        from bioimp.fit import robust as robust_mod
+
+        robust = robust_mod.from_table(raw["robust"], task.model(), seed)
 
     table = fields.table(raw, "parameters", '"alpha.S0" = { bounds = [1, 20] }')
     if not table:
@@ -210,6 +223,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         optimizer=optimizer,
         gradient=gradient,
         truncate_every=truncate_every,
+        robust=robust,
         checkpoint_every=checkpoint_every,
         source=os.path.abspath(source) if source else "",
         inputs=inputs,
