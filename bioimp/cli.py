@@ -258,6 +258,54 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sensitivity(args: argparse.Namespace) -> int:
+    """A global sensitivity study: SALib samples evaluated as a sweep, indices per metric."""
+    from bioimp import sensitivity
+
+    spec = sensitivity.spec.load(args.spec)
+    out = args.out or os.path.join("runs", spec.sweep.name)
+    _check_out_dir(out)
+    meta = sensitivity.run(
+        spec,
+        out,
+        backend=args.backend,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        plots=not args.no_plots,
+    )
+    print(
+        f"{spec.sweep.name}: {spec.method}, {meta['samples']} samples x {meta['n_steps']} steps "
+        f"on {meta['backend']} in {meta['evaluation_wall_s']:.1f} s"
+    )
+    index = "mu_star" if spec.method == "morris" else "ST"
+    table = meta["indices"]
+    for metric, report in meta["metrics"].items():
+        if report["status"] == "refused":
+            print(f"  {metric}: not analysed: {report['reason']}")
+            continue
+        rows = [
+            (p, v, c)
+            for m, p, i, v, c in zip(
+                *(
+                    table[k].to_pylist()
+                    for k in ("metric", "parameter", "index", "value", "conf")
+                ),
+                strict=True,
+            )
+            if m == metric and i == index
+        ]
+        rows.sort(key=lambda r: -r[1])
+        shown = ", ".join(f"{p} {v:.3g} +- {c or 0:.2g}" for p, v, c in rows)
+        extra = (
+            f" ({report['diverged']} diverged, capped)" if report["diverged"] else ""
+        )
+        print(f"  {metric} {index}{extra}: {shown}")
+    for name in sensitivity.run_module.OWNED:
+        if os.path.exists(os.path.join(out, name)):
+            print(f"wrote {os.path.join(out, name)}")
+    return 0
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     """Fit gains by gradient descent through the closed loop; print before/after, write DIR."""
     from bioimp import fit
@@ -497,6 +545,26 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--no-progress", action="store_true", help="no line per iteration")
     ft.add_argument("--no-plots", action="store_true", help="do not draw the figures")
     ft.set_defaults(func=_cmd_fit)
+    se = sub.add_parser(
+        "sensitivity",
+        help="global sensitivity of the metrics to gains, conditions and plant (Morris, Sobol)",
+    )
+    se.add_argument("spec", help="sensitivity spec, e.g. studies/pouring_morris.toml")
+    se.add_argument(
+        "--out", default=None, help="output directory (default: runs/<name>)"
+    )
+    se.add_argument(
+        "--backend",
+        choices=("mjx", "mujoco"),
+        default=None,
+        help="physics backend (default: the spec's, else mjx with a GPU, else mujoco)",
+    )
+    se.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier study in --out"
+    )
+    se.add_argument("--no-progress", action="store_true", help="no progress bar")
+    se.add_argument("--no-plots", action="store_true", help="do not draw the figures")
+    se.set_defaults(func=_cmd_sensitivity)
     pl = sub.add_parser(
         "plot", help="figures of a finished sweep: Pareto, responses, heatmaps"
     )

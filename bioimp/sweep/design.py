@@ -46,6 +46,8 @@ def unit_samples(design: str, n: int, dims: int, seed: int) -> np.ndarray:
 
 def expand(spec: SweepSpec) -> dict[str, np.ndarray]:
     """{axis name: (N,) values}, one entry per configuration, in config-id order."""
+    if spec.design == "points":  # given by code (`bioimp.sensitivity`'s samples)
+        return {a.name: np.asarray(spec.points[a.name], float) for a in spec.axes}
     if spec.design == "grid":  # the Cartesian product, the last axis varying fastest
         columns = [grid_values(a) for a in spec.axes]
         mesh = np.meshgrid(*columns, indexing="ij")

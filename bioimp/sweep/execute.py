@@ -64,6 +64,7 @@ def run(
     ray_address: str | None | bool = False,
     stop_after: int | None = None,
     log=None,
+    evaluator=None,
 ) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the manifest written to sweep.json.
 
@@ -78,6 +79,8 @@ def run(
         address of a running cluster, to run the chunks as Ray tasks.
       stop_after: stop after computing this many chunks (used to test resuming).
       log: where messages go (default: a line on stderr).
+      evaluator: ``(plan, chunk) -> rows`` in place of `evaluate_chunk` (local runs only): a
+        model function standing in for the simulator, which checks an analysis end to end.
 
     Returns:
       The manifest; ``manifest["events"][-1]`` is this invocation.
@@ -89,6 +92,8 @@ def run(
     out_dir = os.path.abspath(os.fspath(out_dir))
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
     cluster = None
+    if evaluator is not None and ray_address is not False:
+        raise BioimpError("evaluator: a stand-in evaluator runs locally, not on Ray")
     if ray_address is not False:
         from bioimp.sweep import distributed
 
@@ -115,6 +120,7 @@ def run(
                     cluster,
                     stop_after,
                     log,
+                    evaluator or evaluate_chunk,
                 )
         except BioimpError:
             if created and not os.listdir(out_dir):
@@ -126,7 +132,16 @@ def run(
 
 
 def _run_locked(
-    plan, identity, copy, out_dir, overwrite, progress, cluster, stop_after, log
+    plan,
+    identity,
+    copy,
+    out_dir,
+    overwrite,
+    progress,
+    cluster,
+    stop_after,
+    log,
+    evaluate=evaluate_chunk,
 ):
     if plan.backend == "mjx":
         _xla.enable_compilation_cache()
@@ -183,7 +198,7 @@ def _run_locked(
                 if stop_after is not None and count >= stop_after:
                     break
                 t = time.perf_counter()
-                table = evaluate_chunk(plan, chunk)
+                table = evaluate(plan, chunk)
                 store.write_chunk(out_dir, chunk.start, table, plan.spec_hash)
                 timings.append(time.perf_counter() - t)
                 computed.append(chunk)

@@ -118,6 +118,9 @@ class SweepSpec:
     loaded_task: object = dataclasses.field(default=None, compare=False, repr=False)
     # the task's gains with [fixed] applied, built (and so checked) once, here
     base_gains: object = dataclasses.field(default=None, compare=False, repr=False)
+    # design "points" (built by code, not from TOML: `bioimp.sensitivity`): axis name -> (N,)
+    # the configurations' values, in config-id order
+    points: dict | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict:
         """The resolved spec as plain JSON (what the hash is taken of)."""
@@ -132,6 +135,7 @@ class SweepSpec:
             "fixed": self.fixed,
             "axes": [a.to_json() for a in self.axes],
             "score": self.score,
+            **({"points_sha256": points_digest(self.points)} if self.points else {}),
         }
 
     def identity(self, backend: str) -> dict:
@@ -303,6 +307,19 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         loaded_task=task,
         base_gains=base_gains,
     )
+
+
+def points_digest(points: dict) -> str:
+    """SHA-256 of a "points" design's values (float64, axis by axis in order)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name, values in points.items():
+        h.update(name.encode() + b"\0")
+        h.update(np.ascontiguousarray(values, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def design_size(axes, design: str, samples: int | None) -> int:

@@ -1,0 +1,121 @@
+"""SALib's samplers and estimators, on the unit cube of the parameters (no estimator of our own).
+
+Every method samples u in [0, 1]^D (SALib's problem with unit bounds) and the spec maps u onto each
+parameter's range, linearly or in log (`bioimp.sweep.design.from_unit`), so a log-scaled gain is
+screened in log space. Indices are then with respect to u: for a linear parameter that is its
+value up to the range's width; for a log one, its logarithm.
+
+- ``morris``: Morris's elementary effects (`SALib.sample.morris`, `SALib.analyze.morris`):
+  ``trajectories`` x (D + 1) samples on a ``levels``-level grid; per parameter mu* (the mean
+  absolute effect), its bootstrap confidence interval, mu and sigma (non-linearity or
+  interaction).
+- ``sobol``: Saltelli's scheme (`SALib.sample.sobol`, `SALib.analyze.sobol`): ``base_samples``
+  x (2 D + 2) samples with second-order indices, else x (D + 2); S1, ST (and S2) with bootstrap
+  confidence intervals (``bootstrap`` resamples, 95 %).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bioimp.errors import BioimpError
+
+METHODS = ("morris", "sobol")
+CONF_LEVEL = 0.95
+# the columns each method reports per parameter, and where its confidence half-width sits
+INDICES = {
+    "morris": (("mu_star", "mu_star_conf"), ("mu", None), ("sigma", None)),
+    "sobol": (("S1", "S1_conf"), ("ST", "ST_conf")),
+}
+
+
+def problem(names) -> dict:
+    return {
+        "num_vars": len(names),
+        "names": list(names),
+        "bounds": [[0.0, 1.0]] * len(names),
+    }
+
+
+def n_samples(method: str, settings: dict, d: int) -> int:
+    if method == "morris":
+        return settings["trajectories"] * (d + 1)
+    per = 2 * d + 2 if settings["second_order"] else d + 2
+    return settings["base_samples"] * per
+
+
+def sample(method: str, names, settings: dict, seed: int) -> np.ndarray:
+    """(N, D) unit samples of ``method`` (deterministic in ``seed``)."""
+    prob = problem(names)
+    if method == "morris":
+        from SALib.sample import morris
+
+        return morris.sample(
+            prob, settings["trajectories"], num_levels=settings["levels"], seed=seed
+        )
+    if method == "sobol":
+        from SALib.sample import sobol
+
+        return sobol.sample(
+            prob,
+            settings["base_samples"],
+            calc_second_order=settings["second_order"],
+            scramble=True,
+            seed=seed,
+        )
+    raise BioimpError(f"method: {method!r} is not one of {', '.join(METHODS)}")
+
+
+def analyze(
+    method: str, names, settings: dict, u: np.ndarray, y: np.ndarray, seed: int
+):
+    """SALib's indices of outputs ``y`` (N,) at unit samples ``u`` (N, D): a list of rows
+    ``{"parameter", "index", "value", "conf"}`` (``conf`` the 95 % half-width, or None)."""
+    prob = problem(names)
+    if method == "morris":
+        from SALib.analyze import morris
+
+        si = morris.analyze(
+            prob,
+            u,
+            y,
+            num_levels=settings["levels"],
+            conf_level=CONF_LEVEL,
+            num_resamples=settings["bootstrap"],
+            seed=seed,
+        )
+    else:
+        from SALib.analyze import sobol
+
+        si = sobol.analyze(
+            prob,
+            y,
+            calc_second_order=settings["second_order"],
+            num_resamples=settings["bootstrap"],
+            conf_level=CONF_LEVEL,
+            seed=seed,
+        )
+    rows = []
+    for i, name in enumerate(names):
+        for index, conf in INDICES[method]:
+            rows.append(
+                {
+                    "parameter": name,
+                    "index": index,
+                    "value": float(np.asarray(si[index])[i]),
+                    "conf": None if conf is None else float(np.asarray(si[conf])[i]),
+                }
+            )
+    if method == "sobol" and settings["second_order"]:
+        s2, s2c = np.asarray(si["S2"]), np.asarray(si["S2_conf"])
+        for i, a in enumerate(names):
+            for j in range(i + 1, len(names)):
+                rows.append(
+                    {
+                        "parameter": f"{a} x {names[j]}",
+                        "index": "S2",
+                        "value": float(s2[i, j]),
+                        "conf": float(s2c[i, j]),
+                    }
+                )
+    return rows

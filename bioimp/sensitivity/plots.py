@@ -1,0 +1,129 @@
+"""Figures of a sensitivity study: Morris mu*-sigma, Sobol S1/ST with intervals, a heatmap."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from bioimp import figures
+
+plt = figures.plt
+
+
+def _pick(indices, metric: str, index: str):
+    rows = [
+        (p, v, c)
+        for m, p, i, v, c in zip(
+            indices["metric"].to_pylist(),
+            indices["parameter"].to_pylist(),
+            indices["index"].to_pylist(),
+            indices["value"].to_pylist(),
+            indices["conf"].to_pylist(),
+            strict=True,
+        )
+        if m == metric and i == index
+    ]
+    names = [r[0] for r in rows]
+    return names, np.array([r[1] for r in rows]), np.array([r[2] or 0.0 for r in rows])
+
+
+def _metrics(indices) -> list[str]:
+    return list(dict.fromkeys(indices["metric"].to_pylist()))
+
+
+def morris(spec, indices, path) -> str:
+    metrics = _metrics(indices)
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.6 * len(metrics), 4.2), squeeze=False
+    )
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        names, mu_star, conf = _pick(indices, metric, "mu_star")
+        _, sigma, _ = _pick(indices, metric, "sigma")
+        ax.errorbar(mu_star, sigma, xerr=conf, fmt="o", ms=5, capsize=2)
+        for name, x, y in zip(names, mu_star, sigma, strict=True):
+            ax.annotate(
+                name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points"
+            )
+        top = max(float(np.max(mu_star)), float(np.max(sigma)), 1e-30) * 1.1
+        ax.plot(
+            [0, top], [0, top], ls=":", c="0.6", lw=0.8
+        )  # sigma = mu*: strongly non-linear
+        ax.set_xlabel("mu* (mean |elementary effect|)")
+        ax.set_ylabel("sigma")
+        ax.set_title(metric)
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"{spec.sweep.name}: Morris screening, {spec.settings['trajectories']} trajectories, "
+        "95 % intervals of mu*"
+    )
+    fig.tight_layout()
+    return figures.save(fig, path)
+
+
+def sobol(spec, indices, path) -> str:
+    metrics = _metrics(indices)
+    fig, axes = plt.subplots(
+        len(metrics), 1, figsize=(7.5, 2.6 * len(metrics)), squeeze=False
+    )
+    for ax, metric in zip(axes[:, 0], metrics, strict=True):
+        names, s1, c1 = _pick(indices, metric, "S1")
+        _, st, ct = _pick(indices, metric, "ST")
+        x = np.arange(len(names))
+        ax.bar(x - 0.2, s1, 0.4, yerr=c1, capsize=2, label="S1 (first order)")
+        ax.bar(x + 0.2, st, 0.4, yerr=ct, capsize=2, label="ST (total)")
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(metric)
+        ax.axhline(0, c="0.5", lw=0.6)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(
+        f"{spec.sweep.name}: Sobol indices, {spec.settings['base_samples']} base samples, "
+        "95 % bootstrap intervals"
+    )
+    fig.tight_layout()
+    return figures.save(fig, path)
+
+
+def heatmap(spec, indices, path) -> str:
+    metrics = _metrics(indices)
+    index = "mu_star" if spec.method == "morris" else "ST"
+    names = spec.names
+    grid = np.full((len(names), len(metrics)), np.nan)
+    for j, metric in enumerate(metrics):
+        got, values, _ = _pick(indices, metric, index)
+        if spec.method == "morris" and np.max(values) > 0:
+            values = values / np.max(
+                values
+            )  # mu* has the metric's units: normalise per metric
+        for name, v in zip(got, values, strict=True):
+            grid[names.index(name), j] = v
+    fig, ax = plt.subplots(figsize=(1.4 * len(metrics) + 3, 0.4 * len(names) + 1.8))
+    im = ax.imshow(grid, cmap="viridis", aspect="auto", vmin=0)
+    ax.set_xticks(range(len(metrics)), metrics)
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    for i in range(len(names)):
+        for j in range(len(metrics)):
+            if np.isfinite(grid[i, j]):
+                ax.text(
+                    j,
+                    i,
+                    f"{grid[i, j]:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="w" if grid[i, j] < 0.6 * np.nanmax(grid) else "k",
+                )
+    label = "mu* / the metric's largest mu*" if spec.method == "morris" else "ST"
+    fig.colorbar(im, ax=ax, label=label)
+    ax.set_title(f"{spec.sweep.name}: {label}")
+    fig.tight_layout()
+    return figures.save(fig, path)
+
+
+def draw(spec, indices, out_dir) -> list[str]:
+    main = morris if spec.method == "morris" else sobol
+    return [
+        main(spec, indices, os.path.join(out_dir, f"{spec.method}.png")),
+        heatmap(spec, indices, os.path.join(out_dir, "heatmap.png")),
+    ]

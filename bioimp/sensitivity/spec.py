@@ -1,0 +1,185 @@
+"""Sensitivity specs: a sweep spec whose design is a sensitivity method's samples.
+
+    name = "pouring_morris"
+    task = "pouring"
+    duration = 1.0                 # optional, as in a sweep spec; so are seed, chunk_size, backend
+    method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`)
+    metrics = ["rmse", "effort", "score"]   # default: rmse, effort, max_abs_error, score
+    max_diverged = 0.0             # the fraction of samples a metric may lose (`bioimp.sensitivity`)
+
+    [fixed]                        # as a sweep's
+    [axes]                         # as a sweep's, each a range: { range = [lo, hi], scale = "log" }
+    pi = { range = [0.8, 1.6] }
+    "beta.scale" = { range = [0.25, 4.0], scale = "log" }
+
+    [morris]                       # trajectories (default 10), levels (4), bootstrap (1000)
+    trajectories = 20
+    [sobol]                        # base_samples (a power of 2, default 64), second_order (false),
+    base_samples = 128             # bootstrap (100)
+
+    [score]                        # as a sweep's: the "score" metric
+
+Everything a sweep spec holds is checked as a sweep checks it (the same messages, the same
+parameter names); the samples are evaluated as a sweep's configurations are (chunked, vmapped,
+sharded, one verified Parquet file per chunk, resumable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from bioimp import _fields as fields
+from bioimp import metrics as loop_metrics
+from bioimp.errors import BioimpError
+from bioimp.sensitivity import methods
+from bioimp.sweep import design
+from bioimp.sweep import spec as sweep_spec
+
+OWN_KEYS = {"method", "metrics", "max_diverged", "morris", "sobol"}
+DEFAULT_METRICS = ("rmse", "effort", "max_abs_error", "score")
+METRICS = tuple(loop_metrics.SCALAR_METRICS) + ("score",)
+DEFAULTS = {
+    "morris": {"trajectories": 10, "levels": 4, "bootstrap": 1000},
+    "sobol": {"base_samples": 64, "second_order": False, "bootstrap": 100},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SensitivitySpec:
+    method: str
+    settings: dict
+    metrics: tuple
+    max_diverged: float
+    unit: np.ndarray = dataclasses.field(
+        compare=False, repr=False
+    )  # (N, D) unit samples
+    sweep: sweep_spec.SweepSpec = dataclasses.field(compare=False, repr=False)
+    text: str = ""
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.sweep.axes]
+
+    def to_json(self) -> dict:
+        return {
+            "method": self.method,
+            "settings": self.settings,
+            "metrics": list(self.metrics),
+            "max_diverged": self.max_diverged,
+            "samples": int(len(self.unit)),
+            "sweep": self.sweep.to_json(),
+        }
+
+    def hash(self) -> str:
+        backend = self.sweep.backend or "default"
+        return fields.digest(
+            fields.identity(self.to_json(), self.sweep.inputs, backend=backend)
+        )
+
+
+def load(path) -> SensitivitySpec:
+    """Read and check a sensitivity spec; raises `BioimpError` naming the field."""
+    return fields.load(path, "sensitivity spec", from_dict)
+
+
+def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySpec:
+    for key in ("design", "samples"):
+        if key in raw:
+            raise BioimpError(
+                f"{key}: a sensitivity spec's samples come from its method; drop it"
+            )
+    fields.known_keys(raw, (sweep_spec.TOP_KEYS - {"design", "samples"}) | OWN_KEYS)
+    method = fields.string(raw, "method", None, methods.METHODS)
+    if method is None:
+        raise BioimpError(f"method: required, one of {', '.join(methods.METHODS)}")
+    for other in set(methods.METHODS) - {method}:
+        if other in raw:
+            raise BioimpError(
+                f"{other}: settings of another method; this spec's is {method}"
+            )
+    settings = _settings(method, fields.table(raw, method, "trajectories = 10"))
+    wanted = raw.get("metrics", list(DEFAULT_METRICS))
+    if (
+        not isinstance(wanted, list)
+        or not wanted
+        or not all(isinstance(m, str) for m in wanted)
+    ):
+        raise BioimpError(
+            'metrics: must be a non-empty list of names, e.g. ["rmse", "effort"]'
+        )
+    unknown = [m for m in wanted if m not in METRICS]
+    if unknown:
+        raise BioimpError(
+            f"metrics: unknown {', '.join(unknown)}; one of {', '.join(METRICS)}"
+        )
+    max_diverged = fields.number(raw.get("max_diverged", 0.0), "max_diverged")
+    if not 0 <= max_diverged < 1:
+        raise BioimpError(
+            f"max_diverged: must be a fraction in [0, 1), got {max_diverged:g}"
+        )
+    axes_raw = raw.get("axes", {})
+    if isinstance(axes_raw, dict):
+        for name, table in axes_raw.items():
+            if isinstance(table, dict) and "range" not in table:
+                raise BioimpError(
+                    f"axes.{name}: a sensitivity parameter needs range = [lo, hi]"
+                )
+    d = len(axes_raw) if isinstance(axes_raw, dict) else 0
+    n = methods.n_samples(method, settings, max(d, 1))
+    sweep_raw = {k: v for k, v in raw.items() if k not in OWN_KEYS}
+    sweep = sweep_spec.from_dict(
+        {**sweep_raw, "design": "random", "samples": n}, base_dir, source
+    )
+    if method == "sobol" and len(sweep.axes) < 2:
+        raise BioimpError("axes: Sobol indices need at least two parameters")
+    names = [a.name for a in sweep.axes]
+    unit = np.asarray(methods.sample(method, names, settings, sweep.seed), float)
+    points = {
+        a.name: design.from_unit(a, np.clip(unit[:, i], 0.0, 1.0))
+        for i, a in enumerate(sweep.axes)
+    }
+    sweep = dataclasses.replace(
+        sweep, design="points", samples=len(unit), points=points
+    )
+    return SensitivitySpec(
+        method=method,
+        settings=settings,
+        metrics=tuple(wanted),
+        max_diverged=float(max_diverged),
+        unit=unit,
+        sweep=sweep,
+        text=sweep.text,
+    )
+
+
+def _settings(method: str, given: dict) -> dict:
+    out = dict(DEFAULTS[method])
+    extra = sorted(set(given) - set(out))
+    if extra:
+        raise BioimpError(
+            f"{method}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(out))}"
+        )
+    for key, value in given.items():
+        where = f"{method}.{key}"
+        if key == "second_order":
+            if not isinstance(value, bool):
+                raise BioimpError(f"{where}: must be true or false, got {value!r}")
+            out[key] = value
+            continue
+        out[key] = fields.number(value, where, integer=True)
+    if method == "morris":
+        if out["trajectories"] < 2:
+            raise BioimpError("morris.trajectories: must be >= 2")
+        if out["levels"] < 2 or out["levels"] % 2:
+            raise BioimpError("morris.levels: must be an even number >= 2")
+    else:
+        b = out["base_samples"]
+        if b < 2 or b & (b - 1):
+            raise BioimpError(
+                f"sobol.base_samples: must be a power of 2 (Sobol' sequences), got {b}"
+            )
+    if out["bootstrap"] < 1:
+        raise BioimpError(f"{method}.bootstrap: must be >= 1")
+    return out

@@ -1,0 +1,177 @@
+"""Sensitivity studies (`bioimp.sensitivity`, `bioimp sensitivity`): SALib through the sweep path."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from bioimp import cli, sensitivity
+from bioimp import metrics as loop_metrics
+from bioimp.errors import BioimpError
+from bioimp.sensitivity import spec as sens_spec
+from bioimp.sweep import evaluate
+
+# x1..x3 of the Ishigami function on three unbounded task conditions (rad added to DMP goals)
+ISHIGAMI = """
+name = "ishigami"
+task = "pouring"
+duration = 0.01
+method = "sobol"
+seed = 0
+metrics = ["rmse"]
+[axes]
+"task.goal_offset.S0" = { range = [-3.141592653589793, 3.141592653589793] }
+"task.goal_offset.S1" = { range = [-3.141592653589793, 3.141592653589793] }
+"task.goal_offset.E0" = { range = [-3.141592653589793, 3.141592653589793] }
+[sobol]
+base_samples = 1024
+bootstrap = 200
+"""
+ISHIGAMI_S1 = (0.3139, 0.4424, 0.0)
+ISHIGAMI_ST = (0.5576, 0.4424, 0.2437)
+
+
+def _ishigami(plan, chunk):
+    """The model function in place of the simulator: rmse = Ishigami(x1, x2, x3) (a = 7, b = 0.1),
+    every other metric zero, the rows built as a simulated chunk's are."""
+    x1, x2, x3 = (
+        plan.values[f"task.goal_offset.{j}"][chunk.ids] for j in ("S0", "S1", "E0")
+    )
+    f = np.sin(x1) + 7.0 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
+    c, n = len(chunk.ids), len(plan.joint_names)
+    m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
+    m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
+    m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+    m["rmse"] = f
+    return evaluate.rows(plan, chunk, m)
+
+
+def _write(tmp_path, text, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_ishigami_through_the_study_path_gives_its_analytic_indices(tmp_path):
+    """spec -> SALib samples -> chunked evaluation (a sweep of points, Parquet) -> SALib: the
+    analytic S1 and ST of the Ishigami function lie within the reported 95 % intervals."""
+    spec = sens_spec.load(_write(tmp_path, ISHIGAMI))
+    assert len(spec.unit) == 1024 * 5
+    meta = sensitivity.run(
+        spec, tmp_path / "out", backend="mujoco", progress=False, evaluator=_ishigami
+    )
+    table = pq.read_table(tmp_path / "out" / "indices.parquet").to_pylist()
+    got = {(r["parameter"], r["index"]): (r["value"], r["conf"]) for r in table}
+    for j, (s1, st) in enumerate(zip(ISHIGAMI_S1, ISHIGAMI_ST, strict=True)):
+        name = spec.names[j]
+        for index, want in (("S1", s1), ("ST", st)):
+            value, conf = got[(name, index)]
+            assert abs(value - want) <= conf, (name, index, value, want, conf)
+    assert meta["metrics"]["rmse"] == {
+        "diverged": 0,
+        "samples": 5120,
+        "status": "analysed",
+    }
+
+
+def test_the_diverged_policy():
+    """Above max_diverged the metric is refused; at or below, non-finite values are capped at the
+    largest finite one; NaN never reaches SALib."""
+    y = np.array([1.0, np.nan, 3.0, np.inf])
+    values, count, refused = sensitivity.run_module.prepared(y, 0.25)
+    assert values is None and count == 2 and "2 of 4 samples" in refused
+    values, count, refused = sensitivity.run_module.prepared(y, 0.5)
+    assert refused is None and count == 2
+    np.testing.assert_array_equal(values, [1.0, 3.0, 3.0, 3.0])
+
+
+MORRIS = """
+name = "tiny_morris"
+task = "pouring"
+duration = 0.1
+method = "morris"
+metrics = ["rmse", "effort", "score"]
+[axes]
+pi = { range = [0.8, 1.6] }
+"beta.scale" = { range = [0.25, 4.0], scale = "log" }
+a = { range = [0.01, 0.2], scale = "log" }
+[morris]
+trajectories = 4
+[score]
+effort = 0.005
+"""
+
+
+def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
+    path = _write(tmp_path, MORRIS)
+    out = tmp_path / "out"
+    argv = [
+        "sensitivity",
+        str(path),
+        "--out",
+        str(out),
+        "--backend",
+        "mujoco",
+        "--no-progress",
+    ]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "rmse mu_star" in text and "effort mu_star" in text
+    for name in (
+        "indices.parquet",
+        "indices.csv",
+        "sensitivity.json",
+        "morris.png",
+        "heatmap.png",
+        "spec.toml",
+    ):
+        assert (out / name).stat().st_size > 0, name
+    meta = json.loads((out / "sensitivity.json").read_text())
+    assert meta["samples"] == 4 * 4 and meta["parameters"] == ["pi", "beta.scale", "a"]
+    rows = pq.read_table(out / "indices.parquet").to_pylist()
+    mu_star = {
+        r["parameter"]: r["value"]
+        for r in rows
+        if r["metric"] == "rmse" and r["index"] == "mu_star"
+    }
+    assert set(mu_star) == {"pi", "beta.scale", "a"} and max(mu_star.values()) > 0
+    # the samples are a sweep directory: a rerun is refused, --overwrite replaces
+    assert cli.main(argv) == 2
+    assert "finished study" in capsys.readouterr().err
+    assert cli.main(argv + ["--overwrite"]) == 0
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (('method = "morris"', ""), "method: required, one of morris, sobol"),
+        (('method = "morris"', 'method = "fast"'), "method: 'fast' is not one of"),
+        (("trajectories = 4", "trajectories = 4\nwalks = 3"), "morris: unknown key"),
+        (
+            ('method = "morris"', 'design = "grid"\nmethod = "morris"'),
+            "design: a sensitivity spec's samples",
+        ),
+        (
+            ('a = { range = [0.01, 0.2], scale = "log" }', "a = { values = [0.05] }"),
+            "axes.a: a sensitivity parameter needs range",
+        ),
+        (
+            ('metrics = ["rmse", "effort", "score"]', 'metrics = ["speed"]'),
+            "metrics: unknown speed",
+        ),
+        (
+            ("pi = { range = [0.8, 1.6] }", "pi = { range = [0.0, 1.6] }"),
+            "axes.pi.range: 0 is not allowed",
+        ),
+    ],
+)
+def test_bad_studies_are_refused_by_name(tmp_path, change, message):
+    with pytest.raises(BioimpError, match=message):
+        sens_spec.load(_write(tmp_path, MORRIS.replace(*change)))
+
+
+def test_sobol_needs_a_power_of_two(tmp_path):
+    text = ISHIGAMI.replace("base_samples = 1024", "base_samples = 1000")
+    with pytest.raises(BioimpError, match="sobol.base_samples: must be a power of 2"):
+        sens_spec.load(_write(tmp_path, text))
