@@ -277,7 +277,7 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
         f"{spec.sweep.name}: {spec.method}, {meta['samples']} samples x {meta['n_steps']} steps "
         f"on {meta['backend']} in {meta['evaluation_wall_s']:.1f} s"
     )
-    index = "mu_star" if spec.method == "morris" else "ST"
+    index = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}[spec.method]
     table = meta["indices"]
     for metric, report in meta["metrics"].items():
         if report["status"] == "refused":
@@ -294,8 +294,10 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
             )
             if m == metric and i == index
         ]
-        rows.sort(key=lambda r: -r[1])
-        shown = ", ".join(f"{p} {v:.3g} +- {c or 0:.2g}" for p, v, c in rows)
+        rows.sort(key=lambda r: -abs(r[1]))
+        shown = ", ".join(
+            f"{p} {v:.3g}" + ("" if c is None else f" +- {c:.2g}") for p, v, c in rows
+        )
         extra = (
             f" ({report['diverged']} diverged, capped)" if report["diverged"] else ""
         )

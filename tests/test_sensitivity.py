@@ -145,7 +145,7 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
 @pytest.mark.parametrize(
     "change, message",
     [
-        (('method = "morris"', ""), "method: required, one of morris, sobol"),
+        (('method = "morris"', ""), "method: required, one of morris, sobol, local"),
         (('method = "morris"', 'method = "fast"'), "method: 'fast' is not one of"),
         (("trajectories = 4", "trajectories = 4\nwalks = 3"), "morris: unknown key"),
         (
@@ -175,3 +175,74 @@ def test_sobol_needs_a_power_of_two(tmp_path):
     text = ISHIGAMI.replace("base_samples = 1024", "base_samples = 1000")
     with pytest.raises(BioimpError, match="sobol.base_samples: must be a power of 2"):
         sens_spec.load(_write(tmp_path, text))
+
+
+LOCAL = """
+name = "tiny_local"
+task = "pouring"
+duration = 0.3
+method = "local"
+metrics = ["rmse", "effort", "score"]
+[axes]
+pi = { range = [0.8, 1.6] }
+"beta.scale" = { range = [0.25, 4.0], scale = "log" }
+"alpha.W2" = { range = [1.0, 40.0], scale = "log" }
+[fixed]
+beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
+[score]
+effort = 0.005
+"""
+
+
+def test_local_elasticities_match_central_differences(tmp_path):
+    """Forward mode through the loop (float64) against central differences in log p of the
+    same metrics: d log m / d log p to 1e-4 relative (1e-9 absolute for the near-zero ones)."""
+    import jax
+    import jax.numpy as jnp
+
+    import bioimp
+    from bioimp.sensitivity import local
+
+    spec = sens_spec.load(_write(tmp_path, LOCAL))
+    with jax.enable_x64(True):
+        model = bioimp.robots.load("baxter_left")  # a fresh model: a float64 plant
+        rows, nominal = local.elasticities(spec, jnp.float64, model)
+        fn, _ = local.metric_function(spec, jnp.float64, model)
+        fn = jax.jit(fn)
+        theta = np.array([local.nominal_values(spec)[n] for n in spec.names])
+        h = 1e-5
+        for i, name in enumerate(spec.names):
+            up, down = theta.copy(), theta.copy()
+            up[i] *= np.exp(h)
+            down[i] *= np.exp(-h)
+            m_up, m_down = fn(jnp.asarray(up)), fn(jnp.asarray(down))
+            for metric in spec.metrics:
+                fd = (float(m_up[metric]) - float(m_down[metric])) / (
+                    2 * h * nominal[metric]
+                )
+                got = next(
+                    r["value"]
+                    for r in rows
+                    if r["metric"] == metric and r["parameter"] == name
+                )
+                np.testing.assert_allclose(
+                    got, fd, rtol=1e-4, atol=1e-9, err_msg=f"{metric} {name}"
+                )
+    assert any(abs(r["value"]) > 1e-3 for r in rows if r["parameter"] == "beta.scale")
+
+
+def test_a_local_study_writes_its_indices(tmp_path, capsys):
+    out = tmp_path / "out"
+    path = _write(tmp_path, LOCAL)
+    assert cli.main(["sensitivity", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert "rmse elasticity" in capsys.readouterr().out
+    meta = json.loads((out / "sensitivity.json").read_text())
+    assert meta["nominal_values"] == {"pi": 1.2, "beta.scale": 1.0, "alpha.W2": 8.0}
+    assert (out / "heatmap.png").stat().st_size > 0
+    rows = pq.read_table(out / "indices.parquet").to_pylist()
+    assert len(rows) == 3 * 3 and {r["index"] for r in rows} == {"elasticity"}
+    bad = LOCAL.replace('"alpha.W2" = { range', '"task.tau" = { range')
+    with pytest.raises(
+        BioimpError, match="axes.task.tau: local elasticities are taken for gains"
+    ):
+        sensitivity.run(sens_spec.load(_write(tmp_path, bad, "b.toml")), tmp_path / "b")

@@ -678,7 +678,14 @@ def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
     assert str(err.value) == "tau: expected () or (), got (3,)".replace(" or ()", "")
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize(
+    "seed",
+    [
+        0,
+        pytest.param(1, marks=pytest.mark.slow),
+        pytest.param(2, marks=pytest.mark.slow),
+    ],
+)
 def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
     """jax.grad w.r.t. every gain field, projected on a random direction, against a central
     difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and

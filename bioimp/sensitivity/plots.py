@@ -87,7 +87,7 @@ def sobol(spec, indices, path) -> str:
 
 def heatmap(spec, indices, path) -> str:
     metrics = _metrics(indices)
-    index = "mu_star" if spec.method == "morris" else "ST"
+    index = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}[spec.method]
     names = spec.names
     grid = np.full((len(names), len(metrics)), np.nan)
     for j, metric in enumerate(metrics):
@@ -99,7 +99,11 @@ def heatmap(spec, indices, path) -> str:
         for name, v in zip(got, values, strict=True):
             grid[names.index(name), j] = v
     fig, ax = plt.subplots(figsize=(1.4 * len(metrics) + 3, 0.4 * len(names) + 1.8))
-    im = ax.imshow(grid, cmap="viridis", aspect="auto", vmin=0)
+    if spec.method == "local":  # elasticities have a sign
+        top = float(np.nanmax(np.abs(grid))) or 1.0
+        im = ax.imshow(grid, cmap="RdBu_r", aspect="auto", vmin=-top, vmax=top)
+    else:
+        im = ax.imshow(grid, cmap="viridis", aspect="auto", vmin=0)
     ax.set_xticks(range(len(metrics)), metrics)
     ax.set_yticks(range(len(names)), names, fontsize=8)
     for i in range(len(names)):
@@ -114,7 +118,11 @@ def heatmap(spec, indices, path) -> str:
                     fontsize=7,
                     color="w" if grid[i, j] < 0.6 * np.nanmax(grid) else "k",
                 )
-    label = "mu* / the metric's largest mu*" if spec.method == "morris" else "ST"
+    label = {
+        "morris": "mu* / the metric's largest mu*",
+        "sobol": "ST",
+        "local": "elasticity d log(metric) / d log(parameter)",
+    }[spec.method]
     fig.colorbar(im, ax=ax, label=label)
     ax.set_title(f"{spec.sweep.name}: {label}")
     fig.tight_layout()
@@ -122,6 +130,8 @@ def heatmap(spec, indices, path) -> str:
 
 
 def draw(spec, indices, out_dir) -> list[str]:
+    if spec.method == "local":
+        return [heatmap(spec, indices, os.path.join(out_dir, "heatmap.png"))]
     main = morris if spec.method == "morris" else sobol
     return [
         main(spec, indices, os.path.join(out_dir, f"{spec.method}.png")),

@@ -129,6 +129,8 @@ def run(
     out_dir = os.path.abspath(os.fspath(out_dir))
     _check_dir(out_dir, overwrite)
     t0 = time.perf_counter()
+    if spec.method == "local":
+        return _run_local(spec, out_dir, plots, t0)
     manifest = execute.run(
         spec.sweep,
         os.path.join(out_dir, SAMPLES),
@@ -157,10 +159,37 @@ def run(
         "samples_wall_s": manifest.get("wall_s"),
         "environment": provenance.environment(),
     }
-    columns = {
-        k: [r[k] for r in rows]
-        for k in ("metric", "parameter", "index", "value", "conf", "diverged")
+    return _write(spec, out_dir, rows, meta, plots)
+
+
+def _run_local(spec, out_dir, plots, t0) -> dict:
+    from bioimp.sensitivity import local
+
+    rows, nominal = local.elasticities(spec)
+    rows = [{**r, "diverged": 0} for r in rows]
+    _, n_steps = local.metric_function(spec)
+    meta = {
+        "spec_hash": spec.hash(),
+        "spec": spec.to_json(),
+        "inputs": spec.sweep.inputs,
+        "method": "local",
+        "parameters": spec.names,
+        "nominal_values": local.nominal_values(spec),
+        "nominal_metrics": nominal,
+        "samples": 0,
+        "backend": "mjx",
+        "n_steps": n_steps,
+        "metrics": {m: {"status": "analysed", "diverged": 0} for m in spec.metrics},
+        "evaluation_wall_s": time.perf_counter() - t0,
+        "environment": provenance.environment(),
     }
+    return _write(spec, out_dir, rows, meta, plots)
+
+
+def _write(spec, out_dir, rows, meta, plots) -> dict:
+    os.makedirs(out_dir, exist_ok=True)
+    keys = ("metric", "parameter", "index", "value", "conf", "diverged")
+    columns = {k: [r[k] for r in rows] for k in keys}
     indices = pa.table(
         {
             "metric": pa.array(columns["metric"], pa.string()),

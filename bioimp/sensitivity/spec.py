@@ -3,7 +3,8 @@
     name = "pouring_morris"
     task = "pouring"
     duration = 1.0                 # optional, as in a sweep spec; so are seed, chunk_size, backend
-    method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`)
+    method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`) | local
+                                   # (`bioimp.sensitivity.local`: elasticities at the nominal point)
     metrics = ["rmse", "effort", "score"]   # default: rmse, effort, max_abs_error, score
     max_diverged = 0.0             # the fraction of samples a metric may lose (`bioimp.sensitivity`)
 
@@ -38,6 +39,7 @@ from bioimp.sweep import design
 from bioimp.sweep import spec as sweep_spec
 
 OWN_KEYS = {"method", "metrics", "max_diverged", "morris", "sobol"}
+METHODS = methods.METHODS + ("local",)
 DEFAULT_METRICS = ("rmse", "effort", "max_abs_error", "score")
 METRICS = tuple(loop_metrics.SCALAR_METRICS) + ("score",)
 DEFAULTS = {
@@ -91,15 +93,19 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
                 f"{key}: a sensitivity spec's samples come from its method; drop it"
             )
     fields.known_keys(raw, (sweep_spec.TOP_KEYS - {"design", "samples"}) | OWN_KEYS)
-    method = fields.string(raw, "method", None, methods.METHODS)
+    method = fields.string(raw, "method", None, METHODS)
     if method is None:
-        raise BioimpError(f"method: required, one of {', '.join(methods.METHODS)}")
+        raise BioimpError(f"method: required, one of {', '.join(METHODS)}")
     for other in set(methods.METHODS) - {method}:
         if other in raw:
             raise BioimpError(
                 f"{other}: settings of another method; this spec's is {method}"
             )
-    settings = _settings(method, fields.table(raw, method, "trajectories = 10"))
+    settings = (
+        {}
+        if method == "local"
+        else _settings(method, fields.table(raw, method, "x = 1"))
+    )
     wanted = raw.get("metrics", list(DEFAULT_METRICS))
     if (
         not isinstance(wanted, list)
@@ -127,7 +133,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
                     f"axes.{name}: a sensitivity parameter needs range = [lo, hi]"
                 )
     d = len(axes_raw) if isinstance(axes_raw, dict) else 0
-    n = methods.n_samples(method, settings, max(d, 1))
+    n = 1 if method == "local" else methods.n_samples(method, settings, max(d, 1))
     sweep_raw = {k: v for k, v in raw.items() if k not in OWN_KEYS}
     sweep = sweep_spec.from_dict(
         {**sweep_raw, "design": "random", "samples": n}, base_dir, source
@@ -135,6 +141,15 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
     if method == "sobol" and len(sweep.axes) < 2:
         raise BioimpError("axes: Sobol indices need at least two parameters")
     names = [a.name for a in sweep.axes]
+    if method == "local":  # no samples: one forward-mode run at the nominal point
+        return SensitivitySpec(
+            method=method,
+            settings=settings,
+            metrics=tuple(wanted),
+            max_diverged=float(max_diverged),
+            unit=np.zeros((0, len(names))),
+            sweep=sweep,
+        )
     unit = np.asarray(methods.sample(method, names, settings, sweep.seed), float)
     points = {
         a.name: design.from_unit(a, np.clip(unit[:, i], 0.0, 1.0))

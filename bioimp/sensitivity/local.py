@@ -1,0 +1,130 @@
+"""Local elasticities by forward-mode autodiff through the closed loop (MJX).
+
+At the nominal point (the task's gains with the spec's [fixed] applied; a ``.scale`` factor at 1),
+the elasticity of metric m to parameter p is d(log m) / d(log p) = (p / m) dm/dp: the relative
+change of the metric per relative change of the parameter. Each parameter is one `jax.jvp`
+tangent, p e_p, pushed through one MJX run; the P tangents are vmapped, so the nominal run is
+computed once and no reverse pass or checkpoint is needed. Gains only: a task condition or a plant
+parameter has no log scale to take elasticities in (a goal offset of 0) and is refused by name.
+The score's elasticity is that of tracking * rmse + effort * effort, the failure rule left out (a
+derivative has no saturation threshold).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bioimp import adaptation, params, robots, sim
+from bioimp.errors import BioimpError
+
+
+def nominal_values(spec) -> dict:
+    """Each axis's value at the nominal point (a gain's base value, a factor's 1)."""
+    sweep = spec.sweep
+    task = sweep.loaded_task
+    joints = robots.joint_names(task.model())
+    base = adaptation.make(len(joints), **{**task.gains, **sweep.fixed}, xp=np)
+    out = {}
+    for axis in sweep.axes:
+        p = axis.param
+        if p.kind != "gain":
+            raise BioimpError(
+                f"axes.{p.name}: local elasticities are taken for gains only (a log scale "
+                "around a positive nominal value)"
+            )
+        if p.factor:
+            out[p.name] = 1.0
+            continue
+        value = np.asarray(getattr(base, p.target), float)
+        if p.joint is not None:
+            value = value[joints.index(p.joint)]
+        elif value.ndim:
+            if not np.allclose(value, value[0]):
+                raise BioimpError(
+                    f"axes.{p.name}: the nominal {p.target} differs per joint; name one joint "
+                    f"({p.target}.{joints[0]}) or a factor ({p.target}.scale)"
+                )
+            value = value[0]
+        if not value > 0:
+            raise BioimpError(
+                f"axes.{p.name}: the nominal value {value:g} is not positive"
+            )
+        out[p.name] = float(value)
+    return out
+
+
+def metric_function(spec, dtype=jnp.float32, model=None):
+    """``theta (P,) -> {metric: value}`` at one configuration, differentiable (MJX)."""
+    sweep = spec.sweep
+    task = sweep.loaded_task
+    model = model if model is not None else task.model()
+    joints = robots.joint_names(model)
+    reference = task.reference()
+    if dtype == jnp.float64:
+        reference = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), reference)
+    base = {**task.gains, **sweep.fixed}
+    base_gains = adaptation.make(len(joints), **base, xp=np)
+    param_list = [a.param for a in sweep.axes]
+    n_steps = (
+        task.n_steps
+        if sweep.duration is None
+        else round(sweep.duration * task.control_rate)
+    )
+    wrench = task.wrench()
+    if wrench is not None:
+        wrench = wrench[:n_steps]
+    weights = sweep.score
+
+    def metrics_of(theta):
+        by_name = {p.name: theta[i][None] for i, p in enumerate(param_list)}
+        fields = params.gain_fields(
+            base, base_gains, param_list, by_name, joints, xp=jnp
+        )
+        gains = adaptation.Gains(
+            **{k: jnp.asarray(v, dtype) for k, v in fields.items()}
+        )
+        m = sim.simulate(
+            model, reference, gains, n_steps=n_steps, backend="mjx", force=wrench
+        ).metrics
+        out = {k: m[k][0] for k in spec.metrics if k != "score"}
+        if "score" in spec.metrics:
+            out["score"] = (
+                weights["tracking"] * m["rmse"][0] + weights["effort"] * m["effort"][0]
+            )
+        return out
+
+    return metrics_of, n_steps
+
+
+def elasticities(spec, dtype=jnp.float32, model=None) -> tuple[list, dict]:
+    """Rows ``{"metric", "parameter", "index": "elasticity", "value", "conf": None}`` and the
+    nominal metric values."""
+    nominal = nominal_values(spec)
+    theta = jnp.asarray([nominal[n] for n in spec.names], dtype)
+    fn, _ = metric_function(spec, dtype, model)
+    tangents = jnp.diag(theta)  # d/d(log p) = p d/dp
+
+    @jax.jit
+    def pushed(theta):
+        return jax.vmap(lambda t: jax.jvp(fn, (theta,), (t,)), out_axes=(None, 0))(
+            tangents
+        )
+
+    values, derivatives = pushed(theta)
+    rows = []
+    for metric in spec.metrics:
+        m0 = float(values[metric])
+        for i, name in enumerate(spec.names):
+            d = float(derivatives[metric][i])
+            rows.append(
+                {
+                    "metric": metric,
+                    "parameter": name,
+                    "index": "elasticity",
+                    "value": d / m0 if m0 != 0 else float("nan"),
+                    "conf": None,
+                }
+            )
+    return rows, {k: float(v) for k, v in values.items()}
