@@ -44,6 +44,7 @@ SUITE_PARTS = (
     "gradient-variants",
     "profile",
     "fit",
+    "fit-host",
     "plant",
 )
 DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu", "fit")
@@ -418,6 +419,37 @@ def fit_problem(steps: int, gradient: str = "reverse"):
     return problem, np.asarray(init)
 
 
+def fit_host_row(batch: int, iterations: int = 12) -> dict:
+    """The fit loop's own cost between gradient steps (``fit-host``): its bookkeeping (history,
+    zero-gradient and freeze checks) and the optax update, with a stand-in step that returns at
+    once, so nothing but that is timed. ``run_s`` is the median seconds per iteration; a GPU fit
+    loses this much per iteration to its step's time (`fit_rows`)."""
+    from bioimp.fit import bounds, make_optimizer
+    from bioimp.fit import fit as run_fit
+
+    problem, published = fit_problem(1)
+    jnp = jax.numpy
+
+    @jax.jit
+    def stand_in(z):
+        per = jnp.sum(z**2, axis=1)
+        m = {k: per for k in ("rmse", "effort", "max_abs_error", "saturation")}
+        return (jnp.sum(per), (per, m, bounds.to_values(problem.fit_params, z))), 2 * z
+
+    problem.__dict__["step"] = stand_in  # the cached compiled step, replaced
+    result = run_fit(
+        problem,
+        np.tile(published, (batch, 1)),
+        iterations=iterations,
+        optimizer=make_optimizer("adam", {"learning_rate": 0.1}),
+    )
+    per_iteration = np.diff(np.unique(result.columns()["elapsed_s"]))
+    row = _row("host", "fit-host", batch, 1, float(np.median(per_iteration)), 0.0)
+    row.pop("steps_per_s")
+    row["ms_per_iteration"] = 1e3 * row["run_s"]
+    return row
+
+
 def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
     """The gain fit's throughput, per gradient mode: the compiled step alone (``fit-gradient``:
     the loss and its gradient through `bioimp.simulate`, the program the fit runs) and the fit's
@@ -450,7 +482,7 @@ def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
             iterations=1 + FIT_ITERATIONS,
             optimizer=make_optimizer("adam", {"learning_rate": 0.1}),
         )
-        elapsed = sorted({r["elapsed_s"] for r in result.history})
+        elapsed = np.unique(result.columns()["elapsed_s"])
         per_iteration = np.diff(elapsed)
         yield _row(
             "mjx",
@@ -683,6 +715,8 @@ def _suite_rows(
             )
     if "fit" in parts:
         yield from fit_rows(grad_batch, steps)
+    if "fit-host" in parts:
+        yield fit_host_row(grad_batch)
     if "plant" in parts:  # nominal and per-configuration plants, each beside the other
         for backend, batch in (("mujoco", c_batch), ("mjx", batches[0])):
             yield simulate_row(model, params, batch, steps, backend)
@@ -715,6 +749,7 @@ def suite(
     ``gradient-variants`` (each of ``variants`` at ``variant_batch`` and ``grad_batch``),
     ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults),
     ``fit`` (the gain fit's gradient and loop at ``grad_batch`` starts, `fit_rows`),
+    ``fit-host`` (the fit loop's own time per iteration at ``grad_batch`` starts, `fit_host_row`),
     ``plant`` (the C backend at ``c_batch`` and MJX at the first of ``batches``, each with the
     nominal plant and with one random plant per configuration, `random_plants`).
 

@@ -74,6 +74,11 @@ def row_line(row: dict) -> str:
             f"error {row['max_rel_error']:.2e} ({verdict} {row['tolerance']:g}) vs the C "
             "backend"
         )
+    if row["mode"] == "fit-host":
+        return (
+            f"fit-host {row['batch']} starts: the fit loop's bookkeeping and update take "
+            f"{row['ms_per_iteration']:.1f} ms an iteration"
+        )
     if "profile" in row:
         return (
             f"{row['mode']} batch {row['batch']} x {row['steps']} steps {_options(row)}\n"

@@ -73,7 +73,9 @@ class FitResult:
     values: (S, P) each start's best values (lowest loss seen), in the bounds.
     losses: (S,) those losses.
     best: the index of the best start.
-    history: one dict per (iteration, start): loss, metrics, values, gradient per parameter.
+    history_blocks: one dict of (S,) columns per iteration: iteration, start, loss, frozen,
+      metrics, values, gradient per parameter, gradient norm, seconds since the fit began.
+    history: the same as one dict per (iteration, start) (built when asked for).
     no_gradient: the parameters whose gradient was exactly zero at every iteration.
     zero_gradient_iterations: name -> iterations with an exactly zero gradient.
     frozen: start -> the iteration it was frozen at (non-finite loss or gradient).
@@ -86,7 +88,7 @@ class FitResult:
     values: np.ndarray
     losses: np.ndarray
     best: int
-    history: list
+    history_blocks: list
     no_gradient: list
     zero_gradient_iterations: dict
     frozen: dict
@@ -95,6 +97,19 @@ class FitResult:
     compile_s: float
     wall_s: float
     config_steps: int
+
+    def columns(self) -> dict:
+        """The whole history as columns, iteration by iteration."""
+        if not self.history_blocks:
+            return {}
+        keys = self.history_blocks[0]
+        return {k: np.concatenate([b[k] for b in self.history_blocks]) for k in keys}
+
+    @property
+    def history(self) -> list:
+        cols = self.columns()
+        n = len(next(iter(cols.values()))) if cols else 0
+        return [{k: v[i].item() for k, v in cols.items()} for i in range(n)]
 
 
 def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
@@ -332,20 +347,22 @@ def fit(
                 zero_iters[n] += 1
         norms = np.linalg.norm(grad, axis=1)
         elapsed = elapsed0 + time.perf_counter() - t0  # the compile included
-        for s in range(n_starts):
-            history.append(
-                {
-                    "iteration": it,
-                    "start": s,
-                    "loss": float(per_start[s]),
-                    "frozen": not running[s],
-                    **{m: float(metrics[m][s]) for m in _HISTORY_METRICS},
-                    **{n: float(values[s, i]) for i, n in enumerate(names)},
-                    **{f"grad.{n}": float(grad[s, i]) for i, n in enumerate(names)},
-                    "grad_norm": float(norms[s]),
-                    "elapsed_s": elapsed,
-                }
-            )
+        history.append(  # one block of columns per iteration: no per-start Python work
+            {
+                "iteration": np.full(n_starts, it, np.int64),
+                "start": np.arange(n_starts, dtype=np.int64),
+                "loss": per_start.astype(np.float64),
+                "frozen": ~running,
+                **{m: metrics[m].astype(np.float64) for m in _HISTORY_METRICS},
+                **{n: values[:, i].astype(np.float64) for i, n in enumerate(names)},
+                **{
+                    f"grad.{n}": grad[:, i].astype(np.float64)
+                    for i, n in enumerate(names)
+                },
+                "grad_norm": norms.astype(np.float64),
+                "elapsed_s": np.full(n_starts, elapsed),
+            }
+        )
         if callback is not None:
             callback(it, per_start, norms)
         current = float(np.min(best_loss))
@@ -394,7 +411,7 @@ def fit(
         values=best_values,
         losses=best_loss,
         best=best,
-        history=history,
+        history_blocks=history,
         no_gradient=[n for n in names if zero_iters[n] == n_iter],
         zero_gradient_iterations=zero_iters,
         frozen=frozen,

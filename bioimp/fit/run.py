@@ -268,7 +268,7 @@ def _run_locked(
     }
     if spec.text:
         provenance.write_text(os.path.join(out_dir, "spec.toml"), spec.text)
-    table = pa.Table.from_pylist(result.history)
+    table = pa.table(result.columns())
     buffer = io.BytesIO()
     pq.write_table(table, buffer)
     provenance.write_bytes(os.path.join(out_dir, "history.parquet"), buffer.getvalue())
