@@ -725,14 +725,7 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
             return m["rmse"] + 1e-3 * m["effort"]
 
         grad = jax.grad(loss)(base)
-        along = sum(
-            float(jnp.sum(gv * dv))
-            for gv, dv in zip(
-                jax.tree_util.tree_leaves(grad),
-                jax.tree_util.tree_leaves(direction),
-                strict=True,
-            )
-        )
+        along = _projection(grad, direction)
         h = 1e-4
         moved = lambda t: jax.tree_util.tree_map(
             lambda b, d: b + t * d, base, direction
@@ -768,13 +761,5 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
             ).metrics
             return m["rmse"] + 1e-3 * m["effort"]
 
-        grad32 = jax.grad(loss32)(base32)
-        along32 = sum(
-            float(jnp.sum(gv * dv))
-            for gv, dv in zip(
-                jax.tree_util.tree_leaves(grad32),
-                jax.tree_util.tree_leaves(direction32),
-                strict=True,
-            )
-        )
+        along32 = _projection(jax.grad(loss32)(base32), direction32)
         np.testing.assert_allclose(along32, fd, rtol=1e-2)
