@@ -678,6 +678,18 @@ def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):
     assert str(err.value) == "tau: expected () or (), got (3,)".replace(" or ()", "")
 
 
+def _projection(grad, direction) -> float:
+    """<grad, direction> over every leaf of two `Gains` pytrees."""
+    return sum(
+        float(jnp.sum(gv * dv))
+        for gv, dv in zip(
+            jax.tree_util.tree_leaves(grad),
+            jax.tree_util.tree_leaves(direction),
+            strict=True,
+        )
+    )
+
+
 @pytest.mark.parametrize(
     "seed",
     [
