@@ -1,9 +1,15 @@
 """Test set-up: bioimp is imported first so that its XLA flags are in place before JAX starts."""
 
+import tempfile
+
 import numpy as np
 import pytest
 
 import bioimp
+
+# one persistent compilation cache for the whole run, new each run: a program that several tests
+# compile (the same model, options and shapes) compiles once
+bioimp.enable_compilation_cache(tempfile.mkdtemp(prefix="bioimp-test-cache-"))
 
 DT = 0.0005  # s, the paper's 2000 Hz control rate (Sec. 4)
 NEUTRAL = np.array(
