@@ -277,24 +277,18 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
         f"{spec.sweep.name}: {spec.method}, {meta['samples']} samples x {meta['n_steps']} steps "
         f"on {meta['backend']} in {meta['evaluation_wall_s']:.1f} s"
     )
-    index = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}[spec.method]
+    index = sensitivity.methods.MAIN_INDEX[spec.method]
     table = meta["indices"]
     for metric, report in meta["metrics"].items():
         if report["status"] == "refused":
             print(f"  {metric}: not analysed: {report['reason']}")
             continue
-        rows = [
-            (p, v, c)
-            for m, p, i, v, c in zip(
-                *(
-                    table[k].to_pylist()
-                    for k in ("metric", "parameter", "index", "value", "conf")
-                ),
-                strict=True,
-            )
-            if m == metric and i == index
-        ]
-        rows.sort(key=lambda r: -abs(r[1]))
+        names, values, confs = sensitivity.methods.select(table, metric, index)
+        has_conf = spec.method != "local"
+        rows = sorted(
+            zip(names, values, confs if has_conf else [None] * len(names), strict=True),
+            key=lambda r: -abs(r[1]),
+        )
         shown = ", ".join(
             f"{p} {v:.3g}" + ("" if c is None else f" +- {c:.2g}") for p, v, c in rows
         )

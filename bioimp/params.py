@@ -179,19 +179,22 @@ def _model_param(name, parts, joint_names, body_names, where) -> Param:
     return Param(name, "model", field, _joint(parts[2], joint_names, where))
 
 
-def plant_inputs(params, values: dict, joint_names, body_names, defaults) -> dict:
+def plant_inputs(params, values: dict, model) -> dict:
     """Keyword arguments of `bioimp.sim.plant_params` for a batch of configurations.
 
     Args:
       params: the `Param` s varied; only ``model`` ones are used.
       values: param name -> (c,) values.
-      joint_names, body_names: the robot's joints and bodies, in order.
-      defaults: the nominal model's per-joint ``damping`` and ``armature`` (n,) arrays.
+      model: the nominal robot (its joints, bodies, damping and armature).
 
     Returns:
       {} when no plant parameter is varied, else ``mass_scale`` (c, nbody), ``damping``,
       ``armature``, ``friction`` (c, n) and ``payload_mass`` (c,), each only where varied.
     """
+    from bioimp import robots
+
+    joint_names, body_names = robots.joint_names(model), robots.body_names(model)
+    defaults = {"damping": model.dof_damping, "armature": model.dof_armature}
     plant = [p for p in params if p.kind == "model"]
     if not plant:
         return {}

@@ -143,12 +143,6 @@ def from_table(table: dict, model, seed: int) -> Robust:
             values[name] = np.exp(np.log(lo) + u[:, i] * (np.log(hi) - np.log(lo)))
         else:
             values[name] = lo + u[:, i] * (hi - lo)
-    kwargs = params.plant_inputs(
-        param_list,
-        values,
-        joint_names,
-        body_names,
-        {"damping": model.dof_damping, "armature": model.dof_armature},
-    )
+    kwargs = params.plant_inputs(param_list, values, model)
     plants = sim.plant_params(model, (n,), **kwargs)
     return Robust(plants, how, float(alpha), tuple(ranges), values, ranges)

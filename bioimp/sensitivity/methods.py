@@ -17,6 +17,7 @@ value up to the range's width; for a log one, its logarithm.
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
 from bioimp.errors import BioimpError
 
@@ -27,6 +28,30 @@ INDICES = {
     "morris": (("mu_star", "mu_star_conf"), ("mu", None), ("sigma", None)),
     "sobol": (("S1", "S1_conf"), ("ST", "ST_conf")),
 }
+
+
+# the index a method is summarised by (the CLI's ranking, the heatmap)
+MAIN_INDEX = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}
+
+
+def select(indices: pa.Table, metric: str, index: str):
+    """``(parameters, values (P,), 95 % half-widths (P,), 0 where none)`` of one index."""
+    rows = [
+        (p, v, c)
+        for m, p, i, v, c in zip(
+            *(
+                indices[k].to_pylist()
+                for k in ("metric", "parameter", "index", "value", "conf")
+            ),
+            strict=True,
+        )
+        if m == metric and i == index
+    ]
+    return (
+        [r[0] for r in rows],
+        np.array([r[1] for r in rows]),
+        np.array([r[2] or 0.0 for r in rows]),
+    )
 
 
 def problem(names) -> dict:

@@ -7,25 +7,9 @@ import os
 import numpy as np
 
 from bioimp import figures
+from bioimp.sensitivity.methods import MAIN_INDEX, select
 
 plt = figures.plt
-
-
-def _pick(indices, metric: str, index: str):
-    rows = [
-        (p, v, c)
-        for m, p, i, v, c in zip(
-            indices["metric"].to_pylist(),
-            indices["parameter"].to_pylist(),
-            indices["index"].to_pylist(),
-            indices["value"].to_pylist(),
-            indices["conf"].to_pylist(),
-            strict=True,
-        )
-        if m == metric and i == index
-    ]
-    names = [r[0] for r in rows]
-    return names, np.array([r[1] for r in rows]), np.array([r[2] or 0.0 for r in rows])
 
 
 def _metrics(indices) -> list[str]:
@@ -38,8 +22,8 @@ def morris(spec, indices, path) -> str:
         1, len(metrics), figsize=(4.6 * len(metrics), 4.2), squeeze=False
     )
     for ax, metric in zip(axes[0], metrics, strict=True):
-        names, mu_star, conf = _pick(indices, metric, "mu_star")
-        _, sigma, _ = _pick(indices, metric, "sigma")
+        names, mu_star, conf = select(indices, metric, "mu_star")
+        _, sigma, _ = select(indices, metric, "sigma")
         ax.errorbar(mu_star, sigma, xerr=conf, fmt="o", ms=5, capsize=2)
         for name, x, y in zip(names, mu_star, sigma, strict=True):
             ax.annotate(
@@ -67,8 +51,8 @@ def sobol(spec, indices, path) -> str:
         len(metrics), 1, figsize=(7.5, 2.6 * len(metrics)), squeeze=False
     )
     for ax, metric in zip(axes[:, 0], metrics, strict=True):
-        names, s1, c1 = _pick(indices, metric, "S1")
-        _, st, ct = _pick(indices, metric, "ST")
+        names, s1, c1 = select(indices, metric, "S1")
+        _, st, ct = select(indices, metric, "ST")
         x = np.arange(len(names))
         ax.bar(x - 0.2, s1, 0.4, yerr=c1, capsize=2, label="S1 (first order)")
         ax.bar(x + 0.2, st, 0.4, yerr=ct, capsize=2, label="ST (total)")
@@ -87,11 +71,11 @@ def sobol(spec, indices, path) -> str:
 
 def heatmap(spec, indices, path) -> str:
     metrics = _metrics(indices)
-    index = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}[spec.method]
+    index = MAIN_INDEX[spec.method]
     names = spec.names
     grid = np.full((len(names), len(metrics)), np.nan)
     for j, metric in enumerate(metrics):
-        got, values, _ = _pick(indices, metric, index)
+        got, values, _ = select(indices, metric, index)
         if spec.method == "morris" and np.max(values) > 0:
             values = values / np.max(
                 values

@@ -267,9 +267,7 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
     kwargs = params.plant_inputs(
         [a.param for a in plan.spec.axes],
         {name: v[rows] for name, v in plan.values.items()},
-        plan.joint_names,
-        robots.body_names(plan.model),
-        {"damping": plan.model.dof_damping, "armature": plan.model.dof_armature},
+        plan.model,
     )
     if kwargs:
         dtype = np.float32 if plan.backend == "mjx" else np.float64
