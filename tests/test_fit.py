@@ -302,6 +302,7 @@ def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
     )
 
 
+@pytest.mark.slow  # the test command's time budget; run with -m slow
 def test_truncated_backpropagation_keeps_the_values_and_cuts_the_gradient(
     tiny_gradients,
 ):

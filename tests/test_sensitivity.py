@@ -231,6 +231,7 @@ def test_local_elasticities_match_central_differences(tmp_path):
     assert any(abs(r["value"]) > 1e-3 for r in rows if r["parameter"] == "beta.scale")
 
 
+@pytest.mark.slow  # the test command's time budget; run with -m slow
 def test_a_local_study_writes_its_indices(tmp_path, capsys):
     out = tmp_path / "out"
     path = _write(tmp_path, LOCAL)
