@@ -290,12 +290,10 @@ def fit(
     if not isinstance(iterations, int) or iterations < 1:
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     optimizer = optimizer or optax.adam(0.1)
-    step = problem.step
     z = jnp.asarray(
         bounds.to_z(problem.fit_params, np.asarray(init, float)), jnp.float32
     )
     state = optimizer.init(z)
-    update = jax.jit(optimizer.update)
     n_starts, n_params = z.shape
     names = problem.names
     best_loss = np.full(n_starts, np.inf)
@@ -315,19 +313,27 @@ def fit(
         history = list(resume["history"])
         overall, since, first = resume["overall"], resume["since"], resume["iteration"]
         elapsed0 = resume.get("elapsed_s", 0.0)
+    launch = _launcher(problem, optimizer, clip, n_starts)
+    running_dev = jnp.asarray([s not in frozen for s in range(n_starts)])
     compile_s, t0, stopped = 0.0, time.perf_counter(), False
+    # Iteration i+1 is dispatched before the host reads iteration i's results: the device never
+    # waits for the bookkeeping below (the update and the freeze run on the device, `_launcher`).
+    # A stop decided at i discards i+1's results unread; a checkpoint holds i's update.
+    pending = launch(z, state, running_dev) if first < iterations else None
     it = first - 1
     for it in range(first, iterations):
-        t = time.perf_counter()
-        (_, (per_start, metrics, values)), grad = step(_on_devices(z))
+        (per_start, metrics, values, grad), z_next, state_next, running_dev = pending
+        pending = (
+            launch(z_next, state_next, running_dev) if it + 1 < iterations else None
+        )
         per_start, grad, values = (
-            np.asarray(per_start)[:n_starts],
-            np.asarray(grad)[:n_starts],
-            np.asarray(values)[:n_starts],
+            np.asarray(per_start),
+            np.asarray(grad),
+            np.asarray(values),
         )
         if it == first:
-            compile_s = time.perf_counter() - t
-        metrics = {k: np.asarray(v)[:n_starts] for k, v in metrics.items()}
+            compile_s = time.perf_counter() - t0
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
         ok = np.isfinite(per_start) & np.all(np.isfinite(grad), axis=1)
         for s in np.flatnonzero(~ok):
             frozen.setdefault(int(s), it)
@@ -377,22 +383,12 @@ def fit(
             if patience is not None and since >= patience:
                 stopped = True
                 break
-        g = np.where(running[:, None], grad, 0.0)
-        if clip is not None:
-            g = (
-                g
-                * np.minimum(1.0, clip / np.maximum(np.linalg.norm(g, axis=1), 1e-30))[
-                    :, None
-                ]
-            )
-        updates, state = update(jnp.asarray(g, z.dtype), state, z)
-        z = jnp.where(jnp.asarray(running)[:, None], optax.apply_updates(z, updates), z)
         if checkpoint is not None:
             checkpoint(
                 {
                     "iteration": it + 1,
-                    "z": np.asarray(z),
-                    "opt_state": jax.tree_util.tree_map(np.asarray, state),
+                    "z": np.asarray(z_next),
+                    "opt_state": jax.tree_util.tree_map(np.asarray, state_next),
                     "best_loss": best_loss.copy(),
                     "best_values": best_values.copy(),
                     "frozen": dict(frozen),
@@ -421,6 +417,37 @@ def fit(
         wall_s=wall,
         config_steps=n_starts * problem.n_steps * done_here,
     )
+
+
+def _launcher(problem: Problem, optimizer, clip, n_starts: int):
+    """``launch(z, state, running)``: one iteration dispatched without waiting for it, as
+    ``((losses, metrics, values, grad), z', state', running')``: the step (`Problem.step`) on
+    the padded starts, then on the device the freeze (a start whose loss or gradient is not
+    finite stops for good), the per-start clip and the optax update of the running starts."""
+
+    @jax.jit
+    def apply(z, state, grad, per_start, running):
+        running = (
+            running & jnp.isfinite(per_start) & jnp.all(jnp.isfinite(grad), axis=1)
+        )
+        g = jnp.where(running[:, None], grad, 0.0)
+        if clip is not None:
+            norm = jnp.linalg.norm(g, axis=1)
+            g = g * jnp.minimum(1.0, clip / jnp.maximum(norm, 1e-30))[:, None]
+        updates, state = optimizer.update(g, state, z)
+        z = jnp.where(running[:, None], optax.apply_updates(z, updates), z)
+        return z, state, running
+
+    def launch(z, state, running):
+        (_, (per_start, metrics, values)), grad = problem.step(_on_devices(z))
+        cut = lambda a: a[:n_starts]
+        per_start, grad, values = cut(per_start), cut(grad), cut(values)
+        metrics = {k: cut(v) for k, v in metrics.items()}
+        return (per_start, metrics, values, grad), *apply(
+            z, state, grad, per_start, running
+        )
+
+    return launch
 
 
 def _on_devices(z):
