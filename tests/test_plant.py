@@ -240,3 +240,46 @@ def test_reproduce_with_a_mismatch_writes_its_figure_and_records_it(tmp_path, ca
         assert cli.main(argv[:3] + [str(tmp_path / "bad"), "--mismatch", bad]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
+
+
+@pytest.mark.parametrize("compensation", ["bias", "gravity"])
+def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
+    compensation,
+):
+    """The compensation MJX computes under a plant (the nominal composite inertias in the
+    plant's frame, its motion dofs reused) against the nominal model's own full pass (centres of
+    mass, velocities, bias force) at the same random states, with masses and inertias off by up
+    to 30 % and a payload: equal to float32 rounding (1e-5 of the largest torque)."""
+    from mujoco import mjx
+
+    from bioimp.sim import mjx_backend
+
+    model = robots.load("baxter_left")
+    rng = np.random.default_rng(3)
+    prepared = mjx_backend.Plant(model)
+    mx, model = prepared.mx, prepared.model
+    plant = sim.plant_params(
+        model,
+        (),
+        mass_scale=rng.uniform(0.7, 1.3, model.nbody),
+        payload_mass=0.8,
+        dtype=np.float32,
+    )
+    mx_plant, _ = mjx_backend.plant_model(prepared, plant)
+    for _ in range(3):
+        d = mjx.make_data(model).replace(
+            qpos=jnp.asarray(rng.uniform(-1, 1, model.nq), jnp.float32),
+            qvel=jnp.asarray(rng.uniform(-2, 2, model.nv), jnp.float32),
+        )
+        d = mjx.fwd_velocity(mx_plant, mjx.fwd_position(mx_plant, d))
+        got = mjx_backend._nominal_compensation(mx, d, compensation)
+        if compensation == "bias":
+            want = mjx.rne(mx, mjx.com_vel(mx, mjx.com_pos(mx, d))).qfrc_bias
+        else:
+            want = mjx_backend._gravity_torque(mx, mjx.com_pos(mx, d))
+        plant_own = d.qfrc_bias
+        scale = float(jnp.max(jnp.abs(want)))
+        assert (
+            float(jnp.max(jnp.abs(plant_own - want))) > 1e-2 * scale
+        )  # the plant differs
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5 * scale)

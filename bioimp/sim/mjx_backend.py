@@ -42,17 +42,35 @@ def _gravity_torque(mx, d):
     return mjx.rne(mx, still).qfrc_bias
 
 
+def _nominal_cinert(mx, d):
+    """The nominal model's composite inertias (``cinert``: triu of the rotational inertia about
+    the frame origin, mass times offset, mass; as `mjx.com_pos` computes them) in the frame the
+    plant's step used (centred at the plant's subtree centre of mass of each root)."""
+    offset = d.xipos - d.subtree_com[jnp.asarray(mx.body_rootid)]
+
+    def one(inertia, ximat, off, mass):
+        h = jnp.cross(off, -jnp.eye(3, dtype=off.dtype))
+        rot = (ximat * inertia) @ ximat.T + (h @ h.T) * mass
+        rows, cols = [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]
+        return jnp.concatenate([rot[rows, cols], off * mass, mass[None]])
+
+    return jax.vmap(one)(mx.body_inertia, d.ximat, offset, mx.body_mass)
+
+
 def _nominal_compensation(mx, d, compensation: str):
     """The compensation of the nominal model ``mx`` at the measured state of ``d`` (whose
-    derived fields are the plant's): its centres of mass and composite inertias, then the bias
-    force (or gravity alone). The kinematics are shared: a plant differs from the nominal model
-    in its masses, inertias and joints, not its geometry (`bioimp.sim._plant`)."""
+    derived fields are the plant's): the bias force (or gravity alone) with the nominal
+    masses and inertias. The kinematics are shared (a plant differs from the nominal model in
+    its masses, inertias and joints, not its geometry, `bioimp.sim._plant`), so the plant's
+    motion dofs and velocities serve as they are: only the composite inertias change, expressed
+    in the plant's frame (`_nominal_cinert`). The bias force does not depend on that frame's
+    origin, and this skips the nominal model's own centre-of-mass and velocity passes."""
     if compensation == "none":
         return jnp.zeros_like(d.qfrc_bias)
-    nominal = mjx.com_pos(mx, d)
+    nominal = d.tree_replace({"_impl.cinert": _nominal_cinert(mx, d)})
     if compensation == "gravity":
         return _gravity_torque(mx, nominal)
-    return mjx.rne(mx, mjx.com_vel(mx, nominal)).qfrc_bias
+    return mjx.rne(mx, nominal).qfrc_bias
 
 
 def plant_model(plant: Plant, params):
