@@ -18,6 +18,10 @@
 #                                                  # times in one run)
 #   bash scripts/device_bench.sh "$OUT" fit-bench  # fit throughput at 4,096 starts beside
 #                                                  # simulate's gradient; truncation's bias
+#   bash scripts/device_bench.sh "$OUT" fit-plant-sensitivity  # fit throughput beside simulate's
+#                                                  # gradient; nominal and per-configuration
+#                                                  # plants (MJX 32,768, C 1,024); the two
+#                                                  # pouring sensitivity studies' wall times
 #   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 # A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
@@ -55,6 +59,16 @@ case "$what" in
       --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
     # the truncated gradient's bias against the full one
     python3 scripts/truncation_bias.py --json "$out/truncation.json"
+    ;;
+  fit-plant-sensitivity)
+    bench --suite --parts gradient-variants,fit --variants '[{}]' --steps 2000 \
+      --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
+    bench --suite --parts plant --batches 32768 --batch 1024 --steps 2000 \
+      --json "$out/plant.json" --markdown "$out/plant.md"
+    for study in pouring_morris pouring_sobol; do
+      timed "$out/$study.s" python3 -m bioimp.cli sensitivity "studies/$study.toml" \
+        --out "$out/$study" --no-progress --no-plots
+    done
     ;;
   suite)
     bench --suite --parts parity,compile,forward,gradient --steps 2000 \
@@ -141,7 +155,7 @@ case "$what" in
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: fit-plant-sensitivity, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac
