@@ -179,13 +179,14 @@ def _model_param(name, parts, joint_names, body_names, where) -> Param:
     return Param(name, "model", field, _joint(parts[2], joint_names, where))
 
 
-def plant_inputs(params, values: dict, model) -> dict:
+def plant_inputs(params, values: dict, model, xp=np) -> dict:
     """Keyword arguments of `bioimp.sim.plant_params` for a batch of configurations.
 
     Args:
       params: the `Param` s varied; only ``model`` ones are used.
       values: param name -> (c,) values.
       model: the nominal robot (its joints, bodies, damping and armature).
+      xp: ``numpy`` (sweeps) or ``jax.numpy`` (differentiable in ``values``).
 
     Returns:
       {} when no plant parameter is varied, else ``mass_scale`` (c, nbody), ``damping``,
@@ -200,24 +201,26 @@ def plant_inputs(params, values: dict, model) -> dict:
         return {}
     c = len(values[plant[0].name])
     n, nbody = len(joint_names), len(body_names)
+    dtype = float if xp is np else values[plant[0].name].dtype
     out = {}
     for p in plant:
-        v = np.asarray(values[p.name], float)
+        v = xp.asarray(values[p.name], dtype)
         if p.target == "payload_mass":
             out["payload_mass"] = v
-        elif p.target == "mass_scale":
-            scale = out.setdefault("mass_scale", np.ones((c, nbody)))
-            if p.joint is None:
-                scale *= v[:, None]
-            else:
-                scale[:, list(body_names).index(p.joint)] *= v
+            continue
+        names = body_names if p.target == "mass_scale" else joint_names
+        one = (
+            np.ones(len(names), bool)
+            if p.joint is None
+            else np.asarray(names) == p.joint
+        )
+        if p.target == "mass_scale":
+            scale = out.get("mass_scale", xp.ones((c, nbody), dtype))
+            out["mass_scale"] = scale * xp.where(one, v[:, None], 1.0)
         else:
-            base = defaults.get(p.target, np.zeros(n))
-            field = out.setdefault(p.target, np.tile(np.asarray(base, float), (c, 1)))
-            if p.joint is None:
-                field[:] = v[:, None]
-            else:
-                field[:, list(joint_names).index(p.joint)] = v
+            base = np.asarray(defaults.get(p.target, np.zeros(n)), float)
+            field = out.get(p.target, xp.broadcast_to(xp.asarray(base, dtype), (c, n)))
+            out[p.target] = xp.where(one, v[:, None], field)
     return out
 
 

@@ -3,14 +3,15 @@
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from bioimp import cli, sensitivity
+from bioimp import cli, sensitivity, tasks
 from bioimp import metrics as loop_metrics
 from bioimp.errors import BioimpError
 from bioimp.sensitivity import spec as sens_spec
-from bioimp.sweep import evaluate
+from bioimp.sweep import evaluate, results
 
 # x1..x3 of the Ishigami function on three unbounded task conditions (rad added to DMP goals)
 ISHIGAMI = """
@@ -124,11 +125,28 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
         "sensitivity.json",
         "morris.png",
         "heatmap.png",
+        "tornado.png",
         "spec.toml",
     ):
         assert (out / name).stat().st_size > 0, name
     meta = json.loads((out / "sensitivity.json").read_text())
     assert meta["samples"] == 4 * 4 and meta["parameters"] == ["pi", "beta.scale", "a"]
+    assert meta["oat_points"] == 1 + 2 * 3
+    # the one-at-a-time points follow the method's: the task's own gains, then each alone at
+    # the ends of its range; the tornado rows are their differences from the nominal one
+    samples = results.load(out / "samples").to_pylist()
+    nominal, pi_low = samples[16], samples[17]
+    gains = tasks.get("pouring").gains
+    assert (nominal["pi"], nominal["beta.scale"]) == (gains["pi"], 1.0)
+    assert nominal["a"] == pytest.approx(float(np.ravel(gains["a"])[0]))
+    assert pi_low["pi"] == 0.8 and pi_low["beta.scale"] == 1.0
+    oat = {
+        (r["parameter"], r["index"]): r["value"]
+        for r in pq.read_table(out / "indices.parquet").to_pylist()
+        if r["metric"] == "rmse"
+    }
+    assert oat[("pi", "oat_low")] == pytest.approx(pi_low["rmse"] - nominal["rmse"])
+    assert oat[("pi", "oat_low")] != 0
     rows = pq.read_table(out / "indices.parquet").to_pylist()
     mu_star = {
         r["parameter"]: r["value"]
@@ -145,7 +163,10 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
 @pytest.mark.parametrize(
     "change, message",
     [
-        (('method = "morris"', ""), "method: required, one of morris, sobol, local"),
+        (
+            ('method = "morris"', ""),
+            "method: required, one of morris, sobol, dgsm, local",
+        ),
         (('method = "morris"', 'method = "fast"'), "method: 'fast' is not one of"),
         (("trajectories = 4", "trajectories = 4\nwalks = 3"), "morris: unknown key"),
         (
@@ -247,3 +268,151 @@ def test_a_local_study_writes_its_indices(tmp_path, capsys):
         BioimpError, match="axes.task.tau: local elasticities are taken for gains"
     ):
         sensitivity.run(sens_spec.load(_write(tmp_path, bad, "b.toml")), tmp_path / "b")
+
+
+DGSM_ISHIGAMI = """
+name = "ishigami_dgsm"
+task = "pouring"
+duration = 0.01
+method = "dgsm"
+seed = 0
+metrics = ["rmse"]
+[axes]
+pi = { range = [0.8, 1.6] }
+"beta.scale" = { range = [0.25, 4.0] }
+a = { range = [0.01, 0.2] }
+[dgsm]
+base_samples = 1024
+bootstrap = 200
+"""
+
+
+def _ishigami_with_gradients(spec):
+    """The Ishigami function of x = -pi + 2 pi u on the three axes' unit coordinates u, with
+    its analytic derivatives d f / d u as the DGSM columns, in place of the simulator."""
+    from bioimp.sensitivity import dgsm
+
+    def evaluate_chunk(plan, chunk):
+        u = [
+            (plan.values[a.name][chunk.ids] - a.range[0]) / (a.range[1] - a.range[0])
+            for a in spec.sweep.axes
+        ]
+        x1, x2, x3 = (-np.pi + 2 * np.pi * v for v in u)
+        c, n = len(chunk.ids), len(plan.joint_names)
+        m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
+        m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
+        m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+        m["rmse"] = np.sin(x1) + 7.0 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
+        grads = (
+            np.cos(x1) * (1 + 0.1 * x3**4),
+            7.0 * np.sin(2 * x2),
+            0.4 * x3**3 * np.sin(x1),
+        )
+        table = evaluate.rows(plan, chunk, m)
+        for name, g in zip(spec.names, grads, strict=True):
+            table = table.append_column(
+                dgsm.column("rmse", name), pa.array(2 * np.pi * g)
+            )
+        return table
+
+    return evaluate_chunk
+
+
+def test_dgsm_through_the_study_path_gives_the_ishigami_functions_measures(tmp_path):
+    """spec -> Sobol' points -> chunked evaluation with derivative columns -> the estimator:
+    the analytic vi = E[(df/du_i)^2] of the Ishigami function (a = 7, b = 0.1) lie within the
+    reported 95 % intervals, and each DGSM bound is at least the analytic ST."""
+    spec = sens_spec.load(_write(tmp_path, DGSM_ISHIGAMI))
+    assert len(spec.unit) == 1024
+    sensitivity.run(
+        spec, tmp_path / "out", progress=False, evaluator=_ishigami_with_gradients(spec)
+    )
+    table = pq.read_table(tmp_path / "out" / "indices.parquet").to_pylist()
+    got = {(r["parameter"], r["index"]): (r["value"], r["conf"]) for r in table}
+    a, b, w = 7.0, 0.1, (2 * np.pi) ** 2
+    vi = (
+        w * 0.5 * (1 + 2 * b * np.pi**4 / 5 + b**2 * np.pi**8 / 9),
+        w * a**2 / 2,
+        w * 8 * b**2 * np.pi**6 / 7,
+    )
+    for name, want, st in zip(spec.names, vi, ISHIGAMI_ST, strict=True):
+        value, conf = got[(name, "vi")]
+        assert abs(value - want) <= conf, (name, value, want, conf)
+        assert got[(name, "dgsm")][0] >= st, name
+    assert (tmp_path / "out" / "dgsm.png").stat().st_size > 0
+
+
+DGSM_POURING = """
+name = "tiny_dgsm"
+task = "pouring"
+duration = 0.05
+method = "dgsm"
+metrics = ["rmse", "effort", "score"]
+[axes]
+"beta.scale" = { range = [0.25, 4.0], scale = "log" }
+a = { range = [0.01, 0.2] }
+"model.mass_scale" = { range = [0.8, 1.25] }
+[fixed]
+beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
+[dgsm]
+base_samples = 2
+bootstrap = 10
+[score]
+effort = 0.005
+"""
+
+
+def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
+    """The forward-mode derivatives a DGSM study writes (MJX, float32, gains and a plant
+    parameter) against central differences in the unit coordinate of the same sweep points on
+    the C backend (float64, h = 1e-4): within 1e-2 of each metric's largest derivative."""
+    import dataclasses
+
+    from bioimp.sensitivity import dgsm
+    from bioimp.sweep import execute
+
+    spec = sens_spec.load(_write(tmp_path, DGSM_POURING))
+    sensitivity.run(spec, tmp_path / "out", progress=False, plots=False)
+    got = results.load(tmp_path / "out" / "samples").to_pylist()[: len(spec.unit)]
+    axes, h = spec.sweep.axes, 1e-4
+    points = {a.name: [] for a in axes}
+    for row in got:
+        for moved in axes:
+            u = _unit(moved, row[moved.name])
+            for sign in (1, -1):
+                for a in axes:
+                    value = row[a.name]
+                    if a is moved:
+                        value = _from_unit(a, u + sign * h)
+                    points[a.name].append(value)
+    n = len(points[axes[0].name])
+    fd_spec = dataclasses.replace(
+        spec.sweep,
+        points={k: np.asarray(v) for k, v in points.items()},
+        samples=n,
+        backend="mujoco",
+        chunk_size=n,
+    )
+    execute.run(fd_spec, tmp_path / "fd", backend="mujoco", progress=False)
+    fd_rows = results.load(tmp_path / "fd").to_pylist()
+    for metric in spec.metrics:
+        auto = np.array([[r[dgsm.column(metric, a.name)] for a in axes] for r in got])
+        values = np.array([r[metric] for r in fd_rows]).reshape(len(got), len(axes), 2)
+        central = (values[..., 0] - values[..., 1]) / (2 * h)
+        scale = np.max(np.abs(central))
+        assert scale > 0
+        np.testing.assert_allclose(auto, central, atol=1e-2 * scale, err_msg=metric)
+
+
+def _unit(axis, value):
+    lo, hi = axis.range
+    if axis.scale == "log":
+        return np.log(value / lo) / np.log(hi / lo)
+    return (value - lo) / (hi - lo)
+
+
+def _from_unit(axis, u):
+    lo, hi = axis.range
+    if axis.scale == "log":
+        return float(np.exp(np.log(lo) + u * np.log(hi / lo)))
+    return lo + u * (hi - lo)

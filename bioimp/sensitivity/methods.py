@@ -12,6 +12,8 @@ value up to the range's width; for a log one, its logarithm.
 - ``sobol``: Saltelli's scheme (`SALib.sample.sobol`, `SALib.analyze.sobol`): ``base_samples``
   x (2 D + 2) samples with second-order indices, else x (D + 2); S1, ST (and S2) with bootstrap
   confidence intervals (``bootstrap`` resamples, 95 %).
+- ``dgsm``: ``base_samples`` points of a scrambled Sobol' sequence; the derivatives come from
+  autodiff, not from SALib's finite differences, and so does its estimator (`bioimp.sensitivity.dgsm`).
 """
 
 from __future__ import annotations
@@ -21,17 +23,23 @@ import pyarrow as pa
 
 from bioimp.errors import BioimpError
 
-METHODS = ("morris", "sobol")
+METHODS = ("morris", "sobol", "dgsm")
 CONF_LEVEL = 0.95
 # the columns each method reports per parameter, and where its confidence half-width sits
 INDICES = {
     "morris": (("mu_star", "mu_star_conf"), ("mu", None), ("sigma", None)),
     "sobol": (("S1", "S1_conf"), ("ST", "ST_conf")),
+    "dgsm": (("dgsm", "dgsm_conf"), ("vi", "vi_conf")),
 }
 
 
 # the index a method is summarised by (the CLI's ranking, the heatmap)
-MAIN_INDEX = {"morris": "mu_star", "sobol": "ST", "local": "elasticity"}
+MAIN_INDEX = {
+    "morris": "mu_star",
+    "sobol": "ST",
+    "dgsm": "dgsm",
+    "local": "elasticity",
+}
 
 
 def select(indices: pa.Table, metric: str, index: str):
@@ -65,6 +73,8 @@ def problem(names) -> dict:
 def n_samples(method: str, settings: dict, d: int) -> int:
     if method == "morris":
         return settings["trajectories"] * (d + 1)
+    if method == "dgsm":
+        return settings["base_samples"]
     per = 2 * d + 2 if settings["second_order"] else d + 2
     return settings["base_samples"] * per
 
@@ -87,6 +97,12 @@ def sample(method: str, names, settings: dict, seed: int) -> np.ndarray:
             calc_second_order=settings["second_order"],
             scramble=True,
             seed=seed,
+        )
+    if method == "dgsm":
+        from scipy.stats import qmc
+
+        return qmc.Sobol(d=len(names), scramble=True, seed=seed).random(
+            settings["base_samples"]
         )
     raise BioimpError(f"method: {method!r} is not one of {', '.join(METHODS)}")
 

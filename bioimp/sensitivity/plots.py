@@ -1,4 +1,5 @@
-"""Figures of a sensitivity study: Morris mu*-sigma, Sobol S1/ST with intervals, a heatmap."""
+"""Figures of a sensitivity study: Morris mu*-sigma, Sobol S1/ST or DGSM bars with intervals, a
+heatmap, a tornado of one-at-a-time swings."""
 
 from __future__ import annotations
 
@@ -69,6 +70,61 @@ def sobol(spec, indices, path) -> str:
     return figures.save(fig, path)
 
 
+def dgsm(spec, indices, path) -> str:
+    metrics = _metrics(indices)
+    fig, axes = plt.subplots(
+        len(metrics), 1, figsize=(7.5, 2.6 * len(metrics)), squeeze=False
+    )
+    for ax, metric in zip(axes[:, 0], metrics, strict=True):
+        names, bound, conf = select(indices, metric, "dgsm")
+        if not names:
+            ax.set_title(f"{metric}: not analysed")
+            continue
+        x = np.arange(len(names))
+        ax.bar(x, bound, 0.6, yerr=conf, capsize=2, color="C2")
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(f"{metric}\nvi / (pi^2 Var)")
+        ax.axhline(0, c="0.5", lw=0.6)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(
+        f"{spec.sweep.name}: DGSM (upper bounds on ST), {spec.settings['base_samples']} "
+        "samples, 95 % bootstrap intervals"
+    )
+    fig.tight_layout()
+    return figures.save(fig, path)
+
+
+def tornado(spec, indices, path) -> str:
+    """Per metric, horizontal bars of its change with each parameter alone at the low and at
+    the high end of its range (the others nominal), the largest swing on top."""
+    metrics = _metrics(indices)
+    fig, axes = plt.subplots(
+        1,
+        len(metrics),
+        figsize=(4.4 * len(metrics), 0.35 * len(spec.names) + 1.8),
+        squeeze=False,
+    )
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        names, low, _ = select(indices, metric, "oat_low")
+        _, high, _ = select(indices, metric, "oat_high")
+        _, nominal, _ = select(indices, metric, "oat_nominal")
+        order = np.argsort(
+            np.nan_to_num(np.maximum(np.abs(low), np.abs(high)), nan=np.inf)
+        )
+        y = np.arange(len(order))
+        ax.barh(y, low[order], color="C0", label="parameter at its low end")
+        ax.barh(y, high[order], color="C3", alpha=0.8, label="at its high end")
+        ax.set_yticks(y, [names[i] for i in order], fontsize=8)
+        ax.axvline(0, c="0.3", lw=0.8)
+        ax.set_xlabel(f"change of {metric}")
+        ax.set_title(f"{metric} (nominal {nominal[0]:.3g})" if len(nominal) else metric)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{spec.sweep.name}: one at a time around the nominal point")
+    fig.tight_layout()
+    return figures.save(fig, path)
+
+
 def heatmap(spec, indices, path) -> str:
     metrics = _metrics(indices)
     index = MAIN_INDEX[spec.method]
@@ -105,6 +161,7 @@ def heatmap(spec, indices, path) -> str:
     label = {
         "morris": "mu* / the metric's largest mu*",
         "sobol": "ST",
+        "dgsm": "DGSM bound vi / (pi^2 Var) >= ST",
         "local": "elasticity d log(metric) / d log(parameter)",
     }[spec.method]
     fig.colorbar(im, ax=ax, label=label)
@@ -116,8 +173,9 @@ def heatmap(spec, indices, path) -> str:
 def draw(spec, indices, out_dir) -> list[str]:
     if spec.method == "local":
         return [heatmap(spec, indices, os.path.join(out_dir, "heatmap.png"))]
-    main = morris if spec.method == "morris" else sobol
+    main = {"morris": morris, "sobol": sobol, "dgsm": dgsm}[spec.method]
     return [
         main(spec, indices, os.path.join(out_dir, f"{spec.method}.png")),
         heatmap(spec, indices, os.path.join(out_dir, "heatmap.png")),
+        tornado(spec, indices, os.path.join(out_dir, "tornado.png")),
     ]

@@ -6,8 +6,12 @@
     OUT/indices.csv        the same as text
     OUT/sensitivity.json   spec, hash, method and settings, samples, per metric what was analysed
                            or refused and how many samples diverged, versions, device, timings
-    OUT/<method>.png       Morris mu*-sigma per metric, or Sobol S1/ST bars with their intervals
-    OUT/heatmap.png        parameters x metrics (Morris mu* normalised per metric, Sobol ST)
+    OUT/<method>.png       Morris mu*-sigma per metric, Sobol S1/ST or DGSM bars with their
+                           intervals
+    OUT/heatmap.png        parameters x metrics (Morris mu* normalised per metric, Sobol ST,
+                           the DGSM bound)
+    OUT/tornado.png        per metric, its change with each parameter alone at the low and the
+                           high end of its range, the rest nominal (``oat_low``, ``oat_high``)
     OUT/spec.toml          the spec as given
 
 Diverged samples: SALib's estimators need every sample's output. Per metric, the samples whose
@@ -15,7 +19,9 @@ value is not finite (a diverged run's metrics are NaN; a failed run's score is i
 above ``max_diverged`` (a fraction of the samples, default 0) the metric is not analysed and the
 study says so (``status = "refused"``); at or below it, those values are set to the largest finite
 value of the metric (a diverged configuration ranks as the worst one seen) and the count is
-reported beside the indices. NaN never reaches SALib.
+reported beside the indices. NaN never reaches SALib. DGSM's derivatives follow their own rule
+(`bioimp.sensitivity.dgsm`). The one-at-a-time points of the tornado are reported as they came
+(a diverged one as NaN).
 """
 
 from __future__ import annotations
@@ -42,7 +48,9 @@ OWNED = (
     "sensitivity.json",
     "morris.png",
     "sobol.png",
+    "dgsm.png",
     "heatmap.png",
+    "tornado.png",
     "spec.toml",
 )
 
@@ -86,28 +94,101 @@ def prepared(values: np.ndarray, max_diverged: float):
 
 
 def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
-    """Indices rows and a per-metric report from the samples' rows (config-id order)."""
+    """Indices rows and a per-metric report from the samples' rows (config-id order): the
+    method's samples first, then the one-at-a-time points (`bioimp.sensitivity.spec`)."""
     ids = table["config_id"].to_numpy()
-    if len(ids) != len(spec.unit) or np.any(ids != np.arange(len(spec.unit))):
+    n_method = len(spec.unit)
+    total = n_method + len(spec.oat_unit)
+    if len(ids) != total or np.any(ids != np.arange(total)):
         raise BioimpError(
-            f"samples: {len(ids)} of {len(spec.unit)} samples are there; run the study again "
+            f"samples: {len(ids)} of {total} samples are there; run the study again "
             "to compute the rest"
         )
     rows, report = [], {}
     for metric in spec.metrics:
-        y, count, refused = prepared(
-            table[metric].to_numpy().astype(float), spec.max_diverged
-        )
-        report[metric] = {"diverged": count, "samples": len(ids)}
+        values = table[metric].to_numpy().astype(float)
+        y = values[:n_method]
+        if spec.method == "dgsm":
+            got, count, refused = _dgsm(spec, table, metric, y)
+        else:
+            y, count, refused = prepared(y, spec.max_diverged)
+            if not refused:
+                got = methods.analyze(
+                    spec.method,
+                    spec.names,
+                    spec.settings,
+                    spec.unit,
+                    y,
+                    spec.sweep.seed,
+                )
+        report[metric] = {"diverged": count, "samples": n_method}
         if refused:
             report[metric].update(status="refused", reason=refused)
-            continue
-        got = methods.analyze(
-            spec.method, spec.names, spec.settings, spec.unit, y, spec.sweep.seed
-        )
-        rows += [{"metric": metric, **r, "diverged": count} for r in got]
-        report[metric]["status"] = "analysed"
+        else:
+            rows += [{"metric": metric, **r, "diverged": count} for r in got]
+            report[metric]["status"] = "analysed"
+        rows += [
+            {"metric": metric, **r, "diverged": 0}
+            for r in _one_at_a_time(spec.names, values[n_method:])
+        ]
     return rows, report
+
+
+def _dgsm(spec, table, metric, y):
+    from bioimp.sensitivity import dgsm
+
+    n = len(y)
+    grads = np.stack(
+        [
+            table[dgsm.column(metric, name)].to_numpy().astype(float)[:n]
+            for name in spec.names
+        ],
+        axis=1,
+    )
+    good = np.isfinite(y) & np.all(np.isfinite(grads), axis=1)
+    count = int((~good).sum())
+    if count > spec.max_diverged * n or count == n:
+        reason = (
+            f"{count} of {n} samples diverged or failed (non-finite), more than "
+            f"max_diverged = {spec.max_diverged:g} of them"
+        )
+        return None, count, reason
+    got = dgsm.estimate(
+        spec.names,
+        y[good],
+        grads[good],
+        spec.settings["bootstrap"],
+        spec.sweep.seed,
+    )
+    return got, count, None
+
+
+def _one_at_a_time(names, values) -> list:
+    """The tornado's rows: each parameter's change of the metric from the nominal point at
+    the low and at the high end of its range (``values``: nominal, then low/high per name)."""
+    nominal = values[0]
+    out = [
+        {
+            "parameter": "nominal",
+            "index": "oat_nominal",
+            "value": float(nominal),
+            "conf": None,
+        }
+    ]
+    for i, name in enumerate(names):
+        for index, v in (
+            ("oat_low", values[1 + 2 * i]),
+            ("oat_high", values[2 + 2 * i]),
+        ):
+            out.append(
+                {
+                    "parameter": name,
+                    "index": index,
+                    "value": float(v - nominal),
+                    "conf": None,
+                }
+            )
+    return out
 
 
 def run(
@@ -131,6 +212,16 @@ def run(
     t0 = time.perf_counter()
     if spec.method == "local":
         return _run_local(spec, out_dir, plots, t0)
+    if spec.method == "dgsm":
+        from bioimp.sensitivity import dgsm
+
+        if backend not in (None, "mjx"):
+            raise BioimpError(
+                f"backend: DGSM's derivatives come from autodiff through MJX; {backend!r} "
+                "cannot give them (use mjx or leave it out)"
+            )
+        backend = "mjx"
+        evaluator = evaluator or dgsm.evaluator(spec)
     manifest = execute.run(
         spec.sweep,
         os.path.join(out_dir, SAMPLES),
@@ -152,6 +243,7 @@ def run(
         "settings": spec.settings,
         "parameters": spec.names,
         "samples": int(len(spec.unit)),
+        "oat_points": int(len(spec.oat_unit)),
         "backend": manifest["backend"],
         "n_steps": manifest["n_steps"],
         "metrics": report,

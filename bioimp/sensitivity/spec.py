@@ -3,7 +3,8 @@
     name = "pouring_morris"
     task = "pouring"
     duration = 1.0                 # optional, as in a sweep spec; so are seed, chunk_size, backend
-    method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`) | local
+    method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`) | dgsm
+                                   # (`bioimp.sensitivity.dgsm`: autodiff through MJX) | local
                                    # (`bioimp.sensitivity.local`: elasticities at the nominal point)
     metrics = ["rmse", "effort", "score"]   # default: rmse, effort, max_abs_error, score
     max_diverged = 0.0             # the fraction of samples a metric may lose (`bioimp.sensitivity`)
@@ -17,8 +18,16 @@
     trajectories = 20
     [sobol]                        # base_samples (a power of 2, default 64), second_order (false),
     base_samples = 128             # bootstrap (100)
+    [dgsm]                         # base_samples (a power of 2, default 64), bootstrap (100)
 
     [score]                        # as a sweep's: the "score" metric
+
+Besides the method's samples, every sampled study evaluates 1 + 2 D one-at-a-time points: the
+nominal point, then each parameter alone at the low and the high end of its range (the tornado
+chart, `oat_unit`). The nominal point is the task's own value of a gain (1 for a ``.scale``
+factor) and of a plant parameter (mass scale 1, no payload, no friction, the model's damping and
+armature), clipped into the range; where there is none (a task condition, a per-joint gain named
+for all joints whose joints differ), the range's midpoint in its scale.
 
 Everything a sweep spec holds is checked as a sweep checks it (the same messages, the same
 parameter names); the samples are evaluated as a sweep's configurations are (chunked, vmapped,
@@ -38,13 +47,14 @@ from bioimp.sensitivity import methods
 from bioimp.sweep import design
 from bioimp.sweep import spec as sweep_spec
 
-OWN_KEYS = {"method", "metrics", "max_diverged", "morris", "sobol"}
+OWN_KEYS = {"method", "metrics", "max_diverged", "morris", "sobol", "dgsm"}
 METHODS = methods.METHODS + ("local",)
 DEFAULT_METRICS = ("rmse", "effort", "max_abs_error", "score")
 METRICS = tuple(loop_metrics.SCALAR_METRICS) + ("score",)
 DEFAULTS = {
     "morris": {"trajectories": 10, "levels": 4, "bootstrap": 1000},
     "sobol": {"base_samples": 64, "second_order": False, "bootstrap": 100},
+    "dgsm": {"base_samples": 64, "bootstrap": 100},
 }
 
 
@@ -58,6 +68,9 @@ class SensitivitySpec:
         compare=False, repr=False
     )  # (N, D) unit samples
     sweep: sweep_spec.SweepSpec = dataclasses.field(compare=False, repr=False)
+    oat_unit: np.ndarray = dataclasses.field(
+        default=None, compare=False, repr=False
+    )  # (1 + 2 D, D): the nominal point, then each parameter at its low and high end
     text: str = ""
 
     @property
@@ -133,13 +146,26 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
                     f"axes.{name}: a sensitivity parameter needs range = [lo, hi]"
                 )
     d = len(axes_raw) if isinstance(axes_raw, dict) else 0
-    n = 1 if method == "local" else methods.n_samples(method, settings, max(d, 1))
+    n = (
+        1
+        if method == "local"
+        else methods.n_samples(method, settings, max(d, 1)) + 1 + 2 * d
+    )
     sweep_raw = {k: v for k, v in raw.items() if k not in OWN_KEYS}
     sweep = sweep_spec.from_dict(
         {**sweep_raw, "design": "random", "samples": n}, base_dir, source
     )
     if method == "sobol" and len(sweep.axes) < 2:
         raise BioimpError("axes: Sobol indices need at least two parameters")
+    if method == "dgsm":
+        from bioimp.sensitivity import dgsm
+
+        dgsm.check_params(sweep.axes)
+        if sweep.backend not in (None, "mjx"):
+            raise BioimpError(
+                f"backend: DGSM's derivatives come from autodiff through MJX; {sweep.backend!r} "
+                'cannot give them (use "mjx" or leave it out)'
+            )
     names = [a.name for a in sweep.axes]
     if method == "local":  # no samples: one forward-mode run at the nominal point
         return SensitivitySpec(
@@ -151,12 +177,14 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
             sweep=sweep,
         )
     unit = np.asarray(methods.sample(method, names, settings, sweep.seed), float)
+    oat = oat_points(sweep)
+    both = np.concatenate([unit, oat])
     points = {
-        a.name: design.from_unit(a, np.clip(unit[:, i], 0.0, 1.0))
+        a.name: design.from_unit(a, np.clip(both[:, i], 0.0, 1.0))
         for i, a in enumerate(sweep.axes)
     }
     sweep = dataclasses.replace(
-        sweep, design="points", samples=len(unit), points=points
+        sweep, design="points", samples=len(both), points=points
     )
     return SensitivitySpec(
         method=method,
@@ -164,9 +192,67 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         metrics=tuple(wanted),
         max_diverged=float(max_diverged),
         unit=unit,
+        oat_unit=oat,
         sweep=sweep,
         text=sweep.text,
     )
+
+
+def _to_unit(axis, value: float) -> float:
+    lo, hi = axis.range
+    if axis.scale == "log":
+        u = (np.log(value) - np.log(lo)) / (np.log(hi) - np.log(lo))
+    else:
+        u = (value - lo) / (hi - lo)
+    return float(np.clip(u, 0.0, 1.0))
+
+
+def nominal_unit(sweep) -> np.ndarray:
+    """(D,) the nominal point in the unit cube (the module doc says which value each takes)."""
+    from bioimp import adaptation, robots
+
+    task = sweep.loaded_task
+    model = task.model()
+    joints = robots.joint_names(model)
+    gains = adaptation.make(len(joints), **{**task.gains, **sweep.fixed}, xp=np)
+    neutral = {"mass_scale": 1.0, "payload_mass": 0.0, "friction": 0.0}
+    joint_fields = {"damping": model.dof_damping, "armature": model.dof_armature}
+    out = np.full(len(sweep.axes), 0.5)
+    for i, axis in enumerate(sweep.axes):
+        p = axis.param
+        value = None
+        if p.kind == "gain":
+            value = 1.0 if p.factor else np.asarray(getattr(gains, p.target), float)
+        elif p.kind == "model":
+            value = neutral.get(p.target)
+            if value is None:
+                value = np.asarray(joint_fields[p.target], float)
+        if value is None or axis.range is None:
+            continue
+        value = np.asarray(value, float)
+        if value.ndim:
+            if p.joint is not None and p.joint in joints:
+                value = value[joints.index(p.joint)]
+            elif np.allclose(value, value.flat[0]):
+                value = value.flat[0]
+            else:
+                continue
+        if axis.scale == "log" and not float(value) > 0:
+            continue
+        out[i] = _to_unit(axis, float(value))
+    return out
+
+
+def oat_points(sweep) -> np.ndarray:
+    """(1 + 2 D, D): the nominal point, then parameter i at 0 and at 1 in turn."""
+    nominal = nominal_unit(sweep)
+    rows = [nominal]
+    for i in range(len(nominal)):
+        for end in (0.0, 1.0):
+            row = nominal.copy()
+            row[i] = end
+            rows.append(row)
+    return np.asarray(rows)
 
 
 def _settings(method: str, given: dict) -> dict:
@@ -193,7 +279,7 @@ def _settings(method: str, given: dict) -> dict:
         b = out["base_samples"]
         if b < 2 or b & (b - 1):
             raise BioimpError(
-                f"sobol.base_samples: must be a power of 2 (Sobol' sequences), got {b}"
+                f"{method}.base_samples: must be a power of 2 (Sobol' sequences), got {b}"
             )
     if out["bootstrap"] < 1:
         raise BioimpError(f"{method}.bootstrap: must be >= 1")
