@@ -20,7 +20,7 @@
 #                                                  # simulate's gradient; truncation's bias
 #   bash scripts/device_bench.sh "$OUT" fit-plant-sensitivity  # fit throughput beside simulate's
 #                                                  # gradient; nominal and per-configuration
-#                                                  # plants (MJX 32,768, C 1,024); the two
+#                                                  # plants (MJX 32,768, C 1,024); the three
 #                                                  # pouring sensitivity studies' wall times
 #   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
@@ -65,7 +65,7 @@ case "$what" in
       --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
     bench --suite --parts plant --batches 32768 --batch 1024 --steps 2000 \
       --json "$out/plant.json" --markdown "$out/plant.md"
-    for study in pouring_morris pouring_sobol; do
+    for study in pouring_morris pouring_sobol pouring_dgsm; do
       timed "$out/$study.s" python3 -m bioimp.cli sensitivity "studies/$study.toml" \
         --out "$out/$study" --no-progress --no-plots
     done
