@@ -10,12 +10,15 @@ from bioimp import _xla
 
 _xla.configure()  # before anything imports jax's backends
 
-from bioimp import adaptation, demos, dmp, metrics, robots, sim
+import importlib
+
 from bioimp._xla import enable_compilation_cache
 from bioimp.errors import BioimpError
-from bioimp.sim import SimResult, simulate
 
 __version__ = "0.1.0"
+# loaded on first use (PEP 562), so a command that computes nothing does not import JAX
+_SUBMODULES = ("adaptation", "demos", "dmp", "metrics", "robots", "sim")
+_FROM_SIM = ("SimResult", "simulate")
 __all__ = [
     "BioimpError",
     "SimResult",
@@ -29,3 +32,15 @@ __all__ = [
     "sim",
     "simulate",
 ]
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"bioimp.{name}")
+    if name in _FROM_SIM:
+        return getattr(importlib.import_module("bioimp.sim"), name)
+    raise AttributeError(f"module 'bioimp' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -122,8 +122,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     from bioimp import tasks
 
     for name in tasks.names():
-        task = tasks.get(name)
-        print(f"{name:<9} {task.duration:>5.1f} s  {task.description}")
+        duration, description = tasks.describe(name)
+        print(f"{name:<9} {duration:>5.1f} s  {description}")
     return 0
 
 

@@ -208,7 +208,8 @@ def test_bench_package_uses_only_public_bioimp():
     modules = sorted(folder.glob("*.py"))
     assert {p.stem for p in modules} >= {
         "__init__",
-        "workload",
+        "_workload",
+        "sizes",
         "harness",
         "profiling",
         "report",
@@ -234,3 +235,26 @@ def test_bench_package_uses_only_public_bioimp():
             ):
                 bad.append(f"{path.name}:{node.lineno}: sim.{node.attr}")
     assert not bad, bad
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["tasks"], ["sweep", "--help"]])
+def test_commands_that_compute_nothing_do_not_load_the_simulator(argv):
+    """Listing and help import neither JAX nor MuJoCo (a fresh interpreter); the time they
+    take is measured by scripts/startup_time.py, not here."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from bioimp import cli\n"
+        "try:\n"
+        f"    cli.main({argv!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = sorted(m for m in ('jax', 'mujoco', 'scipy') if m in sys.modules)\n"
+        "print('loaded:', heavy)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip().endswith("loaded: []"), out

@@ -5,45 +5,74 @@ step); throughput is batch x steps / wall time of a compiled run, with the compi
 call minus a warm one) reported apart. Every result records the device, the versions and the
 sizes, so numbers can be compared only where those match.
 
-Modules: `workload` (what is measured), `harness` (how it is timed: rows, `run`, `suite`),
-`profiling` (kernel summaries of profiler traces), `report` (text, markdown, JSON) and
-`first_result` (the compile-cache rows' child process). The package re-exports the function
-`workload`, so ``bioimp.bench.workload`` names it, not its module; import the module's other
-names with ``from bioimp.bench.workload import ...``.
+Modules: `sizes` (names and default sizes), `_workload` (what is measured: the package's
+`workload` function), `harness` (how it is timed: rows, `run`, `suite`), `profiling` (kernel
+summaries of profiler traces), `report` (text, markdown, JSON) and `first_result` (the
+compile-cache rows' child process). Only `sizes` loads with the package; every other name loads
+on first use, so the command line's options get their defaults without importing JAX.
 """
 
-from bioimp.bench import profiling
-from bioimp.bench.harness import (
+import importlib
+
+from bioimp.bench.sizes import (
     BENCH_BACKENDS,
     DEFAULT_BATCH,
     DEFAULT_PARTS,
     DEFAULT_STEPS,
     GRAD_BATCH,
-    PARITY_RTOL,
     PROFILE_STEPS,
     SUITE_BATCHES,
     SUITE_PARTS,
-    check_names,
-    check_variants,
-    compiled_memory,
-    fit_problem,
-    fit_rows,
-    forward_row,
-    gradient_row,
-    parity_row,
-    relative_errors,
-    run,
-    suite,
 )
-from bioimp.bench.report import (
-    append_row,
-    markdown,
-    row_line,
-    table,
-    write_json,
-    write_markdown,
-)
-from bioimp.bench.workload import Workload, forward_fn, gradient_fn, workload
+
+# the rest loads on first use (PEP 562)
+_LAZY = {
+    "profiling": None,
+    **{
+        name: "harness"
+        for name in (
+            "PARITY_RTOL",
+            "check_names",
+            "check_variants",
+            "compiled_memory",
+            "fit_problem",
+            "fit_rows",
+            "forward_row",
+            "gradient_row",
+            "parity_row",
+            "relative_errors",
+            "run",
+            "suite",
+        )
+    },
+    **{
+        name: "report"
+        for name in (
+            "append_row",
+            "markdown",
+            "row_line",
+            "table",
+            "write_json",
+            "write_markdown",
+        )
+    },
+    **{
+        name: "_workload"
+        for name in ("Workload", "forward_fn", "gradient_fn", "workload")
+    },
+}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'bioimp.bench' has no attribute {name!r}")
+    module = _LAZY[name]
+    if module is None:
+        return importlib.import_module(f"bioimp.bench.{name}")
+    value = getattr(importlib.import_module(f"bioimp.bench.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "BENCH_BACKENDS",

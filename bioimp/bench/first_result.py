@@ -19,7 +19,7 @@ import jax
 
 import bioimp
 from bioimp import sim
-from bioimp.bench.workload import workload
+from bioimp.bench._workload import workload
 
 
 def measure(batch: int, steps: int, cache_dir: str) -> dict:

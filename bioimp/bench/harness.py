@@ -28,35 +28,25 @@ from mujoco import batch as mj_batch
 import bioimp
 from bioimp import adaptation, dmp, provenance, robots, sim
 from bioimp.bench import profiling
-from bioimp.bench.workload import forward_fn, gains, gradient_fn, reference
+from bioimp.bench._workload import forward_fn, gains, gradient_fn, reference
+from bioimp.bench.sizes import (  # noqa: E402  (the sizes the CLI's options default to)
+    BENCH_BACKENDS,
+    C_BATCH,
+    COMPILE_BATCH,
+    DEFAULT_BATCH,
+    DEFAULT_PARTS,
+    DEFAULT_STEPS,
+    GRAD_BATCH,
+    PROFILE_STEPS,
+    SUITE_BATCHES,
+    SUITE_PARTS,
+    VARIANT_BATCH,
+)
 from bioimp.errors import BioimpError
 
-BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics")
-DEFAULT_BATCH = 64
-DEFAULT_STEPS = 2000  # 1 s at the arm's 2000 Hz
-SUITE_PARTS = (
-    "parity",
-    "compile",
-    "forward",
-    "gradient",
-    "cpu",
-    "forward-variants",
-    "gradient-variants",
-    "profile",
-    "fit",
-    "fit-host",
-    "plant",
-)
-DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu", "fit")
-SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
-GRAD_BATCH = 4096
-C_BATCH = 1024
-VARIANT_BATCH = 32768
-COMPILE_BATCH = 4096  # the compile rows' batch at most: compile time, not throughput
 PARITY_BATCH = 64
 # float32 MJX against float64 C over 1 s (2000 steps): tests/test_sim.py's tolerance
 PARITY_RTOL = 1e-3
-PROFILE_STEPS = 200  # a small trace in which every loop level of the programs runs
 WARM_RUNS = 3  # timed repeats of a compiled program; rows report their median
 WARM_BUDGET_S = 20.0  # ... fewer where one run is long
 # run as a child process, so each compile-cache row starts from a fresh interpreter

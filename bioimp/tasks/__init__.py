@@ -10,28 +10,62 @@ See `Task` for what a task holds, `bioimp.tasks._file` for the task-file format.
 
 from __future__ import annotations
 
+import importlib
 import os
 
 from bioimp.errors import BioimpError
-from bioimp.tasks._builtin import BUILTIN, saw_force
-from bioimp.tasks._file import load as from_file
-from bioimp.tasks._task import DMPSettings, Payload, Task
+from bioimp.tasks._catalog import CATALOG
 
-__all__ = ["DMPSettings", "Payload", "Task", "from_file", "get", "names", "saw_force"]
+__all__ = [
+    "DMPSettings",
+    "Payload",
+    "Task",
+    "describe",
+    "from_file",
+    "get",
+    "names",
+    "saw_force",
+]
+# loaded on first use (PEP 562): listing the tasks needs none of them
+_LAZY = {
+    "DMPSettings": ("_task", "DMPSettings"),
+    "Payload": ("_task", "Payload"),
+    "Task": ("_task", "Task"),
+    "saw_force": ("_builtin", "saw_force"),
+    "from_file": ("_file", "load"),
+}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'bioimp.tasks' has no attribute {name!r}")
+    module, attr = _LAZY[name]
+    return getattr(importlib.import_module(f"bioimp.tasks.{module}"), attr)
 
 
 def names() -> tuple[str, ...]:
     """The built-in tasks."""
-    return tuple(BUILTIN)
+    return tuple(CATALOG)
 
 
-def get(name_or_path) -> Task:
-    """A built-in task by name, or a user task from a TOML file path."""
+def describe(name: str) -> tuple[float, str]:
+    """A built-in task's duration (s) and description, without building it."""
+    if name not in CATALOG:
+        raise BioimpError(f"task: {name!r} is not one of {', '.join(CATALOG)}")
+    return CATALOG[name]
+
+
+def get(name_or_path):
+    """A built-in task by name (a `Task`), or a user task from a TOML file path."""
     key = os.fspath(name_or_path)
-    if key in BUILTIN:
+    if key in CATALOG:
+        from bioimp.tasks._builtin import BUILTIN
+
         return BUILTIN[key]()
     if key.endswith(".toml") or os.path.exists(key):
-        return from_file(key)
+        from bioimp.tasks._file import load
+
+        return load(key)
     raise BioimpError(
-        f"task: {key!r} is neither a built-in task ({', '.join(BUILTIN)}) nor a task file"
+        f"task: {key!r} is neither a built-in task ({', '.join(CATALOG)}) nor a task file"
     )

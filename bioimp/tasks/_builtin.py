@@ -13,6 +13,7 @@ from importlib import resources
 import numpy as np
 
 from bioimp import adaptation
+from bioimp.tasks._catalog import CATALOG, SAW_DURATION_S, SAW_PERIOD_S, SAW_STROKES_N
 from bioimp.tasks._signals import read_table, resample
 from bioimp.tasks._task import DEFAULT_RATE_HZ, DMPSettings, Payload, Task
 
@@ -34,15 +35,6 @@ SAW_POSTURE = (
 )  # rad; the end effector 0.61 m out from and 0.51 m below the shoulder
 # Horizontal direction of that plane in the world: Baxter's left arm is mounted yawed by 45 deg.
 SAW_DIRECTION = (np.sqrt(0.5), np.sqrt(0.5), 0.0)
-SAW_PERIOD_S = 2.0  # one push-pull stroke
-SAW_STROKES_N = (
-    8.0,
-    13.0,
-    10.0,
-    16.0,
-    12.0,
-)  # peak force of each stroke: the partner varies it
-SAW_DURATION_S = SAW_PERIOD_S * len(SAW_STROKES_N)
 # The saw hangs from the hand through a mounting module (Sec. 4.3, Fig. 5(e)); its stroke line runs
 # this far below the end-effector site, so the partner's force also exerts a moment r x F there.
 SAW_LEVER_M = 0.15
@@ -83,12 +75,9 @@ def saw_force(
 def pouring() -> Task:
     return Task(
         name="pouring",
-        description=(
-            "Sec. 4.1: simulated water pouring in free motion; a reach with every joint but W2 "
-            "(0-2.5 s), then the pouring rotation of W2 (2.5-4 s), then a hold"
-        ),
+        description=CATALOG["pouring"].description,
         robot="baxter_left",
-        duration=5.0,
+        duration=CATALOG["pouring"].duration,
         demonstration=_demo("pouring"),
         # Sec. 4.1: tau = 1, alpha_s = 1, k = 100. N is not given; with the centres evenly spaced
         # in s (Sec. 3.1.1), 300 keeps the fit of the late W2 rotation within 0.025 rad.
@@ -102,12 +91,9 @@ def pouring() -> Task:
 def handover() -> Task:
     return Task(
         name="handover",
-        description=(
-            "Sec. 4.2: a demonstrated hand-over played back with a 0.5 kg object at the hand, "
-            "taken by the partner at 2.5 s; shoulder and elbow move, the wrist barely does"
-        ),
+        description=CATALOG["handover"].description,
         robot="baxter_left",
-        duration=4.0,
+        duration=CATALOG["handover"].duration,
         demonstration=_demo("handover"),
         dmp=DMPSettings(
             n_basis=100, k=100.0, alpha_s=1.0, tau=1.0
@@ -122,13 +108,9 @@ def handover() -> Task:
 def sawing() -> Task:
     return Task(
         name="sawing",
-        description=(
-            "Sec. 4.3: collaborative sawing; fixed reference posture, zero reference velocity, "
-            f"the partner's push-pull force along the saw ({len(SAW_STROKES_N)} strokes of "
-            f"{SAW_PERIOD_S:g} s, peaks {', '.join(f'{f:g}' for f in SAW_STROKES_N)} N)"
-        ),
+        description=CATALOG["sawing"].description,
         robot="baxter_left",
-        duration=SAW_DURATION_S,
+        duration=CATALOG["sawing"].duration,
         posture=np.array(SAW_POSTURE),
         force=saw_force(),
         gains=adaptation.PAPER_GAINS["sawing"],

@@ -1,0 +1,26 @@
+"""The benchmark's names and default sizes, apart from the code that runs it (no JAX import), so
+the command line can offer them as defaults without loading the simulator."""
+
+BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics")
+DEFAULT_BATCH = 64
+DEFAULT_STEPS = 2000  # 1 s at the arm's 2000 Hz
+SUITE_PARTS = (
+    "parity",
+    "compile",
+    "forward",
+    "gradient",
+    "cpu",
+    "forward-variants",
+    "gradient-variants",
+    "profile",
+    "fit",
+    "fit-host",
+    "plant",
+)
+DEFAULT_PARTS = ("parity", "compile", "forward", "gradient", "cpu", "fit")
+SUITE_BATCHES = (1024, 4096, 16384, 32768, 65536, 131072, 262144)
+GRAD_BATCH = 4096
+C_BATCH = 1024
+VARIANT_BATCH = 32768
+COMPILE_BATCH = 4096  # the compile rows' batch at most: compile time, not throughput
+PROFILE_STEPS = 200  # a small trace in which every loop level of the programs runs
