@@ -332,6 +332,38 @@ def test_killed_then_resumed_equals_fresh_bitwise(tmp_path):
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
+def test_overlapped_chunks_write_what_the_serial_loop_writes(tmp_path, monkeypatch):
+    """MJX, three chunks: dispatching chunk i+1 before chunk i is read and written (the
+    default) gives the same Parquet files, row for row and bit for bit, as one chunk after the
+    other; and the overlap is real: each chunk is dispatched before the one before it is read."""
+    s = _spec(tmp_path, SMALL.replace("duration = 0.25", "duration = 0.05"))
+    events = []
+    launch = execute.launch
+
+    def traced(plan, chunk):
+        events.append(("dispatch", chunk.start))
+        finish = launch(plan, chunk)
+
+        def read():
+            events.append(("read", chunk.start))
+            return finish()
+
+        return read
+
+    monkeypatch.setattr(execute, "launch", traced)
+    execute.run(s, tmp_path / "overlap", backend="mjx", progress=False)
+    assert events.index(("dispatch", 4)) < events.index(("read", 0))
+    assert events.index(("dispatch", 8)) < events.index(("read", 4))
+    execute.run(s, tmp_path / "serial", backend="mjx", progress=False, pipeline=False)
+    files = sorted(p.name for p in (tmp_path / "serial" / "results").iterdir())
+    assert files == sorted(p.name for p in (tmp_path / "overlap" / "results").iterdir())
+    assert len(files) == 3
+    for name in files:
+        a = pq.read_table(tmp_path / "serial" / "results" / name)
+        b = pq.read_table(tmp_path / "overlap" / "results" / name)
+        assert a.equals(b), name
+
+
 def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
     """MJX backend, float32: one device vs the configuration axis sharded over 4 simulated CPU
     devices. The partitioned program runs 1 configuration per device instead of 4 in one, so XLA

@@ -21,6 +21,14 @@ SCALAR_METRICS = (
 
 def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
     """Simulate ``chunk`` and return its rows (real configurations only)."""
+    return launch(plan, chunk)()
+
+
+def launch(plan: planning.Plan, chunk: planning.Chunk):
+    """Start simulating ``chunk``; returns ``finish() -> rows``. On MJX the call returns once
+    the program is dispatched and ``finish`` waits for its results, so a caller can prepare and
+    dispatch the next chunk before it writes this one (`bioimp.sweep.execute`); on the C backend
+    the work is done before it returns."""
     pad = plan.backend == "mjx"
     ids, gains, goal, tau, weights, plant = planning.chunk_inputs(plan, chunk, pad=pad)
     if plan.backend == "mjx":
@@ -39,8 +47,12 @@ def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
         tau=tau,
         plant=plant,
     )
-    metrics = {k: np.asarray(v)[: len(ids)] for k, v in result.metrics.items()}
-    return rows(plan, chunk, metrics)
+
+    def finish() -> pa.Table:
+        metrics = {k: np.asarray(v)[: len(ids)] for k, v in result.metrics.items()}
+        return rows(plan, chunk, metrics)
+
+    return finish
 
 
 def failed(metrics: dict, max_saturation: float) -> np.ndarray:

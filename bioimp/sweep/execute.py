@@ -22,7 +22,7 @@ from bioimp import _xla, provenance
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
 from bioimp.sweep import store
-from bioimp.sweep.evaluate import evaluate_chunk
+from bioimp.sweep.evaluate import evaluate_chunk, launch
 from bioimp.sweep.spec import SweepSpec
 
 MANIFEST_FORMAT = 2
@@ -65,6 +65,7 @@ def run(
     stop_after: int | None = None,
     log=None,
     evaluator=None,
+    pipeline: bool = True,
 ) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the manifest written to sweep.json.
 
@@ -81,6 +82,8 @@ def run(
       log: where messages go (default: a line on stderr).
       evaluator: ``(plan, chunk) -> rows`` in place of `evaluate_chunk` (local runs only): a
         model function standing in for the simulator, which checks an analysis end to end.
+      pipeline: on MJX, dispatch each chunk before the one before it is read and written
+        (the default); False runs them one after the other (the same files, tested).
 
     Returns:
       The manifest; ``manifest["events"][-1]`` is this invocation.
@@ -121,6 +124,7 @@ def run(
                     stop_after,
                     log,
                     evaluator or evaluate_chunk,
+                    pipeline,
                 )
         except BioimpError:
             if created and not os.listdir(out_dir):
@@ -142,6 +146,7 @@ def _run_locked(
     stop_after,
     log,
     evaluate=evaluate_chunk,
+    pipeline=True,
 ):
     if plan.backend == "mjx":
         _xla.enable_compilation_cache()
@@ -194,15 +199,28 @@ def _run_locked(
     t0 = time.perf_counter()
     try:
         if cluster is None:
-            for count, chunk in enumerate(todo):
-                if stop_after is not None and count >= stop_after:
-                    break
-                t = time.perf_counter()
-                table = evaluate(plan, chunk)
-                store.write_chunk(out_dir, chunk.start, table, plan.spec_hash)
-                timings.append(time.perf_counter() - t)
-                computed.append(chunk)
-                bar.advance(chunk, timings[-1])
+            chunks = todo if stop_after is None else todo[:stop_after]
+            # the simulator's own chunks on MJX overlap: chunk i+1 is prepared and dispatched
+            # before chunk i's results are read, turned into rows and written (tests hold the
+            # files equal to those of the serial loop)
+            overlap = pipeline and evaluate is evaluate_chunk and plan.backend == "mjx"
+            start = launch if overlap else (lambda p, c: lambda: evaluate(p, c))
+            pending, t = None, time.perf_counter()
+            for chunk in [*chunks, None]:
+                nxt = None if chunk is None else (chunk, start(plan, chunk))
+                if not overlap and nxt is not None:  # evaluated now, written now
+                    pending, nxt = nxt, None
+                if pending is not None:
+                    done_chunk, finish = pending
+                    store.write_chunk(
+                        out_dir, done_chunk.start, finish(), plan.spec_hash
+                    )
+                    now = time.perf_counter()
+                    timings.append(now - t)
+                    t = now
+                    computed.append(done_chunk)
+                    bar.advance(done_chunk, timings[-1])
+                pending = nxt
         else:
             chunks = todo if stop_after is None else todo[:stop_after]
             for chunk, wall in cluster.run_chunks(plan, out_dir, chunks):
