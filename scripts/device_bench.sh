@@ -22,6 +22,9 @@
 #                                                  # gradient; nominal and per-configuration
 #                                                  # plants (MJX 32,768, C 1,024); the three
 #                                                  # pouring sensitivity studies' wall times
+#   bash scripts/device_bench.sh "$OUT" sweep-e2e  # bioimp sweep of 65,536 x 10,000 steps, cold
+#                                                  # and warm compile cache, beside simulate at
+#                                                  # the chunk size; quickstart cold and warm
 #   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
 #                                                  # graphs for whole loops with it
 # A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
@@ -68,6 +71,23 @@ case "$what" in
     for study in pouring_morris pouring_sobol pouring_dgsm; do
       timed "$out/$study.s" python3 -m bioimp.cli sensitivity "studies/$study.toml" \
         --out "$out/$study" --no-progress --no-plots
+    done
+    ;;
+  sweep-e2e)
+    export BIOIMP_CACHE_DIR=/tmp/bioimp-cache  # empty on a fresh machine: the first run is cold
+    for run in cold warm; do
+      timed "$out/sweep65k_$run.s" python3 -m bioimp.cli sweep sweeps/pouring_65k.toml \
+        --out "/tmp/sweep65k_$run" --no-progress
+      cp "/tmp/sweep65k_$run/sweep.json" "$out/sweep65k_$run.json"
+    done
+    bench --suite --parts forward --batches 32768 --steps 10000 \
+      --json "$out/simulate_32768x10000.json" --markdown "$out/simulate_32768x10000.md"
+    for run in cold warm; do
+      rm -rf "/tmp/quick_$run"
+      [ "$run" = cold ] && rm -rf "$BIOIMP_CACHE_DIR"
+      timed "$out/quickstart_$run.s" python3 -m bioimp.cli sweep sweeps/quickstart.toml \
+        --out "/tmp/quick_$run" --no-progress
+      cp "/tmp/quick_$run/sweep.json" "$out/quickstart_$run.json"
     done
     ;;
   suite)
@@ -155,7 +175,7 @@ case "$what" in
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: fit-plant-sensitivity, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: fit-plant-sensitivity, sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac
