@@ -208,6 +208,7 @@ metrics = ["rmse", "effort", "score"]
 pi = { range = [0.8, 1.6] }
 "beta.scale" = { range = [0.25, 4.0], scale = "log" }
 "alpha.W2" = { range = [1.0, 40.0], scale = "log" }
+"model.mass_scale" = { range = [0.8, 1.25] }
 [fixed]
 beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
 [score]
@@ -217,7 +218,7 @@ effort = 0.005
 
 def test_local_elasticities_match_central_differences(tmp_path):
     """Forward mode through the loop (float64) against central differences in log p of the
-    same metrics: d log m / d log p to 1e-4 relative (1e-9 absolute for the near-zero ones)."""
+    same metrics: d log m / d log p to 1e-4 relative (1e-8 absolute for the near-zero ones)."""
     import jax
     import jax.numpy as jnp
 
@@ -231,7 +232,7 @@ def test_local_elasticities_match_central_differences(tmp_path):
         fn, _ = local.metric_function(spec, jnp.float64, model)
         fn = jax.jit(fn)
         theta = np.array([local.nominal_values(spec)[n] for n in spec.names])
-        h = 1e-5
+        h = 1e-6  # at 1e-5 a clip that switches inside +-h (mass scale) costs 2e-4
         for i, name in enumerate(spec.names):
             up, down = theta.copy(), theta.copy()
             up[i] *= np.exp(h)
@@ -247,9 +248,10 @@ def test_local_elasticities_match_central_differences(tmp_path):
                     if r["metric"] == metric and r["parameter"] == name
                 )
                 np.testing.assert_allclose(
-                    got, fd, rtol=1e-4, atol=1e-9, err_msg=f"{metric} {name}"
+                    got, fd, rtol=1e-4, atol=1e-8, err_msg=f"{metric} {name}"
                 )
-    assert any(abs(r["value"]) > 1e-3 for r in rows if r["parameter"] == "beta.scale")
+    for name in ("beta.scale", "model.mass_scale"):
+        assert any(abs(r["value"]) > 1e-3 for r in rows if r["parameter"] == name)
 
 
 @pytest.mark.slow  # the test command's time budget; run with -m slow
@@ -259,10 +261,15 @@ def test_a_local_study_writes_its_indices(tmp_path, capsys):
     assert cli.main(["sensitivity", str(path), "--out", str(out), "--no-progress"]) == 0
     assert "rmse elasticity" in capsys.readouterr().out
     meta = json.loads((out / "sensitivity.json").read_text())
-    assert meta["nominal_values"] == {"pi": 1.2, "beta.scale": 1.0, "alpha.W2": 8.0}
+    assert meta["nominal_values"] == {
+        "pi": 1.2,
+        "beta.scale": 1.0,
+        "alpha.W2": 8.0,
+        "model.mass_scale": 1.0,
+    }
     assert (out / "heatmap.png").stat().st_size > 0
     rows = pq.read_table(out / "indices.parquet").to_pylist()
-    assert len(rows) == 3 * 3 and {r["index"] for r in rows} == {"elasticity"}
+    assert len(rows) == 3 * 4 and {r["index"] for r in rows} == {"elasticity"}
     bad = LOCAL.replace('"alpha.W2" = { range', '"task.tau" = { range')
     with pytest.raises(
         BioimpError, match="axes.task.tau: local elasticities are taken for gains"

@@ -4,8 +4,11 @@ At the nominal point (the task's gains with the spec's [fixed] applied; a ``.sca
 the elasticity of metric m to parameter p is d(log m) / d(log p) = (p / m) dm/dp: the relative
 change of the metric per relative change of the parameter. Each parameter is one `jax.jvp`
 tangent, p e_p, pushed through one MJX run; the P tangents are vmapped, so the nominal run is
-computed once and no reverse pass or checkpoint is needed. Gains only: a task condition or a plant
-parameter has no log scale to take elasticities in (a goal offset of 0) and is refused by name.
+computed once and no reverse pass or checkpoint is needed. Gains, and the plant parameters whose
+nominal value is positive (``model.mass_scale`` at 1, ``model.damping`` and ``model.armature``
+at the model's values): the plant differs from the compensated model by the tangent only. A task
+condition, a payload or a friction (nominal 0) has no log scale to take elasticities in and is
+refused by name.
 The score's elasticity is that of tracking * rmse + effort * effort, the failure rule left out (a
 derivative has no saturation threshold).
 """
@@ -21,30 +24,43 @@ from bioimp.errors import BioimpError
 
 
 def nominal_values(spec) -> dict:
-    """Each axis's value at the nominal point (a gain's base value, a factor's 1)."""
+    """Each axis's value at the nominal point (a gain's base value, a factor's 1, a plant
+    parameter's nominal value)."""
     sweep = spec.sweep
     task = sweep.loaded_task
-    joints = robots.joint_names(task.model())
+    model = task.model()
+    joints = robots.joint_names(model)
     base = adaptation.make(len(joints), **{**task.gains, **sweep.fixed}, xp=np)
+    plant_nominal = {
+        "mass_scale": 1.0,
+        "damping": np.asarray(model.dof_damping, float),
+        "armature": np.asarray(model.dof_armature, float),
+    }
     out = {}
     for axis in sweep.axes:
         p = axis.param
-        if p.kind != "gain":
+        if p.kind == "model" and p.target in plant_nominal:
+            value = np.asarray(plant_nominal[p.target], float)
+            if p.target == "mass_scale":
+                out[p.name] = 1.0
+                continue
+        elif p.kind == "gain":
+            if p.factor:
+                out[p.name] = 1.0
+                continue
+            value = np.asarray(getattr(base, p.target), float)
+        else:
             raise BioimpError(
-                f"axes.{p.name}: local elasticities are taken for gains only (a log scale "
-                "around a positive nominal value)"
+                f"axes.{p.name}: local elasticities are taken for gains and for the plant's "
+                "mass scale, damping and armature (a log scale around a positive nominal value)"
             )
-        if p.factor:
-            out[p.name] = 1.0
-            continue
-        value = np.asarray(getattr(base, p.target), float)
         if p.joint is not None:
             value = value[joints.index(p.joint)]
         elif value.ndim:
             if not np.allclose(value, value[0]):
                 raise BioimpError(
                     f"axes.{p.name}: the nominal {p.target} differs per joint; name one joint "
-                    f"({p.target}.{joints[0]}) or a factor ({p.target}.scale)"
+                    f"({p.name}.{joints[0]}) or a factor"
                 )
             value = value[0]
         if not value > 0:
@@ -85,8 +101,20 @@ def metric_function(spec, dtype=jnp.float32, model=None):
         gains = adaptation.Gains(
             **{k: jnp.asarray(v, dtype) for k, v in fields.items()}
         )
+        kwargs = params.plant_inputs(param_list, by_name, model, xp=jnp)
+        plant = (
+            sim.plant_params(model, (1,), **kwargs, xp=jnp, dtype=dtype)
+            if kwargs
+            else None
+        )
         m = sim.simulate(
-            model, reference, gains, n_steps=n_steps, backend="mjx", force=wrench
+            model,
+            reference,
+            gains,
+            n_steps=n_steps,
+            backend="mjx",
+            force=wrench,
+            plant=plant,
         ).metrics
         out = {k: m[k][0] for k in spec.metrics if k != "score"}
         if "score" in spec.metrics:
