@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import matplotlib
 
-matplotlib.use("Agg")  # no screen needed; set before pyplot is imported
+# No screen needed: Agg, unless a backend was chosen already (MPLBACKEND, as Jupyter's kernel
+# sets for inline figures, or pyplot imported by the user's own code).
+if not os.environ.get("MPLBACKEND") and "matplotlib.pyplot" not in sys.modules:
+    matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402

@@ -63,7 +63,12 @@ def test_notebooks_are_found():
 def test_notebook_runs_in_smoke_mode(path, tmp_path):
     nb = jupytext.read(path)
     out = tmp_path / "out"
-    env = {**os.environ, "BIOIMP_SMOKE": "1", "BIOIMP_NOTEBOOK_OUT": str(out)}
+    env = {
+        **os.environ,
+        "BIOIMP_SMOKE": "1",
+        "BIOIMP_NOTEBOOK_OUT": str(out),
+        "MPLBACKEND": "module://matplotlib_inline.backend_inline",  # as Jupyter shows them
+    }
     client = nbclient.NotebookClient(
         nb,
         km=_kernel_manager(tmp_path / "kernels"),
