@@ -129,9 +129,7 @@ for i in range(spec.starts - 1):
     init[i + 1] = [best_rows[n][i].as_py() for n in names]
 labels = ["published"] + [f"sweep #{i + 1}" for i in range(spec.starts - 1)]
 
-optimizer = fit.make_optimizer(
-    spec.optimizer["name"], {"learning_rate": spec.optimizer["learning_rate"]}
-)
+optimizer = fit.spec.optimizer_of(spec)
 result = fit.fit(
     problem,
     init,

@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
-from bioimp.fit.spec import FitSpec, _optimizer_args, initial_values
+from bioimp.fit.spec import FitSpec, initial_values, optimizer_of
 from bioimp.sweep import store
 
 CHECKPOINT = (
@@ -147,8 +147,7 @@ def run(
     _check_dir(out_dir, overwrite)
     problem = problem_of(spec)
     init = initial_values(spec)
-    opt_args = _optimizer_args(spec.optimizer)
-    optimizer = optimize.make_optimizer(**opt_args)
+    optimizer = optimizer_of(spec)
     created = not os.path.exists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     try:

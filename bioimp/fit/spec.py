@@ -231,6 +231,14 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     )
 
 
+def optimizer_of(spec: FitSpec):
+    """The optax transformation of the spec's [optimizer] table (its name, arguments and
+    schedule; ``clip`` and ``patience`` are the loop's, `bioimp.fit.fit`)."""
+    from bioimp.fit import optimize
+
+    return optimize.make_optimizer(**_optimizer_args(spec.optimizer))
+
+
 def _optimizer_args(optimizer: dict) -> dict:
     """``make_optimizer``'s keyword arguments from the [optimizer] table."""
     own = {k: v for k, v in optimizer.items() if k not in OPTIMIZER_KEYS}
