@@ -176,6 +176,8 @@ def _per_start_losses(problem: Problem, truncate_every=None):
         plants = jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, jnp.float32), robust.plants
         )
+    # forward mode keeps no residuals: the steps' checkpoints would only add barriers
+    checkpoints = {"checkpoint_every": None} if problem.gradient == "forward" else {}
 
     def losses(z):
         gains, values = gains_of(z)
@@ -189,6 +191,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
             force=wrench,
             truncate_every=problem.truncate_every,
             plant=plant,
+            **checkpoints,
         ).metrics
         per = loss.of(m, problem.weights, jnp)
         if robust is not None:

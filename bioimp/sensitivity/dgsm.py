@@ -109,6 +109,7 @@ def evaluator(spec):
                 force=plan.profiles,
                 force_weights=force_weights,
                 plant=plant,
+                checkpoint_every=None,  # forward mode keeps no residuals to checkpoint
             ).metrics
             out = {k: m[k] for k in spec.metrics if k != "score"}
             if "score" in spec.metrics:

@@ -115,6 +115,7 @@ def metric_function(spec, dtype=jnp.float32, model=None):
             backend="mjx",
             force=wrench,
             plant=plant,
+            checkpoint_every=None,  # forward mode keeps no residuals to checkpoint
         ).metrics
         out = {k: m[k][0] for k in spec.metrics if k != "score"}
         if "score" in spec.metrics:
