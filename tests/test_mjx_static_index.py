@@ -167,8 +167,9 @@ def _primitive_counts(jaxpr, counts):
     return counts
 
 
-def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers():
-    """Slices against MJX's gathers: the loop's values and gradients, and the indexing left."""
+def _slices_against_gathers(run_gradient: bool):
+    """Slices against MJX's gathers on the loop: (metrics, gradient or None, indexing ops left
+    in the gradient's jaxpr) per mode."""
     model, params, gains = bench.workload(2)
     plant = mjx_backend.Plant(model)
 
@@ -190,11 +191,29 @@ def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers():
             jax.make_jaxpr(grad)(gains).jaxpr, collections.Counter()
         )
         n = sum(counts[p] for p in ("gather", "scatter-add", "scatter"))
-        g, m = jax.jit(grad)(gains)
+        if run_gradient:
+            g, m = jax.jit(grad)(gains)
+        else:
+            g, m = None, jax.jit(metrics)(gains)
         return m, g, n
 
-    m, g, n = run("slices")
-    m0, g0, n0 = run("gathers")
+    return run("slices"), run("gathers")
+
+
+def test_rollout_values_unchanged_with_far_fewer_gathers_in_the_gradient():
+    """The loop's values with slices equal those with MJX's gathers, and the gradient's jaxpr
+    keeps a fifth of the indexing operations at most (traced, not compiled: the gradient's
+    values are the slow test below and the GPU test's)."""
+    (m, _, n), (m0, _, n0) = _slices_against_gathers(run_gradient=False)
+    for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
+        np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)
+    assert n < n0 / 5, (n, n0)  # 50 against 638 when written
+
+
+@pytest.mark.slow  # two gradient compiles, ~55 s on 2 cores; run with -m slow
+def test_rollout_values_and_gradients_unchanged_with_far_fewer_gathers():
+    """Slices against MJX's gathers: the loop's values and gradients, and the indexing left."""
+    (m, g, n), (m0, g0, n0) = _slices_against_gathers(run_gradient=True)
     for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
         np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)
     for name in ("pi", "delta", "alpha", "beta", "a", "b"):
