@@ -192,6 +192,22 @@ def test_bad_studies_are_refused_by_name(tmp_path, change, message):
         sens_spec.load(_write(tmp_path, MORRIS.replace(*change)))
 
 
+@pytest.mark.parametrize(
+    "method, table",
+    [
+        ("sobol", "[sobol]\nbase_samples = 4194304"),
+        ("dgsm", "[dgsm]\nbase_samples = 16777216"),
+        ("morris", "[morris]\ntrajectories = 3000000"),
+    ],
+)
+def test_a_study_too_large_is_refused_before_sampling(tmp_path, method, table):
+    text = MORRIS.replace('method = "morris"', f'method = "{method}"')
+    text = text.replace("[morris]\ntrajectories = 4", table)
+    size = "trajectories" if method == "morris" else "base_samples"
+    with pytest.raises(BioimpError, match=rf"{method}\.{size}: the study would run"):
+        sens_spec.load(_write(tmp_path, text))
+
+
 def test_sobol_needs_a_power_of_two(tmp_path):
     text = ISHIGAMI.replace("base_samples = 1024", "base_samples = 1000")
     with pytest.raises(BioimpError, match="sobol.base_samples: must be a power of 2"):

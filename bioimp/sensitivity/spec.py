@@ -151,6 +151,13 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         if method == "local"
         else methods.n_samples(method, settings, max(d, 1)) + 1 + 2 * d
     )
+    if n > sweep_spec.MAX_CONFIGS:
+        size = {"morris": "trajectories"}.get(method, "base_samples")
+        raise BioimpError(
+            f"{method}.{size}: the study would run {n:,} simulations, more than the "
+            f"{sweep_spec.MAX_CONFIGS:,} one study may hold (its samples are kept in memory "
+            f"and on disk); lower {method}.{size}"
+        )
     sweep_raw = {k: v for k, v in raw.items() if k not in OWN_KEYS}
     sweep = sweep_spec.from_dict(
         {**sweep_raw, "design": "random", "samples": n}, base_dir, source
