@@ -42,15 +42,24 @@ GAINS = SCALAR_GAINS + JOINT_GAINS
 CONDITIONS = ("goal_offset", "tau", "force_scale", "payload_mass")
 # What a task condition's values may be: tau > 0 (Eq. 3), a mass >= 0 kg.
 # The plant's parameters (`bioimp.sim.plant_params`): what each is and may be.
-MODEL_FIELDS = ("mass_scale", "damping", "armature", "friction", "payload_mass")
+MODEL_FIELDS = (
+    "mass_scale",
+    "damping",
+    "armature",
+    "friction",
+    "payload_mass",
+    "com_offset",
+)
 MODEL_BOUNDS = {
     "mass_scale": adaptation.Bound(0.0, lo_open=True),
     "damping": adaptation.Bound(0.0),
     "armature": adaptation.Bound(0.0),
     "friction": adaptation.Bound(0.0),
     "payload_mass": adaptation.Bound(0.0),
+    "com_offset": adaptation.Bound(),
 }
 MODEL_PER_JOINT = ("damping", "armature", "friction")
+COM_AXES = ("x", "y", "z")  # model.com_offset.<axis>: in the end effector body's frame
 CONDITION_BOUNDS = {
     "goal_offset": adaptation.Bound(),
     "tau": adaptation.Bound(0.0, lo_open=True),
@@ -157,6 +166,13 @@ def _model_param(name, parts, joint_names, body_names, where) -> Param:
             + ", ".join(f"model.{f}" for f in MODEL_FIELDS)
         )
     field = parts[1]
+    if field == "com_offset":
+        if len(parts) != 3 or parts[2] not in COM_AXES:
+            raise BioimpError(
+                f"{where}: model.com_offset takes one axis of the end effector body's frame: "
+                + ", ".join(f"model.com_offset.{a}" for a in COM_AXES)
+            )
+        return Param(name, "model", field, parts[2])
     if len(parts) == 2:
         return Param(name, "model", field)
     if len(parts) > 3 or field == "payload_mass":
@@ -190,7 +206,8 @@ def plant_inputs(params, values: dict, model, xp=np) -> dict:
 
     Returns:
       {} when no plant parameter is varied, else ``mass_scale`` (c, nbody), ``damping``,
-      ``armature``, ``friction`` (c, n) and ``payload_mass`` (c,), each only where varied.
+      ``armature``, ``friction`` (c, n), ``payload_mass`` (c,) and ``com_offset`` (c, 3), each
+      only where varied.
     """
     from bioimp import robots
 
@@ -207,6 +224,11 @@ def plant_inputs(params, values: dict, model, xp=np) -> dict:
         v = xp.asarray(values[p.name], dtype)
         if p.target == "payload_mass":
             out["payload_mass"] = v
+            continue
+        if p.target == "com_offset":
+            axis = np.asarray(COM_AXES) == p.joint
+            offset = out.get("com_offset", xp.zeros((c, 3), dtype))
+            out["com_offset"] = xp.where(axis, v[:, None], offset)
             continue
         names = body_names if p.target == "mass_scale" else joint_names
         one = (

@@ -29,6 +29,7 @@ def _random_plants(model, seed=0):
         armature=rng.uniform(0.01, 0.06, (B, model.nv)),
         friction=rng.uniform(0.0, 0.5, (B, model.nv)),
         payload_mass=rng.uniform(0.0, 1.0, B),
+        com_offset=rng.uniform(-0.05, 0.05, (B, 3)),
     )
 
 
@@ -180,6 +181,8 @@ def test_gradient_with_a_perturbed_plant_matches_finite_differences():
         ({"damping": -1.0}, "damping: must be finite and >= 0"),
         ({"friction": np.ones(3)}, "friction: expected a shape among"),
         ({"payload_mass": np.nan}, "payload_mass: must be finite"),
+        ({"com_offset": [0.0, np.inf, 0.0]}, "com_offset: must be finite, got inf"),
+        ({"com_offset": 0.01}, r"com_offset: expected \(3,\) or batch"),
     ],
 )
 def test_bad_plant_values_are_named(pouring, kwargs, message):
@@ -249,7 +252,8 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
     """The compensation MJX computes under a plant (the nominal composite inertias in the
     plant's frame, its motion dofs reused) against the nominal model's own full pass (centres of
     mass, velocities, bias force) at the same random states, with masses and inertias off by up
-    to 30 % and a payload: equal to float32 rounding (1e-5 of the largest torque)."""
+    to 30 %, a payload and the hand's centre of mass moved: equal to float32 rounding (1e-5 of
+    the largest torque)."""
     from mujoco import mjx
 
     from bioimp.sim import mjx_backend
@@ -263,6 +267,7 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
         (),
         mass_scale=rng.uniform(0.7, 1.3, model.nbody),
         payload_mass=0.8,
+        com_offset=[0.03, -0.02, 0.05],
         dtype=np.float32,
     )
     mx_plant, _ = mjx_backend.plant_model(prepared, plant)
@@ -271,15 +276,62 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
             qpos=jnp.asarray(rng.uniform(-1, 1, model.nq), jnp.float32),
             qvel=jnp.asarray(rng.uniform(-2, 2, model.nv), jnp.float32),
         )
+        nominal = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))  # its own whole pass
         d = mjx.fwd_velocity(mx_plant, mjx.fwd_position(mx_plant, d))
         got = mjx_backend._nominal_compensation(mx, d, compensation)
         if compensation == "bias":
-            want = mjx.rne(mx, mjx.com_vel(mx, mjx.com_pos(mx, d))).qfrc_bias
+            want = nominal.qfrc_bias
         else:
-            want = mjx_backend._gravity_torque(mx, mjx.com_pos(mx, d))
+            want = mjx_backend._gravity_torque(mx, nominal)
         plant_own = d.qfrc_bias
         scale = float(jnp.max(jnp.abs(want)))
         assert (
             float(jnp.max(jnp.abs(plant_own - want))) > 1e-2 * scale
         )  # the plant differs
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("model.com_offset", "model.com_offset takes one axis"),
+        ("model.com_offset.w", "model.com_offset takes one axis"),
+        ("model.payload_mass.W2", "model.payload_mass takes no qualifier"),
+        ("model.mass_scale.moon", "unknown body 'moon'"),
+        ("model.damping.X9", "X9"),
+        ("model.stiffness", "unknown plant parameter"),
+    ],
+)
+def test_bad_plant_parameter_names_are_refused(pouring, name, message):
+    from bioimp import params
+
+    model, _, _ = pouring
+    with pytest.raises(BioimpError, match=message):
+        params.parse(name, robots.joint_names(model), "axes", robots.body_names(model))
+
+
+def test_plant_inputs_place_each_parameter(pouring):
+    """Named plant parameters to `sim.plant_params` arguments: a body's mass scale, one joint's
+    damping, one axis of the hand's centre-of-mass offset, the payload."""
+    from bioimp import params
+
+    model, _, _ = pouring
+    joints, bodies = robots.joint_names(model), robots.body_names(model)
+    names = ("model.mass_scale.left_hand", "model.damping.W2", "model.com_offset.z")
+    names += ("model.payload_mass",)
+    ps = [params.parse(n, joints, "axes", bodies) for n in names]
+    values = {n: np.array([1.5, 2.0]) for n in names}
+    kwargs = params.plant_inputs(ps, values, model)
+    hand = list(bodies).index("left_hand")
+    assert kwargs["mass_scale"][:, hand].tolist() == [1.5, 2.0]
+    assert np.sum(kwargs["mass_scale"] != 1.0) == 2
+    np.testing.assert_array_equal(kwargs["damping"][:, -1], [1.5, 2.0])
+    np.testing.assert_array_equal(
+        kwargs["damping"][:, :-1], np.tile(model.dof_damping[:-1], (2, 1))
+    )
+    np.testing.assert_array_equal(kwargs["com_offset"], [[0, 0, 1.5], [0, 0, 2.0]])
+    plant = sim.plant_params(model, (2,), **kwargs)
+    site_body = int(model.site_bodyid[robots.end_effector_site(model)])
+    moved = plant.body_ipos - model.body_ipos
+    np.testing.assert_allclose(moved[:, site_body], [[0, 0, 1.5], [0, 0, 2.0]])
+    assert np.count_nonzero(moved) == 2

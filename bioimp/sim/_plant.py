@@ -7,6 +7,7 @@ physical parameters of the arm that is actually simulated, one set per configura
 - ``body_mass`` (nbody,), kg, and ``body_inertia`` (nbody, 3), kg m^2 (principal moments);
 - ``dof_damping`` and ``dof_armature`` (nv,): joint damping, N m s/rad, and rotor inertia, kg m^2
   (the damping integrated implicitly, as MuJoCo's Euler does);
+- ``body_ipos`` (nbody, 3), m: where each body's centre of mass sits in its own frame;
 - ``friction`` (nv,), N m: Coulomb friction at the joints in a smooth form,
   ``-friction * tanh(qvel / FRICTION_VELOCITY)``, applied at the start of each step. MuJoCo's own
   friction loss is a constraint (its iterative solver, which reverse mode cannot differentiate),
@@ -15,9 +16,10 @@ physical parameters of the arm that is actually simulated, one set per configura
 `plant_params` builds them from the perturbations sweeps name (``model.*`` parameters,
 `bioimp.params`). A scale on a body's mass scales its inertia with it (the same shape, denser);
 a payload is a point mass at the end effector's body's centre of mass, so it adds mass and leaves
-that body's inertia about its centre of mass as it was. The kinematics (link lengths, joint axes,
-where each centre of mass sits) are the nominal model's: the plant and the controller agree on
-where the arm is, and differ in what moving it takes.
+that body's inertia about its centre of mass as it was; ``com_offset`` moves that centre of mass
+(with the payload on it) in the body's frame, its mass and its inertia about it unchanged (a load
+held off-centre). The kinematics (link lengths, joint axes) are the nominal model's: the plant
+and the controller agree on where the arm is, and differ in what moving it takes.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ FRICTION_VELOCITY = 0.1
 FIELDS = (
     "body_mass",
     "body_inertia",
+    "body_ipos",
     "dof_damping",
     "dof_armature",
     "friction",
@@ -51,6 +54,7 @@ class PlantParams:
 
     body_mass: jax.Array
     body_inertia: jax.Array
+    body_ipos: jax.Array
     dof_damping: jax.Array
     dof_armature: jax.Array
     friction: jax.Array
@@ -65,6 +69,7 @@ def nominal(model, batch_shape=(), xp=np, dtype=None) -> PlantParams:
     values = {
         "body_mass": model.body_mass,
         "body_inertia": model.body_inertia,
+        "body_ipos": model.body_ipos,
         "dof_damping": model.dof_damping,
         "dof_armature": model.dof_armature,
         "friction": np.zeros(model.nv),
@@ -90,6 +95,7 @@ def plant_params(
     armature=None,
     friction=None,
     payload_mass=None,
+    com_offset=None,
     xp=np,
     dtype=None,
 ) -> PlantParams:
@@ -104,6 +110,8 @@ def plant_params(
         smooth Coulomb friction (N m): (nv,) or batch + (nv,); None keeps the model's (no
         friction).
       payload_mass: kg at the end effector body's centre of mass: a scalar or batch-shaped.
+      com_offset: m, (3,) or batch + (3,): the end effector body's centre of mass (and the
+        payload on it) moved by this in the body's frame.
       xp: ``numpy`` or ``jax.numpy`` (differentiable in the perturbations).
       dtype: the arrays' dtype (default float64).
 
@@ -119,7 +127,7 @@ def plant_params(
     fields = dict(vars(base))
     per_body, per_dof = (model.nbody,), (model.nv,)
 
-    def given(value, name, tail, lo_open=False):
+    def given(value, name, tail, lo_open=False, signed=False):
         v = xp.asarray(value, dtype)
         allowed = (
             [(), tail, batch_shape, batch_shape + tail] if tail else [(), batch_shape]
@@ -131,11 +139,13 @@ def plant_params(
             )
         if xp is np or not isinstance(v, jax.core.Tracer):
             arr = np.asarray(v, float)
-            bad = ~np.isfinite(arr) | ((arr <= 0) if lo_open else (arr < 0))
+            bad = ~np.isfinite(arr)
+            if not signed:
+                bad |= (arr <= 0) if lo_open else (arr < 0)
             if np.any(bad):
-                rule = "> 0" if lo_open else ">= 0"
+                rule = "" if signed else (" and > 0" if lo_open else " and >= 0")
                 raise BioimpError(
-                    f"{name}: must be finite and {rule}, got {arr[bad].flat[0]:g}"
+                    f"{name}: must be finite{rule}, got {arr[bad].flat[0]:g}"
                 )
         if tail and v.ndim in (0, len(batch_shape)) and v.shape != tail:
             v = v[..., None]  # a scalar (per configuration) for every body or joint
@@ -154,14 +164,21 @@ def plant_params(
             key = {"damping": "dof_damping", "armature": "dof_armature"}.get(name, name)
             v = given(value, name, per_dof)
             fields[key] = xp.broadcast_to(v, batch_shape + per_dof)
-    if payload_mass is not None:
+    for name, value in (("payload_mass", payload_mass), ("com_offset", com_offset)):
+        if value is None:
+            continue
         site = robots.end_effector_site(model)
         if site is None:
-            raise BioimpError("payload_mass: the model has no end-effector site")
-        body = int(model.site_bodyid[site])
-        m = given(payload_mass, "payload_mass", ())
-        one = xp.asarray(np.arange(model.nbody) == body, dtype)
-        fields["body_mass"] = fields["body_mass"] + xp.asarray(m)[..., None] * one
+            raise BioimpError(f"{name}: the model has no end-effector site")
+        one = xp.asarray(np.arange(model.nbody) == int(model.site_bodyid[site]), dtype)
+        if name == "payload_mass":
+            m = given(value, name, ())
+            fields["body_mass"] = fields["body_mass"] + xp.asarray(m)[..., None] * one
+        else:
+            v = given(value, name, (3,), signed=True)
+            if v.shape[-1:] != (3,):
+                raise BioimpError(f"{name}: expected (3,) or batch + (3,) metres")
+            fields["body_ipos"] = fields["body_ipos"] + v[..., None, :] * one[:, None]
     return PlantParams(
         **{k: xp.broadcast_to(v, np.shape(getattr(base, k))) for k, v in fields.items()}
     )
@@ -176,6 +193,7 @@ def check(plant: PlantParams, model, batch_shape) -> None:
     sizes = {
         "body_mass": (model.nbody,),
         "body_inertia": (model.nbody, 3),
+        "body_ipos": (model.nbody, 3),
         "dof_damping": (model.nv,),
         "dof_armature": (model.nv,),
         "friction": (model.nv,),

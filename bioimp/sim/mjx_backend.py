@@ -45,8 +45,11 @@ def _gravity_torque(mx, d):
 def _nominal_cinert(mx, d):
     """The nominal model's composite inertias (``cinert``: triu of the rotational inertia about
     the frame origin, mass times offset, mass; as `mjx.com_pos` computes them) in the frame the
-    plant's step used (centred at the plant's subtree centre of mass of each root)."""
-    offset = d.xipos - d.subtree_com[jnp.asarray(mx.body_rootid)]
+    plant's step used (centred at the plant's subtree centre of mass of each root), with the
+    nominal centres of mass placed on the plant's body frames."""
+    # the nominal centres of mass on the plant's body frames (a plant may move one, com_offset)
+    xipos = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, mx.body_ipos)
+    offset = xipos - d.subtree_com[jnp.asarray(mx.body_rootid)]
 
     def one(inertia, ximat, off, mass):
         h = jnp.cross(off, -jnp.eye(3, dtype=off.dtype))
@@ -60,10 +63,11 @@ def _nominal_cinert(mx, d):
 def _nominal_compensation(mx, d, compensation: str):
     """The compensation of the nominal model ``mx`` at the measured state of ``d`` (whose
     derived fields are the plant's): the bias force (or gravity alone) with the nominal
-    masses and inertias. The kinematics are shared (a plant differs from the nominal model in
-    its masses, inertias and joints, not its geometry, `bioimp.sim._plant`), so the plant's
-    motion dofs and velocities serve as they are: only the composite inertias change, expressed
-    in the plant's frame (`_nominal_cinert`). The bias force does not depend on that frame's
+    masses, inertias and centres of mass. The joints' kinematics are shared (a plant differs
+    from the nominal model in its masses, inertias, centres of mass and joints' dynamics, not
+    its link geometry, `bioimp.sim._plant`), so the plant's motion dofs and velocities serve as
+    they are: only the composite inertias change, expressed in the plant's frame
+    (`_nominal_cinert`). The bias force does not depend on that frame's
     origin, and this skips the nominal model's own centre-of-mass and velocity passes."""
     if compensation == "none":
         return jnp.zeros_like(d.qfrc_bias)
@@ -80,6 +84,7 @@ def plant_model(plant: Plant, params):
     mx = plant.mx.replace(
         body_mass=jnp.asarray(params.body_mass, dtype),
         body_inertia=jnp.asarray(params.body_inertia, dtype),
+        body_ipos=jnp.asarray(params.body_ipos, dtype),
         dof_damping=jnp.asarray(params.dof_damping, dtype),
         dof_armature=jnp.asarray(params.dof_armature, dtype),
     )

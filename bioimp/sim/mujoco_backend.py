@@ -63,7 +63,13 @@ def rollout(
     sims = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
     gravity = nominal = friction = None
     if plant is not None:
-        for name in ("body_mass", "body_inertia", "dof_damping", "dof_armature"):
+        for name in (
+            "body_mass",
+            "body_inertia",
+            "body_ipos",
+            "dof_damping",
+            "dof_armature",
+        ):
             sims.expand(name)[:] = getattr(plant, name)
         sims.set_const()  # subtree masses and the other constants the masses feed
         friction = np.asarray(plant.friction, np.float64)
