@@ -160,6 +160,31 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
     assert cli.main(argv + ["--overwrite"]) == 0
 
 
+def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
+    """One failed sample makes the score infinite there; with max_diverged = 0 the score is
+    refused, the other metrics analysed, and every figure drawn (the refused metric's panels
+    say so)."""
+    spec = sens_spec.load(_write(tmp_path, MORRIS))
+
+    def one_failure(plan, chunk):
+        c, n = len(chunk.ids), len(plan.joint_names)
+        m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
+        m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
+        m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+        m["rmse"] = plan.values["pi"][chunk.ids] ** 2
+        m["effort"] = plan.values["a"][chunk.ids]
+        m["diverged"] = chunk.ids == 3
+        return evaluate.rows(plan, chunk, m)
+
+    meta = sensitivity.run(
+        spec, tmp_path / "out", backend="mujoco", progress=False, evaluator=one_failure
+    )
+    assert meta["metrics"]["score"]["status"] == "refused"
+    assert meta["metrics"]["rmse"]["status"] == "analysed"
+    for name in ("morris.png", "heatmap.png", "tornado.png", "sensitivity.json"):
+        assert (tmp_path / "out" / name).stat().st_size > 0, name
+
+
 @pytest.mark.parametrize(
     "change, message",
     [
@@ -375,6 +400,7 @@ metrics = ["rmse", "effort", "score"]
 "beta.scale" = { range = [0.25, 4.0], scale = "log" }
 a = { range = [0.01, 0.2] }
 "model.mass_scale" = { range = [0.8, 1.25] }
+"task.goal_offset.E1" = { range = [-0.2, 0.2] }
 [fixed]
 beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
 [dgsm]
@@ -386,8 +412,8 @@ effort = 0.005
 
 
 def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
-    """The forward-mode derivatives a DGSM study writes (MJX, float32, gains and a plant
-    parameter) against central differences in the unit coordinate of the same sweep points on
+    """The forward-mode derivatives a DGSM study writes (MJX, float32; gains, a plant parameter
+    and a goal offset) against central differences in the unit coordinate of the same sweep points on
     the C backend (float64, h = 1e-4): within 1e-2 of each metric's largest derivative."""
     import dataclasses
 
@@ -439,3 +465,21 @@ def _from_unit(axis, u):
     if axis.scale == "log":
         return float(np.exp(np.log(lo) + u * np.log(hi / lo)))
     return lo + u * (hi - lo)
+
+
+def test_a_dgsm_studys_derivative_columns_are_part_of_its_samples_identity(tmp_path):
+    """The derivative columns depend on the metrics: a study resumed with other metrics must
+    not verify the earlier chunks as its own (their rows lack the new columns)."""
+    one = sens_spec.load(_write(tmp_path, DGSM_POURING))
+    other = sens_spec.load(
+        _write(
+            tmp_path,
+            DGSM_POURING.replace('["rmse", "effort", "score"]', '["rmse", "effort"]'),
+            "b.toml",
+        )
+    )
+    assert one.sweep.extra_columns and len(one.sweep.extra_columns) == 3 * 4
+    assert one.sweep.hash("mjx") != other.sweep.hash("mjx")
+    morris = sens_spec.load(_write(tmp_path, MORRIS, "m.toml"))
+    assert morris.sweep.extra_columns == ()
+    assert "extra_columns" not in morris.sweep.to_json()

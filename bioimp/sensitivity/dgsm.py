@@ -16,8 +16,9 @@ its derivatives by finite differences of its own perturbed sample (`SALib.sample
 which is what autodiff replaces here; the formulas are those above. The 95 % half-widths are
 bootstrap ones (resampling the samples, ``bootstrap`` times, seeded).
 
-Parameters: gains and plant (``model.*``) parameters; a task condition is refused by name. The
-score's derivative is that of tracking * rmse + effort * effort (no failure rule: a derivative has
+Parameters: gains, plant (``model.*``) parameters and the DMP's goal offsets
+(``task.goal_offset``), each held to central differences (tests); the other task conditions are
+refused by name. The score's derivative is that of tracking * rmse + effort * effort (no failure rule: a derivative has
 no saturation threshold). Diverged samples (a non-finite metric or derivative) are counted; above
 ``max_diverged`` the metric is refused, at or below it they are left out of the means.
 """
@@ -33,9 +34,10 @@ from bioimp import adaptation, params, sim
 from bioimp.errors import BioimpError
 from bioimp.sim import _devices
 from bioimp.sweep import evaluate
+from bioimp.sweep import plan as planning
 
 CONF_Z = 1.959963984540054  # the 95 % two-sided normal quantile
-KINDS = ("gain", "model")
+KINDS = ("gain", "model", "condition")
 
 
 def column(metric: str, name: str) -> str:
@@ -45,10 +47,12 @@ def column(metric: str, name: str) -> str:
 
 def check_params(axes) -> None:
     for axis in axes:
-        if axis.param.kind not in KINDS:
+        p = axis.param
+        if p.kind not in KINDS or (p.kind == "condition" and p.target != "goal_offset"):
             raise BioimpError(
-                f"axes.{axis.name}: DGSM takes derivatives with respect to gains and plant "
-                "(model.*) parameters only"
+                f"axes.{axis.name}: DGSM takes derivatives with respect to gains, plant "
+                "(model.*) parameters and the goal offsets (task.goal_offset) only; the "
+                "other task conditions are not held to central differences yet"
             )
 
 
@@ -95,11 +99,7 @@ def evaluator(spec):
                 if kwargs
                 else None
             )
-            force_weights = None
-            if plan.profiles is not None:
-                force_weights = jnp.tile(
-                    jnp.asarray(plan.profile_weights, jnp.float32), (theta.shape[0], 1)
-                )
+            goal, tau, force_weights = planning.condition_inputs(plan, by_name, xp=jnp)
             m = sim.simulate(
                 plan.model,
                 plan.reference,
@@ -108,6 +108,8 @@ def evaluator(spec):
                 backend="mjx",
                 force=plan.profiles,
                 force_weights=force_weights,
+                goal=goal,
+                tau=tau,
                 plant=plant,
                 checkpoint_every=None,  # forward mode keeps no residuals to checkpoint
             ).metrics

@@ -25,6 +25,9 @@ def morris(spec, indices, path) -> str:
     for ax, metric in zip(axes[0], metrics, strict=True):
         names, mu_star, conf = select(indices, metric, "mu_star")
         _, sigma, _ = select(indices, metric, "sigma")
+        if not names:  # refused (sensitivity.json says why)
+            ax.set_title(f"{metric}: not analysed")
+            continue
         ax.errorbar(mu_star, sigma, xerr=conf, fmt="o", ms=5, capsize=2)
         for name, x, y in zip(names, mu_star, sigma, strict=True):
             ax.annotate(
@@ -54,6 +57,9 @@ def sobol(spec, indices, path) -> str:
     for ax, metric in zip(axes[:, 0], metrics, strict=True):
         names, s1, c1 = select(indices, metric, "S1")
         _, st, ct = select(indices, metric, "ST")
+        if not names:  # refused (sensitivity.json says why)
+            ax.set_title(f"{metric}: not analysed")
+            continue
         x = np.arange(len(names))
         ax.bar(x - 0.2, s1, 0.4, yerr=c1, capsize=2, label="S1 (first order)")
         ax.bar(x + 0.2, st, 0.4, yerr=ct, capsize=2, label="ST (total)")
@@ -107,6 +113,7 @@ def tornado(spec, indices, path) -> str:
     for ax, metric in zip(axes[0], metrics, strict=True):
         names, low, _ = select(indices, metric, "oat_low")
         _, high, _ = select(indices, metric, "oat_high")
+        low, high = (np.where(np.isfinite(v), v, np.nan) for v in (low, high))
         _, nominal, _ = select(indices, metric, "oat_nominal")
         order = np.argsort(
             np.nan_to_num(np.maximum(np.abs(low), np.abs(high)), nan=np.inf)
@@ -132,6 +139,8 @@ def heatmap(spec, indices, path) -> str:
     grid = np.full((len(names), len(metrics)), np.nan)
     for j, metric in enumerate(metrics):
         got, values, _ = select(indices, metric, index)
+        if not got:  # refused: its column stays empty
+            continue
         if spec.method == "morris" and np.max(values) > 0:
             values = values / np.max(
                 values

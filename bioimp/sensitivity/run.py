@@ -138,6 +138,12 @@ def _dgsm(spec, table, metric, y):
     from bioimp.sensitivity import dgsm
 
     n = len(y)
+    if metric == "score":  # as its derivative is taken: no failure rule (`dgsm`)
+        w = spec.sweep.score
+        y = (
+            w["tracking"] * table["rmse"].to_numpy().astype(float)[:n]
+            + w["effort"] * table["effort"].to_numpy().astype(float)[:n]
+        )
     grads = np.stack(
         [
             table[dgsm.column(metric, name)].to_numpy().astype(float)[:n]

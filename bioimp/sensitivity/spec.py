@@ -190,8 +190,13 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         a.name: design.from_unit(a, np.clip(both[:, i], 0.0, 1.0))
         for i, a in enumerate(sweep.axes)
     }
+    extra = ()
+    if method == "dgsm":  # the derivative columns the samples' rows carry
+        from bioimp.sensitivity import dgsm
+
+        extra = tuple(dgsm.column(m, n) for m in wanted for n in names)
     sweep = dataclasses.replace(
-        sweep, design="points", samples=len(both), points=points
+        sweep, design="points", samples=len(both), points=points, extra_columns=extra
     )
     return SensitivitySpec(
         method=method,

@@ -264,8 +264,13 @@ def _with_conditions(ref, goal, tau, batch_shape, n):
         raise BioimpError(
             f"tau: expected {_shapes((), tuple(batch_shape))}, got {t.shape}"
         )
-    if not (np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(t) > 0)):
-        raise BioimpError("goal, tau: must be finite, with tau > 0")
+    traced = isinstance(g, jax.core.Tracer) or isinstance(t, jax.core.Tracer)
+    if not traced and not (
+        np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(t) > 0)
+    ):
+        raise BioimpError(
+            "goal, tau: must be finite, with tau > 0"
+        )  # values, not tracers
     batched = g.ndim > 1 or t.ndim > 0
     if batched:  # both carry the batch axes, so one vmap signature serves every case
         g = jax.numpy.broadcast_to(g, tuple(batch_shape) + (n,))

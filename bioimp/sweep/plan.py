@@ -224,6 +224,39 @@ def gain_fields(plan: Plan, rows: np.ndarray) -> dict:
     )
 
 
+def condition_inputs(plan: Plan, values: dict, xp=np):
+    """``(goal (c, n) or None, tau (c,) or None, force weights (c, K) or None)`` of
+    configurations whose axis values are ``values`` (name -> (c,)); ``xp`` ``numpy`` (sweeps) or
+    ``jax.numpy`` (differentiable in ``values``, `bioimp.sensitivity.dgsm`)."""
+    c = len(next(iter(values.values())))
+    n = len(plan.joint_names)
+    dtype = float if xp is np else next(iter(values.values())).dtype
+    goal = tau = weights = None
+    if "task.tau" in values:
+        tau = values["task.tau"]
+    offsets = [
+        a for a in plan.spec.axes if a.kind == "condition" and a.target == "goal_offset"
+    ]
+    if offsets:
+        goal = xp.broadcast_to(xp.asarray(plan.reference.goal, dtype), (c, n))
+        for axis in offsets:
+            v = xp.asarray(values[axis.name], dtype)[:, None]
+            if axis.joint is None:
+                goal = goal + v
+            else:
+                one = np.asarray(plan.joint_names) == axis.joint
+                goal = goal + xp.where(one, v, xp.zeros((), dtype))
+    if plan.profiles is not None:
+        weights = xp.tile(xp.asarray(plan.profile_weights, dtype), (c, 1))
+        for k, name in enumerate(plan.profile_axes):
+            if name in values:
+                column = np.arange(len(plan.profile_axes)) == k
+                weights = xp.where(
+                    column, xp.asarray(values[name], dtype)[:, None], weights
+                )
+    return goal, tau, weights
+
+
 def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
     """The batched inputs of ``chunk``: ``(ids, gains, goal, tau, weights, plant)``; ``plant``
     is None unless the spec varies the simulated arm (``model.*`` axes: `bioimp.sim.PlantParams`).
@@ -243,26 +276,9 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
     else:
         gains = adaptation.make(n, **fields, batch_shape=(c,), xp=np)
 
-    goal = tau = None
-    if "task.tau" in plan.values:
-        tau = plan.values["task.tau"][rows]
-    offsets = [
-        a for a in plan.spec.axes if a.kind == "condition" and a.target == "goal_offset"
-    ]
-    if offsets:
-        goal = np.broadcast_to(np.asarray(plan.reference.goal, float), (c, n)).copy()
-        for axis in offsets:
-            v = plan.values[axis.name][rows]
-            if axis.joint is None:
-                goal += v[:, None]
-            else:
-                goal[:, plan.joint_names.index(axis.joint)] += v
-    weights = None
-    if plan.profiles is not None:
-        weights = np.tile(np.asarray(plan.profile_weights, float), (c, 1))
-        for k, name in enumerate(plan.profile_axes):
-            if name in plan.values:
-                weights[:, k] = plan.values[name][rows]
+    goal, tau, weights = condition_inputs(
+        plan, {name: v[rows] for name, v in plan.values.items()}
+    )
     plant = None
     kwargs = params.plant_inputs(
         [a.param for a in plan.spec.axes],

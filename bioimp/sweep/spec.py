@@ -121,6 +121,9 @@ class SweepSpec:
     # design "points" (built by code, not from TOML: `bioimp.sensitivity`): axis name -> (N,)
     # the configurations' values, in config-id order
     points: dict | None = dataclasses.field(default=None, compare=False, repr=False)
+    # columns an evaluator other than the simulator's own adds to every row (also built by
+    # code: a DGSM study's derivatives); part of the identity, so a resume never mixes schemas
+    extra_columns: tuple = ()
 
     def to_json(self) -> dict:
         """The resolved spec as plain JSON (what the hash is taken of)."""
@@ -136,6 +139,11 @@ class SweepSpec:
             "axes": [a.to_json() for a in self.axes],
             "score": self.score,
             **({"points_sha256": points_digest(self.points)} if self.points else {}),
+            **(
+                {"extra_columns": list(self.extra_columns)}
+                if self.extra_columns
+                else {}
+            ),
         }
 
     def identity(self, backend: str) -> dict:
