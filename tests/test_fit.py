@@ -411,6 +411,28 @@ def test_bad_robust_tables_are_refused_by_name(tmp_path, table, message):
         fit_spec.load(_write(tmp_path, TINY + "[robust]\n" + table + "\n"))
 
 
+def test_a_robust_evaluation_reports_each_plants_loss_and_their_aggregate(tmp_path):
+    """The C engine's evaluation of a robust problem (no compile): one loss per sampled plant
+    and start, the aggregate their worst, the plants the spec drew."""
+    from bioimp.fit import evaluate, run
+
+    text = (
+        TINY.replace("duration = 0.1", "duration = 0.05")
+        + '[robust]\nplants = 3\naggregate = "worst"\n'
+        + '"model.mass_scale" = { range = [1.0, 1.3] }\n'
+        + '"model.payload_mass" = { range = [0.2, 1.0] }\n'
+    )
+    spec = fit_spec.load(_write(tmp_path, text))
+    problem = run.problem_of(spec)
+    values = fit_spec.initial_values(spec)
+    got = evaluate(problem, values, "mujoco")
+    per = got["loss_per_plant"]
+    assert per.shape == (len(values), 3) and np.unique(per[0]).size == 3
+    np.testing.assert_array_equal(got["loss"], per.max(axis=1))
+    assert problem.robust.plants.batch_shape == (3,)
+
+
+@pytest.mark.slow  # the test command's time budget (39 s); run with -m slow
 def test_a_robust_fit_end_to_end(tmp_path, capsys):
     """Two sampled plants (heavier links, an unmodelled payload), the worst case: the CLI fits,
     fit.json records the draws, and every reported loss is the worst of its per-plant losses, on

@@ -269,7 +269,6 @@ def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
         looped = bioimp.simulate(
             baxter, reach_dmp, one, n_steps=n, backend="mjx"
         ).metrics
-        eager, _ = mjx_backend.rollout(plant, opts, one, reach_dmp)
         for name in batched:
             np.testing.assert_allclose(
                 np.asarray(batched[name][i], float),
@@ -277,6 +276,10 @@ def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
                 rtol=1e-5,
                 err_msg=name,
             )
+        if i:  # unjitted, once: each eager call traces and compiles its scan anew
+            continue
+        eager, _ = mjx_backend.rollout(plant, opts, one, reach_dmp)
+        for name in batched:
             np.testing.assert_allclose(
                 np.asarray(eager[name], float),
                 np.asarray(looped[name], float),
