@@ -401,6 +401,7 @@ metrics = ["rmse", "effort", "score"]
 a = { range = [0.01, 0.2] }
 "model.mass_scale" = { range = [0.8, 1.25] }
 "task.goal_offset.E1" = { range = [-0.2, 0.2] }
+"task.tau" = { range = [0.8, 1.25] }
 [fixed]
 beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
 [dgsm]
@@ -412,8 +413,8 @@ effort = 0.005
 
 
 def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
-    """The forward-mode derivatives a DGSM study writes (MJX, float32; gains, a plant parameter
-    and a goal offset) against central differences in the unit coordinate of the same sweep points on
+    """The forward-mode derivatives a DGSM study writes (MJX, float32; gains, a plant parameter,
+    a goal offset and tau) against central differences in the unit coordinate of the same sweep points on
     the C backend (float64, h = 1e-4): within 1e-2 of each metric's largest derivative."""
     import dataclasses
 
@@ -435,15 +436,20 @@ def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
                         value = _from_unit(a, u + sign * h)
                     points[a.name].append(value)
     n = len(points[axes[0].name])
+    for (
+        a
+    ) in axes:  # the study's own points too: the horizon stretches with the largest tau
+        points[a.name] += list(spec.sweep.points[a.name])
     fd_spec = dataclasses.replace(
         spec.sweep,
         points={k: np.asarray(v) for k, v in points.items()},
-        samples=n,
+        samples=len(points[axes[0].name]),
         backend="mujoco",
         chunk_size=n,
+        extra_columns=(),
     )
     execute.run(fd_spec, tmp_path / "fd", backend="mujoco", progress=False)
-    fd_rows = results.load(tmp_path / "fd").to_pylist()
+    fd_rows = results.load(tmp_path / "fd").to_pylist()[:n]
     for metric in spec.metrics:
         auto = np.array([[r[dgsm.column(metric, a.name)] for a in axes] for r in got])
         values = np.array([r[metric] for r in fd_rows]).reshape(len(got), len(axes), 2)
@@ -478,7 +484,7 @@ def test_a_dgsm_studys_derivative_columns_are_part_of_its_samples_identity(tmp_p
             "b.toml",
         )
     )
-    assert one.sweep.extra_columns and len(one.sweep.extra_columns) == 3 * 4
+    assert len(one.sweep.extra_columns) == len(one.metrics) * len(one.names) > 0
     assert one.sweep.hash("mjx") != other.sweep.hash("mjx")
     morris = sens_spec.load(_write(tmp_path, MORRIS, "m.toml"))
     assert morris.sweep.extra_columns == ()

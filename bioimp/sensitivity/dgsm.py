@@ -16,9 +16,9 @@ its derivatives by finite differences of its own perturbed sample (`SALib.sample
 which is what autodiff replaces here; the formulas are those above. The 95 % half-widths are
 bootstrap ones (resampling the samples, ``bootstrap`` times, seeded).
 
-Parameters: gains, plant (``model.*``) parameters and the DMP's goal offsets
-(``task.goal_offset``), each held to central differences (tests); the other task conditions are
-refused by name. The score's derivative is that of tracking * rmse + effort * effort (no failure rule: a derivative has
+Parameters: gains, plant (``model.*``) parameters and the DMP's goal offsets and tau
+(``task.goal_offset``, ``task.tau``), each held to central differences (tests); the force
+profiles' weights (``task.force_scale``, ``task.payload_mass``) are refused by name. The score's derivative is that of tracking * rmse + effort * effort (no failure rule: a derivative has
 no saturation threshold). Diverged samples (a non-finite metric or derivative) are counted; above
 ``max_diverged`` the metric is refused, at or below it they are left out of the means.
 """
@@ -48,11 +48,13 @@ def column(metric: str, name: str) -> str:
 def check_params(axes) -> None:
     for axis in axes:
         p = axis.param
-        if p.kind not in KINDS or (p.kind == "condition" and p.target != "goal_offset"):
+        if p.kind not in KINDS or (
+            p.kind == "condition" and p.target not in ("goal_offset", "tau")
+        ):
             raise BioimpError(
                 f"axes.{axis.name}: DGSM takes derivatives with respect to gains, plant "
-                "(model.*) parameters and the goal offsets (task.goal_offset) only; the "
-                "other task conditions are not held to central differences yet"
+                "(model.*) parameters, goal offsets and tau (task.goal_offset, task.tau) only; "
+                "the force profiles' weights are not held to central differences yet"
             )
 
 
