@@ -33,6 +33,16 @@ ISHIGAMI_S1 = (0.3139, 0.4424, 0.0)
 ISHIGAMI_ST = (0.5576, 0.4424, 0.2437)
 
 
+def _zero_metrics(plan, chunk) -> dict:
+    """Every metric of a simulated chunk, zero (a stand-in evaluator fills in the ones it
+    models)."""
+    c, n = len(chunk.ids), len(plan.joint_names)
+    m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
+    m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
+    m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+    return m
+
+
 def _ishigami(plan, chunk):
     """The model function in place of the simulator: rmse = Ishigami(x1, x2, x3) (a = 7, b = 0.1),
     every other metric zero, the rows built as a simulated chunk's are."""
@@ -40,10 +50,7 @@ def _ishigami(plan, chunk):
         plan.values[f"task.goal_offset.{j}"][chunk.ids] for j in ("S0", "S1", "E0")
     )
     f = np.sin(x1) + 7.0 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
-    c, n = len(chunk.ids), len(plan.joint_names)
-    m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
-    m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
-    m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+    m = _zero_metrics(plan, chunk)
     m["rmse"] = f
     return evaluate.rows(plan, chunk, m)
 
@@ -167,10 +174,7 @@ def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
     spec = sens_spec.load(_write(tmp_path, MORRIS))
 
     def one_failure(plan, chunk):
-        c, n = len(chunk.ids), len(plan.joint_names)
-        m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
-        m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
-        m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+        m = _zero_metrics(plan, chunk)
         m["rmse"] = plan.values["pi"][chunk.ids] ** 2
         m["effort"] = plan.values["a"][chunk.ids]
         m["diverged"] = chunk.ids == 3
@@ -346,10 +350,7 @@ def _ishigami_with_gradients(spec):
             for a in spec.sweep.axes
         ]
         x1, x2, x3 = (-np.pi + 2 * np.pi * v for v in u)
-        c, n = len(chunk.ids), len(plan.joint_names)
-        m = {k: np.zeros(c) for k in loop_metrics.SCALAR_METRICS}
-        m.update({k: np.zeros(c, bool) for k in loop_metrics.FLAG_METRICS})
-        m.update(stiffness_mean=np.zeros((c, n)), stiffness_final=np.zeros((c, n)))
+        m = _zero_metrics(plan, chunk)
         m["rmse"] = np.sin(x1) + 7.0 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
         grads = (
             np.cos(x1) * (1 + 0.1 * x3**4),
