@@ -403,8 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--backends",
         default=",".join(benchmarks.BENCH_BACKENDS),
-        help="comma-separated: mjx, mujoco, naive, physics (C engine alone, no controller: "
-        "the ceiling of mujoco)",
+        help="comma-separated: mjx, mujoco, naive, physics (mujoco.batch steps alone, no "
+        "controller), rollout (mujoco.rollout alone: the ceiling of mujoco)",
     )
     bench.add_argument(
         "--json", default=None, help="also write the results to this JSON file"

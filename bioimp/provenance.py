@@ -19,6 +19,7 @@ PACKAGES = (
     "mujoco",
     "mujoco-mjx",
     "numpy",
+    "numba",
     "scipy",
     "optax",
     "pyarrow",

@@ -110,17 +110,20 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
     assert [(r["backend"], r["mode"]) for r in rows] == [
         ("mjx", "forward"),
         ("mujoco", "forward"),
+        ("rollout", "forward"),
         ("naive", "forward"),
         ("physics", "forward"),
     ]
+    assert 0 < rows[1]["of_rollout"] and len(rows[1]["runs_s"]) == len(rows[2]["runs_s"])
     assert rows[0]["bytes_per_config_step"] > 0 and rows[0]["memory"]["temp_bytes"] > 0
     assert all(r["steps_per_s"] > 0 and r["options"] == {} for r in rows)
     assert all("mjx_indexing" not in r for r in rows)
     if "XLA_FLAGS" in os.environ:  # XLA's settings, recorded per row
         assert all("XLA_FLAGS" in r["env"] for r in rows)
     assert "| mjx | forward | 4 | 20 |" in md.read_text()
-    assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 4
-    assert "mjx      forward" in capsys.readouterr().out
+    assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 5
+    out = capsys.readouterr().out
+    assert "mjx      forward" in out and "of rollout" in out
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,7 @@ import jax
 import mujoco
 import numpy as np
 from mujoco import batch as mj_batch
+from mujoco import rollout as mj_rollout
 
 import bioimp
 from bioimp import adaptation, dmp, provenance, robots, sim
@@ -32,6 +33,7 @@ from bioimp.bench._workload import forward_fn, gains, gradient_fn, reference
 from bioimp.bench.sizes import (  # noqa: E402  (the sizes the CLI's options default to)
     BENCH_BACKENDS,
     C_BATCH,
+    CEILING_REPS,
     COMPILE_BATCH,
     DEFAULT_BATCH,
     DEFAULT_PARTS,
@@ -630,6 +632,82 @@ def _result(rows: list[dict]) -> dict:
     return {"environment": provenance.environment(), "results": rows}
 
 
+def engine_row(model, params, batch: int, steps: int) -> dict:
+    """MuJoCo's own threaded rollout (`mujoco.rollout`) of the batch with zero controls.
+
+    The ceiling the ``mujoco`` backend is measured against: the same physics model, batch and
+    start (the reference's first posture, at rest) on all of this host's CPUs, with no
+    controller and nothing computed between MuJoCo's steps.
+
+    Args:
+      model: the robot.
+      params: the DMP reference (its first posture is the start).
+      batch: simulations.
+      steps: physics steps.
+
+    Returns:
+      A ``rollout`` forward row.
+    """
+    physics = sim.physics_model(model, "off")
+    datas = [mujoco.MjData(physics) for _ in range(os.cpu_count() or 1)]
+    start = mujoco.MjData(physics)
+    start.qpos[:] = np.asarray(dmp.rollout(params, 1, model.opt.timestep)[0])[0]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(physics, spec))
+    mujoco.mj_getState(physics, start, state, spec)
+    state = np.tile(state, (batch, 1))
+    control = np.zeros((batch, steps, physics.nu))
+    t0 = time.perf_counter()
+    mj_rollout.rollout(physics, datas, state, control)
+    return _row("rollout", "forward", batch, steps, time.perf_counter() - t0)
+
+
+def ceiling_rows(model, params, batch: int, steps: int, reps: int = CEILING_REPS):
+    """The ``mujoco`` backend beside MuJoCo's own rollout (`engine_row`), timed in turns.
+
+    The two alternate ``reps`` times after one untimed call each, so that a noisy host slows
+    both alike; each row's run time is its median, and the ``mujoco`` row's ``of_rollout`` is
+    the median over the turns of its rate over the rollout's.
+
+    Args:
+      model: the robot.
+      params: the DMP reference.
+      batch: configurations.
+      steps: control steps.
+      reps: timed turns.
+
+    Returns:
+      ``[mujoco row, rollout row]``.
+    """
+    g = gains(model.nu, batch)
+    run = lambda: sim.simulate(model, params, g, n_steps=steps, backend="mujoco")
+    t0 = time.perf_counter()
+    _check_not_diverged(run().metrics)
+    first = time.perf_counter() - t0
+    engine_row(model, params, batch, steps)
+    ours, theirs = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        run()
+        ours.append(time.perf_counter() - t0)
+        theirs.append(engine_row(model, params, batch, steps)["run_s"])
+    ratio = float(np.median(np.asarray(theirs) / np.asarray(ours)))
+    run_s, engine_s = float(np.median(ours)), float(np.median(theirs))
+    return [
+        _row(
+            "mujoco",
+            "forward",
+            batch,
+            steps,
+            run_s,
+            max(first - run_s, 0.0),
+            runs_s=ours,
+            of_rollout=ratio,
+        ),
+        _row("rollout", "forward", batch, steps, engine_s, runs_s=theirs),
+    ]
+
+
 def run(
     batch: int = DEFAULT_BATCH,
     steps: int = DEFAULT_STEPS,
@@ -658,6 +736,8 @@ def run(
             rows.append(naive_row(model, params, naive_steps))
         elif backend == "physics":
             rows.append(physics_row(model, batch, steps))
+        elif backend == "rollout":
+            rows.append(engine_row(model, params, batch, steps))
         else:
             rows.append(simulate_row(model, params, batch, steps, backend))
     return _result(rows)
@@ -712,7 +792,7 @@ def _suite_rows(
             yield simulate_row(model, params, batch, steps, backend)
             yield simulate_row(model, params, batch, steps, backend, plant=True)
     if "cpu" in parts:  # this host's CPUs: MuJoCo C with the controller, naive, engine
-        yield simulate_row(model, params, c_batch, steps, "mujoco")
+        yield from ceiling_rows(model, params, c_batch, steps)
         yield naive_row(model, params, steps)
         yield physics_row(model, c_batch, steps)
 

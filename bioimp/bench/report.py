@@ -22,7 +22,11 @@ def _device_line(env: dict, mjx: bool = False) -> str:
 
 
 def _options(row: dict, sep: str = ",") -> str:
-    return sep.join(f"{k}={v}" for k, v in (row.get("options") or {}).items())
+    """A row's simulate options, and its rate over MuJoCo's rollout where measured."""
+    items = [f"{k}={v}" for k, v in (row.get("options") or {}).items()]
+    if "of_rollout" in row:
+        items.append(f"{row['of_rollout']:.0%} of rollout")
+    return sep.join(items)
 
 
 def _number(value, spec: str) -> str:

@@ -1,14 +1,23 @@
-"""The MuJoCo C backend: `mujoco.batch.Batch` steps every configuration on a thread pool.
+"""The MuJoCo C backend: every configuration its own MuJoCo simulation, on all CPU cores.
 
-For CPU-only users, and the oracle the MJX path is tested against. Each control step evaluates the
-same controller (`bioimp.sim._control.command`, the law of `bioimp.adaptation`) in numpy over the
-whole batch, writes the motor torques, and advances every simulation by one ``mj_step``, asking the
-batch for the position and velocity stages at the new state (as ``mj_step1`` would) so that the next
-controller evaluation sees the current ``qfrc_bias`` and end-effector pose. The arithmetic is
-float64 throughout.
+For CPU-only users, and the oracle the MJX path is tested against. Two engines run the same
+closed loop in float64:
+
+- ``"compiled"`` (the default): `bioimp.sim._compiled`, each simulation's control steps in one
+  numba-compiled loop between ``mj_step1`` and ``mj_step2``, the simulations spread over
+  threads as `mujoco.rollout` spreads its own.
+- ``"numpy"``: the controller (`bioimp.sim._control.command`, the law of `bioimp.adaptation`)
+  evaluated in numpy over the whole batch once per control step, between steps of a
+  `mujoco.batch.Batch`, which advances every simulation by one ``mj_step`` and computes the
+  position and velocity stages at the new state (as ``mj_step1`` would), so that the next
+  controller evaluation sees the current ``qfrc_bias`` and end-effector pose. It runs where numba
+  cannot, and is what the compiled loop is tested against.
 """
 
 from __future__ import annotations
+
+import functools
+import warnings
 
 import mujoco
 import numpy as np
@@ -22,6 +31,25 @@ from bioimp.sim._options import SimOptions
 from bioimp.sim._plant import FRICTION_VELOCITY
 
 VEL_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)
+ENGINES = ("compiled", "numpy")
+
+
+@functools.cache
+def _compiled_loop():
+    """`bioimp.sim._compiled`, or None (with a warning, once) where it cannot run here."""
+    try:
+        from bioimp.sim import _compiled
+
+        _compiled.function_addresses()
+    except (ImportError, OSError, AttributeError) as err:
+        warnings.warn(
+            f"the compiled MuJoCo loop is unavailable ({err}); the C backend runs its numpy "
+            "loop, several times slower",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    return _compiled
 
 
 def rollout(
@@ -34,6 +62,7 @@ def rollout(
     force_weights: np.ndarray | None = None,
     nthread: int = 0,
     plant=None,
+    engine: str = "compiled",
 ):
     """Run a batch of configurations (the gains' single leading axis) against one reference.
 
@@ -50,6 +79,9 @@ def rollout(
         its own masses, inertias, damping, armature and friction (the batch's per-simulation
         model fields, their derived constants recomputed), while the compensation is the
         nominal model's at the measured state (a second batch of ``model``).
+      engine: ``"compiled"`` (`bioimp.sim._compiled`: each simulation's steps in one compiled
+        loop around MuJoCo's C step; numpy's loop where numba cannot run, with a warning) or
+        ``"numpy"`` (the loop below: the controller in numpy over the batch, once per step).
 
     Returns:
       ``(metrics, traces)`` as numpy arrays, with the layout of `bioimp.sim.mjx_backend.rollout`.
@@ -57,9 +89,33 @@ def rollout(
     g = adaptation.Gains(
         **{k: np.asarray(v, np.float64) for k, v in vars(gains).items()}
     )
+    if engine not in ENGINES:
+        raise BioimpError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
     n_sim = g.batch_shape[0]
     q_range = joint_range(model)
     model = physics_model(model, opts.joint_limits)
+    site = robots.end_effector_site(model)
+    if force is not None and site is None:
+        raise BioimpError("force: the model has no site to apply it at")
+    limits = robots.torque_limits(model)
+    if engine == "compiled":
+        loop = _compiled_loop()
+        if loop is not None:
+            acc, traces = loop.rollout(
+                model,
+                opts,
+                g,
+                x_r,
+                x_r_dot,
+                force,
+                force_weights,
+                nthread,
+                plant,
+                q_range=q_range,
+                limits=limits,
+                site=site,
+            )
+            return metrics.finalize(acc, np), traces
     sims = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
     gravity = nominal = friction = None
     if plant is not None:
@@ -86,15 +142,11 @@ def rollout(
     sims.forward(stage=VEL_STAGE)
     qpos, qvel, ctrl = sims.bind("qpos"), sims.bind("qvel"), sims.bind("ctrl")
     bias = sims.bind("qfrc_bias")
-    site = robots.end_effector_site(model)
     if force is not None:
-        if site is None:
-            raise BioimpError("force: the model has no site to apply it at")
         body = int(model.site_bodyid[site])
         xfrc = sims.bind("xfrc_applied")
         site_xpos, xipos = sims.bind("site_xpos"), sims.bind("xipos")
         mix = np.ones(force.shape[1]) if force_weights is None else force_weights
-    limits = robots.torque_limits(model)
     adapt = adaptation.AdaptState(k=g.k_init.copy(), u=g.u_init.copy())
     acc = metrics.init(g.alpha, np)
     every = opts.trace_every
