@@ -114,7 +114,9 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
         ("naive", "forward"),
         ("physics", "forward"),
     ]
-    assert 0 < rows[1]["of_rollout"] and len(rows[1]["runs_s"]) == len(rows[2]["runs_s"])
+    assert 0 < rows[1]["of_rollout"] and len(rows[1]["runs_s"]) == len(
+        rows[2]["runs_s"]
+    )
     assert rows[0]["bytes_per_config_step"] > 0 and rows[0]["memory"]["temp_bytes"] > 0
     assert all(r["steps_per_s"] > 0 and r["options"] == {} for r in rows)
     assert all("mjx_indexing" not in r for r in rows)
