@@ -285,3 +285,47 @@ def test_layout_offsets_point_at_the_fields(arm, tmp_path):
     for name, offset in zip(_compiled.PLANT_FIELDS, model_offsets, strict=True):
         ptr = ctypes.c_uint64.from_address(model._address + int(offset)).value
         assert ptr == getattr(model, name).ctypes.data, name
+
+
+TENDON_ARM = """
+<mujoco>
+  <option timestep="0.0005"/>
+  <worldbody>
+    <body>
+      <joint name="a" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1"/>
+      <site name="s0" pos="0.1 0 0.05"/>
+      <body pos="0.3 0 0">
+        <joint name="b" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1"/>
+        <site name="s1" pos="0.2 0 0.05"/>
+      </body>
+    </body>
+  </worldbody>
+  <tendon><spatial name="t" armature="0.2"><site site="s0"/><site site="s1"/></spatial></tendon>
+  <actuator><motor joint="a"/><motor joint="b"/></actuator>
+</mujoco>
+"""
+
+
+def test_tendon_armature_reaches_the_nominal_compensation():
+    """With tendons (a spatial tendon's armature adds a velocity term to qfrc_bias) the
+    compensation's data runs MuJoCo's whole position and velocity stages: a nominal plant is
+    again bitwise the plain run."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(TENDON_ARM)
+    t = DT * np.arange(STEPS)
+    x_r = np.stack([0.3 * np.sin(2 * np.pi * t), 0.2 * np.cos(2 * np.pi * t)], 1)
+    x_r_dot = np.gradient(x_r, DT, axis=0)
+    gains = adaptation.make(
+        2, pi=1.0, delta=0.01, alpha=1.0, beta=1.0, a=0.05, b=10.0, k_min=5.0,
+        k_max=50.0, batch_shape=(2,), xp=np,
+    )  # fmt: skip
+    opts = sim.SimOptions(n_steps=STEPS, law="original")
+    plain, _ = mujoco_backend.rollout(model, opts, gains, x_r, x_r_dot)
+    nominal, _ = mujoco_backend.rollout(
+        model, opts, gains, x_r, x_r_dot, plant=sim.plant_params(model, (2,))
+    )
+    for name in plain:
+        np.testing.assert_array_equal(nominal[name], plain[name], err_msg=name)

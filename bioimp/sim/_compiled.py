@@ -63,10 +63,13 @@ C_FUNCTIONS = (
     "mj_deleteData",  # void (mjData*)
     "mj_copyModel",  # mjModel* (mjModel* dest, const mjModel*)
     "mj_deleteModel",  # void (mjModel*)
+    "mj_kinematics",  # void (const mjModel*, mjData*)
+    "mj_comPos",
+    "mj_comVel",
+    "mj_rne",  # void (const mjModel*, mjData*, int flg_acc, mjtNum* result)
 )
-F_STEP1, F_STEP2, F_POS, F_VEL, F_RESET, F_CONST, F_MAKE, F_DEL, F_COPY, F_DELM = range(
-    10
-)
+(F_STEP1, F_STEP2, F_POS, F_VEL, F_RESET, F_CONST, F_MAKE, F_DEL, F_COPY, F_DELM, F_KIN,
+ F_COMPOS, F_COMVEL, F_RNE) = range(len(C_FUNCTIONS))  # fmt: skip
 
 
 def _library_path() -> str:
@@ -185,6 +188,25 @@ def _call_ptr(typingctx, function, args):
 
 
 @intrinsic
+def _call_rne(typingctx, function, model, data, result):
+    """``mj_rne(model, data, 0, result)``: the bias forces without acceleration."""
+    sig = types.void(function, model, data, result)
+
+    def codegen(context, builder, signature, args):
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(
+            ir.VoidType(),
+            [cgutils.voidptr_t, cgutils.voidptr_t, i32, cgutils.voidptr_t],
+        )
+        fn = builder.inttoptr(args[0], fnty.as_pointer())
+        ptrs = [builder.inttoptr(v, cgutils.voidptr_t) for v in args[1:]]
+        builder.call(fn, [ptrs[0], ptrs[1], ir.Constant(i32, 0), ptrs[2]])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
 def _load(typingctx, address):
     """The int64 (a pointer field of a C struct) stored at ``address``."""
     sig = types.int64(address)
@@ -257,6 +279,7 @@ def _loop(
     plant,
     friction,
     compensation,
+    full_bias,
     law,
     scalars,
     joints,
@@ -281,7 +304,10 @@ def _loop(
     physics model's address (the nominal model, which the compensation also uses);
     ``data_offsets``, ``model_offsets`` from `layout`; ``plant`` a tuple of `PLANT_FIELDS`,
     each (B, size) (a per-simulation copy of the model with them and its constants recomputed
-    by ``mj_setConst``) or (0, size) for none; ``friction`` (B or 0, n); ``scalars`` (B, 6) pi,
+    by ``mj_setConst``) or (0, size) for none; ``friction`` (B or 0, n); ``full_bias``: the
+    compensation's data runs the whole position and velocity stages (a model with tendons, whose
+    armature adds to qfrc_bias), else only kinematics, centres of mass, their velocities and the
+    RNE; ``scalars`` (B, 6) pi,
     delta, a, b, gamma, mu; ``joints`` (B, 6, n) alpha, beta, k_min, k_max, k_init, u_init;
     ``x_r``, ``x_r_dot`` (T, 1 or B, n); ``limits``, ``q_range`` (n, 2); ``force`` (T or 0, K,
     6) and ``mix`` (1 or B, K); ``acc_scalars`` (B, 7) the sums sq_error, max_abs_error,
@@ -363,8 +389,16 @@ def _loop(
                 for j in range(n):
                     aux_qpos[j] = q[j]
                     aux_qvel[j] = q_dot[j] if compensation == COMP_AUX_BIAS else 0.0
-                _call(fns[F_POS], (model, aux))
-                _call(fns[F_VEL], (model, aux))
+                if full_bias:
+                    _call(fns[F_POS], (model, aux))
+                    _call(fns[F_VEL], (model, aux))
+                else:  # what qfrc_bias needs of those stages (mj_fwdVelocity's mj_rne)
+                    _call(fns[F_KIN], (model, aux))
+                    _call(fns[F_COMPOS], (model, aux))
+                    _call(fns[F_COMVEL], (model, aux))
+                    _call_rne(
+                        fns[F_RNE], model, aux, _load(aux + data_offsets[QFRC_BIAS])
+                    )
             # bioimp.sim._control.command with bioimp.adaptation.update (Eqs. 8-26)
             at_limit = False
             sq_e = sq_t = sq_v = sq_u = 0.0
@@ -532,6 +566,7 @@ def rollout(
             fields,
             friction,
             comp[opts.compensation],
+            model.ntendon > 0,
             LAW_CODES[opts.law],
             scalars,
             joints,
