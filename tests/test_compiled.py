@@ -8,6 +8,8 @@ agree to `RTOL` rather than bitwise. Where neither is evaluated (the original la
 friction) they agree bitwise.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -329,3 +331,19 @@ def test_tendon_armature_reaches_the_nominal_compensation():
     )
     for name in plain:
         np.testing.assert_array_equal(nominal[name], plain[name], err_msg=name)
+
+
+def test_runs_from_two_python_threads_take_turns(problem):
+    """Two threads calling the C backend at once get each its own, unmixed results."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model, gains, x_r, x_r_dot = problem
+    opts = sim.SimOptions(n_steps=STEPS)
+    run = lambda g: mujoco_backend.rollout(model, opts, g, x_r, x_r_dot)[0]
+    other = dataclasses.replace(gains, pi=gains.pi * 1.1)
+    with ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(run, [gains, other, gains, other]))
+    for got, g in zip(together, [gains, other, gains, other], strict=True):
+        want = run(g)
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)

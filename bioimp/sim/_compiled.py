@@ -24,6 +24,7 @@ import ctypes
 import functools
 import glob
 import os
+import threading
 
 import mujoco
 import numba
@@ -132,6 +133,9 @@ def _size_names() -> tuple[str, ...]:
 
 
 _LAYOUTS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+# numba's fallback thread pool (workqueue, where no OpenMP or TBB is found) aborts the process
+# if two threads launch parallel loops at once; runs from several Python threads take turns
+_RUN_LOCK = threading.Lock()
 
 
 def layout(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
@@ -555,38 +559,39 @@ def rollout(
     data_offsets, model_offsets = layout(model)
     threads = numba.config.NUMBA_NUM_THREADS
     threads = threads if nthread <= 0 else min(nthread, threads)
-    previous = numba.get_num_threads()
-    numba.set_num_threads(threads)
-    try:
-        _loop(
-            function_addresses(),
-            model._address,
-            data_offsets,
-            model_offsets,
-            fields,
-            friction,
-            comp[opts.compensation],
-            model.ntendon > 0,
-            LAW_CODES[opts.law],
-            scalars,
-            joints,
-            x_r,
-            x_r_dot,
-            f64(limits),
-            f64(q_range),
-            float(opts.max_qvel),
-            force,
-            mix,
-            int(site),
-            body,
-            every,
-            acc_scalars,
-            acc_joints,
-            acc_flags,
-            traces,
-        )
-    finally:
-        numba.set_num_threads(previous)
+    with _RUN_LOCK:
+        previous = numba.get_num_threads()
+        numba.set_num_threads(threads)
+        try:
+            _loop(
+                function_addresses(),
+                model._address,
+                data_offsets,
+                model_offsets,
+                fields,
+                friction,
+                comp[opts.compensation],
+                model.ntendon > 0,
+                LAW_CODES[opts.law],
+                scalars,
+                joints,
+                x_r,
+                x_r_dot,
+                f64(limits),
+                f64(q_range),
+                float(opts.max_qvel),
+                force,
+                mix,
+                int(site),
+                body,
+                every,
+                acc_scalars,
+                acc_joints,
+                acc_flags,
+                traces,
+            )
+        finally:
+            numba.set_num_threads(previous)
     acc = metrics.MetricsAcc(
         sq_error=acc_scalars[:, 0],
         max_abs_error=acc_scalars[:, 1],
