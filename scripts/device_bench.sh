@@ -32,6 +32,8 @@
 # record them under "options". Each run appends its rows to <json>.partial.jsonl as they land.
 # Several cases run in one call, in the order given: bash scripts/device_bench.sh "$OUT" A B.
 # The C backend's compiled loop uses the machine's own numba (the GPU image has it).
+# With BUNDLE=FILE.tar.gz, everything under the output folder is packed into FILE after each case
+# (so a run stopped midway still returns what it measured, as one file).
 set -uo pipefail
 out=${1:-out}
 shift
@@ -74,10 +76,20 @@ case "$what" in
     python3 scripts/truncation_bias.py --json "$out/truncation.json"
     ;;
   fit-plant-sensitivity)
+    bash "$0" "$out" fit-throughput plant sensitivity-walls
+    ;;
+  fit-throughput)
+    # the fit loop at 4,096 starts x 2,000 steps beside simulate's gradient, in one process
     bench --suite --parts gradient-variants,fit --variants '[{}]' --steps 2000 \
       --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
+    ;;
+  plant)
+    # nominal and per-configuration plants: the C backend at 1,024, MJX at 32,768
     bench --suite --parts plant --batches 32768 --batch 1024 --steps 2000 \
       --json "$out/plant.json" --markdown "$out/plant.md"
+    ;;
+  sensitivity-walls)
+    # the three pouring sensitivity studies, each from a cold process
     for study in pouring_morris pouring_sobol pouring_dgsm; do
       timed "$out/$study.s" python3 -m bioimp.cli sensitivity "studies/$study.toml" \
         --out "$out/$study" --no-progress --no-plots
@@ -185,8 +197,11 @@ case "$what" in
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: c-ceiling, fit-plant-sensitivity, sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: c-ceiling, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac
+if [ -n "${BUNDLE:-}" ]; then
+  tar -czf "$BUNDLE.tmp" -C "$out" . && mv "$BUNDLE.tmp" "$BUNDLE"
+fi
 done
