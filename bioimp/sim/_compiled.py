@@ -1,7 +1,7 @@
 """The MuJoCo C backend's closed loop compiled with numba: the law beside MuJoCo's own step.
 
-`bioimp.sim.mujoco_backend` evaluates the controller in numpy over the whole batch once per
-control step, so each step pays Python's and numpy's per-call costs on top of the physics. Here
+The numpy engine of `bioimp.sim.mujoco_backend` evaluates the controller over the whole batch once
+per control step, so each step pays Python's and numpy's per-call costs on top of the physics. Here
 each simulation runs all of its control steps inside one compiled function: ``mj_step1`` (the
 position and velocity stages at the measured state, which give ``qfrc_bias`` and the end
 effector's pose), the controller, ``mj_step2`` (actuation, acceleration, Euler integration),
@@ -34,6 +34,8 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from bioimp import metrics
+from bioimp.sim._control import TRACE_FIELDS
 from bioimp.sim._plant import FRICTION_VELOCITY
 
 # The mjData and mjModel fields the loop reads or writes, in the order of its address rows.
@@ -513,9 +515,6 @@ def rollout(
       ``(acc, traces)``: the `bioimp.metrics.MetricsAcc` sums and, with ``opts.trace_every``,
       `TRACE_FIELDS` arrays (B, T // trace_every, n), else None.
     """
-    from bioimp import metrics
-    from bioimp.sim._control import TRACE_FIELDS
-
     # writable C-ordered float64 copies: one signature, so the loop compiles once
     f64 = lambda a: np.require(a, np.float64, ["C", "W"])
     n_sim, n = gains.batch_shape[0], gains.n_joints
