@@ -490,3 +490,22 @@ def test_a_dgsm_studys_derivative_columns_are_part_of_its_samples_identity(tmp_p
     morris = sens_spec.load(_write(tmp_path, MORRIS, "m.toml"))
     assert morris.sweep.extra_columns == ()
     assert "extra_columns" not in morris.sweep.to_json()
+
+
+@pytest.mark.parametrize("method", ["morris", "sobol"])
+def test_bootstrap_intervals_repeat_for_every_seed_including_zero(method):
+    """The same samples, outputs and seed give the same confidence intervals (SALib's Sobol
+    estimator ignores a seed of 0, so the spec's seed reaches it shifted by one)."""
+    from bioimp.sensitivity import methods
+
+    names = ["pi", "a", "b"]
+    settings = {"levels": 4, "trajectories": 10, "bootstrap": 50, "base_samples": 64,
+                "second_order": False}  # fmt: skip
+    u = methods.sample(method, names, settings, seed=0)
+    y = np.sin(3 * u[:, 0]) + u[:, 1] ** 2 + 0.1 * u[:, 2]
+    confs = [
+        [r["conf"] for r in methods.analyze(method, names, settings, u, y, seed)]
+        for seed in (0, 0, 1)
+    ]
+    assert confs[0] == confs[1]
+    assert confs[0] != confs[2]

@@ -134,7 +134,9 @@ def analyze(
             calc_second_order=settings["second_order"],
             num_resamples=settings["bootstrap"],
             conf_level=CONF_LEVEL,
-            seed=seed,
+            # sobol.analyze seeds its bootstrap only for a truthy seed ("if seed:"), so the
+            # spec's seed 0 would give new intervals each run; its seed + 1 is always taken
+            seed=seed + 1,
         )
     rows = []
     for i, name in enumerate(names):
