@@ -19,6 +19,7 @@ from bioimp.errors import BioimpError
 from bioimp.sim import _compiled, mujoco_backend
 
 from .conftest import DT, NEUTRAL, REACH
+from .test_plant import _random_plants
 
 # float64 over 2000 steps of a stable closed loop: ulp-level differences in exp / tanh stay
 # near 1e-14 relative; this bound leaves two orders of magnitude
@@ -154,16 +155,7 @@ def test_compiled_loop_with_forces_per_configuration_references_and_plants(probl
     force[:, 1, 2] = -10.0
     force[:, 1, 4] = 0.5
     weights = rng.uniform(0.0, 1.5, (B, 2))
-    plant = sim.plant_params(
-        model,
-        (B,),
-        mass_scale=rng.uniform(0.8, 1.25, (B, model.nbody)),
-        damping=rng.uniform(0.3, 1.5, (B, model.nv)),
-        armature=rng.uniform(0.01, 0.06, (B, model.nv)),
-        friction=rng.uniform(0.0, 0.5, (B, model.nv)),
-        payload_mass=rng.uniform(0.0, 1.0, B),
-        com_offset=rng.uniform(-0.05, 0.05, (B, 3)),
-    )
+    plant = sim.plant_params(model, (B,), **_random_plants(model, seed=1, batch=B))
     for comp in ("bias", "gravity"):
         got, want = _both(
             model,

@@ -21,15 +21,16 @@ def pouring():
     return task.model(), task.reference(), task.gains
 
 
-def _random_plants(model, seed=0):
+def _random_plants(model, seed=0, batch=B):
+    """`sim.plant_params` perturbations of every kind, one random plant per configuration."""
     rng = np.random.default_rng(seed)
     return dict(
-        mass_scale=rng.uniform(0.8, 1.25, (B, model.nbody)),
-        damping=rng.uniform(0.3, 1.5, (B, model.nv)),
-        armature=rng.uniform(0.01, 0.06, (B, model.nv)),
-        friction=rng.uniform(0.0, 0.5, (B, model.nv)),
-        payload_mass=rng.uniform(0.0, 1.0, B),
-        com_offset=rng.uniform(-0.05, 0.05, (B, 3)),
+        mass_scale=rng.uniform(0.8, 1.25, (batch, model.nbody)),
+        damping=rng.uniform(0.3, 1.5, (batch, model.nv)),
+        armature=rng.uniform(0.01, 0.06, (batch, model.nv)),
+        friction=rng.uniform(0.0, 0.5, (batch, model.nv)),
+        payload_mass=rng.uniform(0.0, 1.0, batch),
+        com_offset=rng.uniform(-0.05, 0.05, (batch, 3)),
     )
 
 

@@ -539,11 +539,14 @@ def rollout(
     if plant is None:
         fields = tuple(np.zeros((0, 1)) for _ in PLANT_FIELDS)
         friction = np.zeros((0, n))
-        comp = {"bias": COMP_OWN_BIAS, "gravity": COMP_AUX_GRAVITY, "none": COMP_NONE}
     else:
         fields = tuple(f64(getattr(plant, f)).reshape(n_sim, -1) for f in PLANT_FIELDS)
         friction = f64(np.broadcast_to(plant.friction, (n_sim, n)))
-        comp = {"bias": COMP_AUX_BIAS, "gravity": COMP_AUX_GRAVITY, "none": COMP_NONE}
+    # a plant's bias comes from a data of the nominal model, else from the run's own data
+    bias = COMP_OWN_BIAS if plant is None else COMP_AUX_BIAS
+    comp = {"bias": bias, "gravity": COMP_AUX_GRAVITY, "none": COMP_NONE}[
+        opts.compensation
+    ]
     if force is None:
         force, mix, site, body = np.zeros((0, 1, 6)), np.ones((1, 1)), 0, 0
     else:
@@ -569,7 +572,7 @@ def rollout(
                 model_offsets,
                 fields,
                 friction,
-                comp[opts.compensation],
+                comp,
                 model.ntendon > 0,
                 LAW_CODES[opts.law],
                 scalars,

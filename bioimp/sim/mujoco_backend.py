@@ -91,7 +91,6 @@ def rollout(
     )
     if engine not in ENGINES:
         raise BioimpError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
-    n_sim = g.batch_shape[0]
     q_range = joint_range(model)
     model = physics_model(model, opts.joint_limits)
     site = robots.end_effector_site(model)
@@ -116,6 +115,29 @@ def rollout(
                 site=site,
             )
             return metrics.finalize(acc, np), traces
+    return _numpy_loop(
+        model, opts, g, x_r, x_r_dot, force, force_weights, nthread, plant,
+        q_range=q_range, limits=limits, site=site,
+    )  # fmt: skip
+
+
+def _numpy_loop(
+    model,
+    opts,
+    g,
+    x_r,
+    x_r_dot,
+    force,
+    force_weights,
+    nthread,
+    plant,
+    *,
+    q_range,
+    limits,
+    site,
+):
+    """`rollout`'s ``"numpy"`` engine, on the physics model with float64 gains."""
+    n_sim = g.batch_shape[0]
     sims = mj_batch.Batch(model, nsim=n_sim, nthread=nthread, persistent=True)
     gravity = nominal = friction = None
     if plant is not None:
