@@ -26,8 +26,9 @@
 #   bash scripts/device_bench.sh "$OUT" sweep-e2e  # bioimp sweep of 65,536 x 10,000 steps, cold
 #                                                  # and warm compile cache, beside simulate at
 #                                                  # the chunk size; quickstart cold and warm
-#   bash scripts/device_bench.sh "$OUT" profile    # the default gradient's kernel profile; CUDA
-#                                                  # graphs for whole loops with it
+#   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
+#                                                  # forward at 32,768, gradient at 4,096; CUDA
+#                                                  # graphs for whole loops with the gradient
 # A/B options (static_indexing, damping_solve, checkpoint_every, unroll) go in --variants; rows
 # record them under "options". Each run appends its rows to <json>.partial.jsonl as they land.
 # Several cases run in one call, in the order given: bash scripts/device_bench.sh "$OUT" A B.
@@ -187,8 +188,9 @@ case "$what" in
     bench --suite --parts compile --steps 2000 --json "$out/r4.json"
     ;;
   profile)
-    # where the default gradient's time goes (kernels by kind and by CUDA graph)
-    bench --suite --parts profile --grad-batch 4096 --profile-steps 200 \
+    # where the default programs' time goes (kernels by kind and by CUDA graph) and each step's
+    # memory traffic against the card's bandwidth: the forward at 32,768, the gradient at 4,096
+    bench --suite --parts profile --batches 32768 --grad-batch 4096 --profile-steps 200 \
       --profile-dir /tmp/prof --json "$out/r3.json"
     f=$(find /tmp/prof -name perfetto_trace.json.gz -size -15M -printf '%s %p\n' | sort -n \
       | tail -1 | cut -d' ' -f2)  # the gradient's trace is the larger

@@ -150,3 +150,61 @@ def test_trace_of_a_real_program(tmp_path):
         assert s["devices"] == [] and s["kernels"] == 0 and s["busy"] == 0.0
     else:
         assert s["kernels"] > 0
+
+
+def _matvec_loop(unroll):
+    def run(w, x):
+        step = lambda c, _: (jnp.tanh(w @ c), None)
+        return jax.lax.scan(step, x, None, length=10, unroll=unroll)[0]
+
+    return jax.jit(run)
+
+
+def test_step_cost_counts_one_step_of_a_loop():
+    """One step reads the matrix and moves the vector through the product and the tanh: XLA's
+    count of the loop body, not of the ten steps, and within the whole program's bytes."""
+    w, x = jnp.ones((100, 100)), jnp.ones(100)
+    cost = profiling.step_cost(_matvec_loop, (w, x))
+    assert w.nbytes <= cost["bytes_per_step"] <= cost["program_bytes"] < 2 * w.nbytes
+    assert cost["flops_per_step"] == pytest.approx(2 * w.size, rel=0.1)
+
+
+def test_traffic_against_bandwidth():
+    cost = dict(bytes_per_step=2e9, flops_per_step=4e8, program_bytes=2.1e9)
+    t = profiling.traffic(cost, us_per_step=1000.0, bandwidth=4e12, batch=1000)
+    assert t["bytes_per_configuration_step"] == 2e6
+    assert t["achieved"] == pytest.approx(2e12) and t["share"] == pytest.approx(0.5)
+    assert "share" not in profiling.traffic(
+        cost, 0.0, 4e12, 1000
+    )  # no device time known
+    s = dict(
+        kernels=0, kernels_per_step=0.0, us_per_step=0.0, busy=0.0, top=[], traffic=t
+    )
+    assert "50% of the 4.00 TB/s" in profiling.format_summary(s)
+
+
+def test_copy_bandwidth_is_a_rate():
+    assert 1e8 < profiling.copy_bandwidth(1 << 22, reps=2) < 1e14
+
+
+@pytest.mark.slow
+def test_profile_rows_of_the_benchmark(tmp_path):
+    """The suite's profile part end to end: both programs traced at their own batches, each
+    with its step's traffic, which the gradient's many stored residuals make the larger."""
+    from bioimp.bench import _workload, harness
+
+    model, params = _workload.reference()
+    fwd, grad = harness.profile_rows(
+        model, params, 2, 20, str(tmp_path), forward_batch=4
+    )
+    assert (fwd["mode"], fwd["batch"], grad["mode"], grad["batch"]) == (
+        "profile-forward",
+        4,
+        "profile-gradient",
+        2,
+    )
+    for row in (fwd, grad):
+        t = row["profile"]["traffic"]
+        assert 0 < t["bytes_per_step"] <= t["program_bytes"]
+    per = lambda r: r["profile"]["traffic"]["bytes_per_configuration_step"]
+    assert per(grad) > per(fwd)

@@ -553,34 +553,52 @@ def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_ST
     )
 
 
-def profile_rows(model, params, batch: int, steps: int, log_dir: str, **options):
-    """Kernel-level profiles (`bioimp.bench.profiling`) of the forward and gradient programs.
+def profile_rows(
+    model, params, batch: int, steps: int, log_dir: str, forward_batch=None, **options
+):
+    """Kernel-level profiles (`bioimp.bench.profiling`) of the forward and gradient programs,
+    each with its step's memory traffic against the device's bandwidth.
 
     Args:
       model: the robot.
       params: the DMP reference.
-      batch: configurations.
+      batch: the gradient's configurations.
       steps: control steps of the traced programs.
       log_dir: where the traces go.
+      forward_batch: the forward's configurations (default ``batch``).
       **options: extra `bioimp.simulate` options.
 
     Returns:
       Two rows, ``profile-forward`` and ``profile-gradient``, with ``trace`` (its path) and
-      ``profile`` (`profiling.summarize`).
+      ``profile`` (`profiling.summarize`, with ``traffic``: `profiling.traffic`).
     """
-    g = gains(model.nu, batch)
+    bandwidth = profiling.copy_bandwidth()
     rows = []
-    for mode, make in (("forward", forward_fn), ("gradient", gradient_fn)):
+    for mode, make, size in (
+        ("forward", forward_fn, forward_batch or batch),
+        ("gradient", gradient_fn, batch),
+    ):
+        g = gains(model.nu, size)
         path = profiling.trace(make(model, params, steps, **options), (g,), log_dir)
+        summary = profiling.summarize(path, steps)
+        cost = profiling.step_cost(
+            lambda unroll, make=make: make(
+                model, params, steps, **{**options, "unroll": unroll}
+            ),
+            (g,),
+        )
+        summary["traffic"] = profiling.traffic(
+            cost, summary["us_per_step"], bandwidth, size
+        )
         rows.append(
             dict(
                 backend="mjx",
                 mode=f"profile-{mode}",
-                batch=batch,
+                batch=size,
                 steps=steps,
                 options=dict(options),
                 trace=path,
-                profile=profiling.summarize(path, steps),
+                profile=summary,
             )
         )
     return rows
@@ -781,7 +799,13 @@ def _suite_rows(
     if "profile" in parts:
         for options in variants or ({},):
             yield from profile_rows(
-                model, params, grad_batch, profile_steps, profile_dir, **options
+                model,
+                params,
+                grad_batch,
+                profile_steps,
+                profile_dir,
+                forward_batch=batches[0],
+                **options,
             )
     if "fit" in parts:
         yield from fit_rows(grad_batch, steps)
@@ -817,7 +841,8 @@ def suite(
     (at ``grad_batch``, and the program without checkpoints compiled only), ``cpu`` (the C
     backend, the naive loop and the engine alone at ``c_batch``), ``forward-variants`` and
     ``gradient-variants`` (each of ``variants`` at ``variant_batch`` and ``grad_batch``),
-    ``profile`` (kernel profiles at ``grad_batch``, per variant or with the defaults),
+    ``profile`` (kernel profiles and each step's memory traffic: the forward at the first of
+    ``batches``, the gradient at ``grad_batch``; per variant or with the defaults),
     ``fit`` (the gain fit's gradient and loop at ``grad_batch`` starts, `fit_rows`),
     ``fit-host`` (the fit loop's own time per iteration at ``grad_batch`` starts, `fit_host_row`),
     ``plant`` (the C backend at ``c_batch`` and MJX at the first of ``batches``, each with the
@@ -829,10 +854,10 @@ def suite(
     compilations.
 
     Args:
-      batches: MJX forward batch sizes; the first (at most `COMPILE_BATCH`) is the compile
-        rows' batch.
+      batches: MJX forward batch sizes; the first is the profiled forward's, and (at most
+        `COMPILE_BATCH`) the compile rows' batch.
       steps: control steps of every row but the profiles.
-      grad_batch: the gradient and profile batch.
+      grad_batch: the gradient batch (and the profiled gradient's).
       c_batch: the ``cpu`` part's batch.
       variants: extra `bioimp.simulate` options, e.g. ``{"unroll": 2}`` or
         ``{"static_indexing": "gathers"}``.

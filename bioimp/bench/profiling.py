@@ -6,6 +6,12 @@ kernels each step launches, how long they run, and how much of the wall time the
 at all (the share of the span from the first kernel's start to the last one's end in which some
 kernel runs). A busy fraction far under 1 means the program waits on launches, not on arithmetic
 or memory.
+
+`step_cost` and `copy_bandwidth` answer the other question: whether a step that keeps the device
+busy is bound by memory traffic. `step_cost` is XLA's own count of the bytes one step's kernels
+read and write (and its flops); `copy_bandwidth` the rate at which this device copies memory.
+Their ratio, set beside a trace's time per step, says how far the step is from the card's
+bandwidth.
 """
 
 from __future__ import annotations
@@ -17,10 +23,14 @@ import json
 import os
 import re
 import tempfile
+import time
 
 import jax
+import jax.numpy as jnp
 
 TOP_KERNELS = 30
+COPY_BYTES = 1 << 30  # the array `copy_bandwidth` streams: far above any cache
+COPY_REPS = 10
 _COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not kernels
 # XLA:GPU names a fusion's kernel after its kind and root op: loop_add_gather_fusion_1,
 # input_scatter_fusion_19, wrapped_transpose_1
@@ -72,6 +82,93 @@ def trace(fn, args, log_dir: str) -> str:
     pattern = os.path.join(folder, "**", "perfetto_trace.json.gz")
     (path,) = glob.glob(pattern, recursive=True)
     return path
+
+
+def _cost(compiled) -> dict:
+    cost = compiled.cost_analysis()
+    cost = (
+        cost[0] if isinstance(cost, (list, tuple)) else cost
+    )  # older jax: one per module
+    return {k: float(cost.get(k, 0.0)) for k in ("flops", "bytes accessed")}
+
+
+def step_cost(make, args) -> dict:
+    """XLA's cost analysis of one step of a compiled loop: bytes read and written, and flops.
+
+    XLA's cost analysis counts a loop's body once, whatever its trip count, so the whole
+    program's figure is one step plus the code outside the loop. One step alone is the
+    difference between the program with its loop unrolled twice and the same program as it is:
+    the unrolled body holds two steps, the code outside it is the same. Bytes are those of the
+    compiled kernels' operands and results (XLA counts an in-place update by what it writes),
+    i.e. the step's traffic to device memory, caches aside. Where XLA fuses kernels across the
+    boundary of the two unrolled steps, which the rolled loop cannot, the difference falls below
+    a step of the loop as it runs; the whole program's bytes (one step plus the code outside
+    the loop) bound it from above, so the two figures bracket the step.
+
+    Args:
+      make: ``make(unroll=u)`` returns the `jax.jit`-wrapped program with its steps unrolled
+        ``u`` at a time (`bioimp.simulate`'s ``unroll``).
+      args: the program's positional arguments (shapes matter, values do not).
+
+    Returns:
+      ``{"bytes_per_step", "flops_per_step", "program_bytes"}``: one step's bytes and flops for
+      the whole batch, and the bytes of the program as it runs (the upper bound).
+    """
+    one, two = (_cost(make(unroll=u).lower(*args).compile()) for u in (1, 2))
+    return dict(
+        bytes_per_step=two["bytes accessed"] - one["bytes accessed"],
+        flops_per_step=two["flops"] - one["flops"],
+        program_bytes=one["bytes accessed"],
+    )
+
+
+def copy_bandwidth(n_bytes: int = COPY_BYTES, reps: int = COPY_REPS) -> float:
+    """This device's memory bandwidth as an elementwise pass over a large float32 array
+    measures it: bytes read plus bytes written per second, the best of ``reps`` passes.
+
+    Args:
+      n_bytes: the array's size.
+      reps: timed passes (after one that compiles).
+
+    Returns:
+      Bytes per second.
+    """
+    x = jnp.ones(n_bytes // 4, jnp.float32)
+    double = jax.jit(lambda a: a * 2.0)
+    jax.block_until_ready(double(x))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(double(x))
+        best = min(best, time.perf_counter() - t0)
+    return 2 * x.nbytes / best
+
+
+def traffic(cost: dict, us_per_step: float, bandwidth: float, batch: int) -> dict:
+    """A step's memory traffic (`step_cost`) against its time and the device's bandwidth.
+
+    Args:
+      cost: a `step_cost` dict.
+      us_per_step: the step's time on the device (`summarize`'s ``us_per_step``; 0 where the
+        trace has no device).
+      bandwidth: the device's bytes per second (`copy_bandwidth`).
+      batch: configurations per step.
+
+    Returns:
+      ``cost`` with ``bytes_per_configuration_step``, ``flops_per_configuration_step``,
+      ``bandwidth``, and where the step's time is known ``achieved`` (bytes per second) and
+      ``share`` (``achieved / bandwidth``: near 1 means the step is bound by memory traffic).
+    """
+    out = dict(
+        cost,
+        bytes_per_configuration_step=cost["bytes_per_step"] / batch,
+        flops_per_configuration_step=cost["flops_per_step"] / batch,
+        bandwidth=bandwidth,
+    )
+    if us_per_step > 0:
+        out["achieved"] = cost["bytes_per_step"] / (us_per_step * 1e-6)
+        out["share"] = out["achieved"] / bandwidth
+    return out
 
 
 def _device_pids(meta) -> dict[int, str]:
@@ -239,6 +336,19 @@ def format_summary(s: dict) -> str:
                 for k in s["kinds"][:6]
             )
         )
+    if "traffic" in s:
+        t = s["traffic"]
+        line = (
+            f"traffic (XLA's count): {t['bytes_per_configuration_step'] / 1e3:.1f} kB and "
+            f"{t['flops_per_configuration_step'] / 1e3:.1f} kflop per configuration-step, "
+            f"{t['bytes_per_step'] / 1e9:.3f} GB per step"
+        )
+        if "share" in t:
+            line += (
+                f"; {t['achieved'] / 1e12:.2f} TB/s, {t['share']:.0%} of the "
+                f"{t['bandwidth'] / 1e12:.2f} TB/s this device copies at"
+            )
+        lines.append(line)
     for g in s.get("graphs", [])[:4]:
         lines.append(
             f"  graph {g['graph']}: {g['launches_per_step']:.2f} launches/step, each "
