@@ -192,9 +192,17 @@ case "$what" in
     # memory traffic against the card's bandwidth: the forward at 32,768, the gradient at 4,096
     bench --suite --parts profile --batches 32768 --grad-batch 4096 --profile-steps 200 \
       --profile-dir /tmp/prof --json "$out/r3.json"
-    f=$(find /tmp/prof -name perfetto_trace.json.gz -size -15M -printf '%s %p\n' | sort -n \
-      | tail -1 | cut -d' ' -f2)  # the gradient's trace is the larger
-    [ -n "$f" ] && cp "$f" "$out/trace_gradient.json.gz"
+    # each program's trace and optimised HLO, by the row's mode (traces under 6 MB only)
+    python3 - "$out" <<'PY'
+import json, os, shutil, sys
+for line in open(os.path.join(sys.argv[1], "r3.json.partial.jsonl")):
+    row = json.loads(line)
+    if row.get("mode", "").startswith("profile-"):
+        mode = row["mode"].removeprefix("profile-")
+        shutil.copy(row["hlo"], os.path.join(sys.argv[1], f"hlo_{mode}.txt.gz"))
+        if os.path.getsize(row["trace"]) < 6e6:
+            shutil.copy(row["trace"], os.path.join(sys.argv[1], f"trace_{mode}.json.gz"))
+PY
     XLA_FLAGS="$cmdbuf" bench --suite --parts gradient-variants --steps 2000 \
       --variants '[{}]' --json "$out/r3.json"
     ;;

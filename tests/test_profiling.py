@@ -3,6 +3,7 @@ real one."""
 
 import gzip
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -76,6 +77,44 @@ def test_summary_counts_device_kernels_only(tmp_path):
     assert "5 kernels (2.5 per step)" in profiling.format_summary(s)
     with pytest.raises(ValueError, match="steps"):
         profiling.summarize(str(path), steps=0)
+
+    # with the program's HLO: fusion_a moves 3e6 bytes a launch in 3 us, 1 TB/s; cusolver is
+    # not in this HLO, so 6 of the 9.5 us of kernel time are found
+    hlo = (
+        "  %fusion_a = f32[500000]{0} fusion(f32[250000]{0} %p), kind=kLoop, calls=%f\n"
+    )
+    s = profiling.summarize(str(path), steps=2, hlo=hlo)
+    assert s["top"][0]["bytes"] == 3e6 and s["top"][0]["bytes_per_s"] == pytest.approx(
+        1e12
+    )
+    assert "bytes" not in s["top"][1]
+    assert s["hlo"]["bytes_per_step"] == 3e6 and s["hlo"]["found"] == pytest.approx(
+        6 / 9.5
+    )
+    assert "1.00 TB/s" in profiling.format_summary(s)
+
+
+def test_kernel_bytes_from_optimised_hlo():
+    """Operands and result of each top-level kernel, keyed by its name in a trace; an in-place
+    update moves only what it writes; instructions inside a fusion are not kernels."""
+    hlo = """
+%fused_computation.3 (param_0: f32[8,4]) -> f32[8,4] {
+  %param_0 = f32[8,4]{1,0} parameter(0)
+  ROOT %add.1 = f32[8,4]{1,0} add(f32[8,4]{1,0} %param_0, f32[8,4]{1,0} %param_0)
+}
+ENTRY %main (p: f32[8,4], q: s32[]) -> f32[8,4] {
+  %loop_add_fusion.1 = f32[8,4]{1,0} fusion(f32[8,4]{1,0} %p), kind=kLoop, calls=%fused_computation.3
+  %copy.2 = f32[8,4]{0,1} copy(f32[8,4]{1,0} %loop_add_fusion.1)
+  %custom-call.7 = (f32[8,4]{1,0}, s8[64]{0}) custom-call(f32[8,4]{1,0} %copy.2), custom_call_target="x"
+  ROOT %loop_dynamic_update_slice_fusion = f32[8,4]{1,0} fusion(f32[8,4]{1,0} %p, f32[1,4]{1,0} %u, s32[] %q), kind=kLoop, calls=%f
+}
+"""
+    assert profiling.kernel_bytes(hlo) == {
+        "loop_add_fusion_1": 256.0,
+        "copy_2": 256.0,
+        "custom_call_7": 128.0 + 128.0 + 64.0,
+        "loop_dynamic_update_slice_fusion": 2.0 * (16 + 4),
+    }
 
 
 def test_kinds_and_cuda_graphs(tmp_path):
@@ -206,5 +245,6 @@ def test_profile_rows_of_the_benchmark(tmp_path):
     for row in (fwd, grad):
         t = row["profile"]["traffic"]
         assert 0 < t["bytes_per_step"] <= t["program_bytes"]
+        assert os.path.getsize(row["hlo"]) > 0 and "hlo" in row["profile"]
     per = lambda r: r["profile"]["traffic"]["bytes_per_configuration_step"]
     assert per(grad) > per(fwd)

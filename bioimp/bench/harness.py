@@ -11,6 +11,7 @@ Python loop over ``mj_step1`` / law / ``mj_step2``; ``physics`` is the C engine 
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import inspect
 import json
 import os
@@ -569,8 +570,9 @@ def profile_rows(
       **options: extra `bioimp.simulate` options.
 
     Returns:
-      Two rows, ``profile-forward`` and ``profile-gradient``, with ``trace`` (its path) and
-      ``profile`` (`profiling.summarize`, with ``traffic``: `profiling.traffic`).
+      Two rows, ``profile-forward`` and ``profile-gradient``, with ``trace`` (its path),
+      ``hlo`` (the program's optimised HLO text beside it, gzipped) and ``profile``
+      (`profiling.summarize` with the HLO's kernel bytes, and ``traffic``: `profiling.traffic`).
     """
     bandwidth = profiling.copy_bandwidth()
     rows = []
@@ -579,8 +581,13 @@ def profile_rows(
         ("gradient", gradient_fn, batch),
     ):
         g = gains(model.nu, size)
-        path = profiling.trace(make(model, params, steps, **options), (g,), log_dir)
-        summary = profiling.summarize(path, steps)
+        fn = make(model, params, steps, **options)
+        path = profiling.trace(fn, (g,), log_dir)
+        hlo = fn.lower(g).compile().as_text()
+        hlo_path = os.path.join(os.path.dirname(path), profiling.HLO_FILE)
+        with gzip.open(hlo_path, "wt") as f:
+            f.write(hlo)
+        summary = profiling.summarize(path, steps, hlo=hlo)
         cost = profiling.step_cost(
             lambda unroll, make=make: make(
                 model, params, steps, **{**options, "unroll": unroll}
@@ -598,6 +605,7 @@ def profile_rows(
                 steps=steps,
                 options=dict(options),
                 trace=path,
+                hlo=hlo_path,
                 profile=summary,
             )
         )

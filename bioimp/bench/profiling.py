@@ -20,6 +20,7 @@ import collections
 import glob
 import gzip
 import json
+import math
 import os
 import re
 import tempfile
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 TOP_KERNELS = 30
 COPY_BYTES = 1 << 30  # the array `copy_bandwidth` streams: far above any cache
 COPY_REPS = 10
+HLO_FILE = "program.hlo.txt.gz"  # a profiled program's optimised HLO, beside its trace
 _COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not kernels
 # XLA:GPU names a fusion's kernel after its kind and root op: loop_add_gather_fusion_1,
 # input_scatter_fusion_19, wrapped_transpose_1
@@ -82,6 +84,68 @@ def trace(fn, args, log_dir: str) -> str:
     pattern = os.path.join(folder, "**", "perfetto_trace.json.gz")
     (path,) = glob.glob(pattern, recursive=True)
     return path
+
+
+_DTYPE_BYTES = dict(
+    pred=1,
+    s8=1,
+    u8=1,
+    bf16=2,
+    f16=2,
+    s16=2,
+    u16=2,
+    f32=4,
+    s32=4,
+    u32=4,
+    f64=8,
+    s64=8,
+    u64=8,
+)
+_SHAPE = re.compile(r"\b(" + "|".join(_DTYPE_BYTES) + r")\[([\d,]*)\]")
+_INSTRUCTION = re.compile(
+    r"^\s*(?:ROOT )?%(?P<name>[\w.\-]+) = (?P<out>.*?) (?P<op>[a-z][\w\-]*)\((?P<rest>.*)$"
+)
+_KERNEL_OPS = (
+    "fusion",
+    "custom-call",
+    "copy",
+)  # the optimised program's top-level kernels
+
+
+def _shape_bytes(text: str) -> list[int]:
+    return [
+        _DTYPE_BYTES[dtype] * math.prod(int(d) for d in dims.split(",") if d)
+        for dtype, dims in _SHAPE.findall(text)
+    ]
+
+
+def kernel_bytes(hlo: str) -> dict[str, float]:
+    """Bytes each kernel of a compiled program reads and writes, from its optimised HLO text.
+
+    A kernel is a top-level fusion, custom call or copy; its bytes are its operands' and its
+    result's. A fusion that updates a buffer in place (a dynamic-update-slice or scatter)
+    moves only its other operands, read and then written, not the buffer. Names are keyed as
+    XLA:GPU names the kernels in a trace (``loop_add_fusion.1`` runs as ``loop_add_fusion_1``).
+
+    Args:
+      hlo: ``jax.jit(f).lower(...).compile().as_text()``.
+
+    Returns:
+      Kernel name to bytes per launch.
+    """
+    out = {}
+    for line in hlo.splitlines():
+        m = _INSTRUCTION.match(line)
+        if not m or m["op"] not in _KERNEL_OPS:
+            continue
+        operands = re.split(r"\),\s+[a-z_]+=", m["rest"], maxsplit=1)[0]
+        ins = _shape_bytes(operands)
+        name = re.sub(r"\W", "_", m["name"])
+        if kernel_kind(name) in ("dynamic-update-slice", "scatter") and ins:
+            out[name] = 2.0 * (sum(ins) - max(ins))
+        else:
+            out[name] = float(sum(ins) + sum(_shape_bytes(m["out"])))
+    return out
 
 
 def _cost(compiled) -> dict:
@@ -206,7 +270,9 @@ def _device_events(events, meta, pids):
     return on_device
 
 
-def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
+def summarize(
+    path: str, steps: int, top: int = TOP_KERNELS, hlo: str | None = None
+) -> dict:
     """Kernel counts and times on the device streams of a Perfetto trace of ``steps`` steps.
 
     Args:
@@ -222,7 +288,11 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
       with count, per-step count, total and mean time; ``kinds``: the same by `kernel_kind`
       (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`.
       ``processes`` lists every process in the trace; with no device in it (a CPU run) the
-      counts are zero and ``devices`` is empty.
+      counts are zero and ``devices`` is empty. With ``hlo`` (the program's optimised HLO
+      text) each ``top`` kernel also has its ``bytes`` per launch (`kernel_bytes`) and
+      ``bytes_per_s`` while it runs, and ``hlo`` sums them: ``bytes_per_step`` over the
+      kernels found in the HLO, ``bytes_per_s`` over their time, ``found`` the share of the
+      kernel time they take.
 
     Raises:
       ValueError: ``steps`` is not positive.
@@ -246,7 +316,8 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
     by_kind: dict[str, list[float]] = collections.defaultdict(list)
     for e in on_device:
         by_kind[kernel_kind(e["name"])].append(float(e.get("dur", 0.0)))
-    return dict(
+    sizes = kernel_bytes(hlo) if hlo is not None else {}
+    summary = dict(
         processes=sorted(
             {e["args"]["name"] for e in meta if e.get("name") == "process_name"}
         ),
@@ -275,6 +346,22 @@ def summarize(path: str, steps: int, top: int = TOP_KERNELS) -> dict:
         ],
         graphs=_graphs(on_device, steps),
     )
+    if hlo is not None:
+        for k in summary["top"]:
+            if k["name"] in sizes:
+                k["bytes"] = sizes[k["name"]]
+                k["bytes_per_s"] = (
+                    k["bytes"] * k["count"] / (k["total_us"] * 1e-6 or 1e-30)
+                )
+        found = {n: d for n, d in by_name.items() if n in sizes}
+        found_us = sum(sum(d) for d in found.values())
+        moved = sum(sizes[n] * len(d) for n, d in found.items())
+        summary["hlo"] = dict(
+            bytes_per_step=moved / steps,
+            bytes_per_s=moved / (found_us * 1e-6) if found_us else 0.0,
+            found=found_us / summary["kernel_us"] if summary["kernel_us"] else 0.0,
+        )
+    return summary
 
 
 def _graphs(on_device, steps: int) -> list[dict]:
@@ -324,9 +411,17 @@ def format_summary(s: dict) -> str:
         f"{s['us_per_step']:.1f} us per step, device busy {s['busy']:.0%}"
     ]
     for k in s["top"][:12]:
+        rate = f" {k['bytes_per_s'] / 1e12:5.2f} TB/s" if "bytes_per_s" in k else ""
         lines.append(
             f"  {k['total_us'] / max(s['kernel_us'], 1e-9):6.1%} {k['per_step']:7.2f}/step "
-            f"{k['mean_us']:8.2f} us  {k['name'][:90]}"
+            f"{k['mean_us']:8.2f} us{rate}  {k['name'][:90]}"
+        )
+    if "hlo" in s:
+        h = s["hlo"]
+        lines.append(
+            f"kernels by the HLO's shapes: {h['bytes_per_step'] / 1e6:.1f} MB per step, "
+            f"{h['bytes_per_s'] / 1e12:.2f} TB/s while they run ({h['found']:.0%} of kernel "
+            "time found in the HLO)"
         )
     if s.get("kinds"):
         lines.append(
@@ -341,7 +436,7 @@ def format_summary(s: dict) -> str:
         line = (
             f"traffic (XLA's count): {t['bytes_per_configuration_step'] / 1e3:.1f} kB and "
             f"{t['flops_per_configuration_step'] / 1e3:.1f} kflop per configuration-step, "
-            f"{t['bytes_per_step'] / 1e9:.3f} GB per step"
+            f"{t['bytes_per_step'] / 1e6:.1f} MB per step"
         )
         if "share" in t:
             line += (
