@@ -26,6 +26,8 @@
 #   bash scripts/device_bench.sh "$OUT" sweep-e2e  # bioimp sweep of 65,536 x 10,000 steps, cold
 #                                                  # and warm compile cache, beside simulate at
 #                                                  # the chunk size; quickstart cold and warm
+#   BASE=DIR bash scripts/device_bench.sh "$OUT" forward-ab  # forward at 32,768: the bioimp/
+#                                                  # copied to DIR against this tree's, in turns
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -78,6 +80,15 @@ case "$what" in
     ;;
   fit-plant-sensitivity)
     bash "$0" "$out" fit-throughput plant sensitivity-walls
+    ;;
+  forward-ab)
+    # the forward at 32,768 x 2000 (and its memory traffic per step) of an earlier bioimp/ at
+    # $BASE (git archive REV bioimp | tar -x -C DIR) against this tree's, in turns
+    for turn in 1 2; do
+      (cd "$BASE" && PYTHONPATH=/tmp/site bench --suite --parts forward --batches 32768 \
+        --steps 2000 --json "$out/forward_base.json")
+      bench --suite --parts forward --batches 32768 --steps 2000 --json "$out/forward_head.json"
+    done
     ;;
   fit-throughput)
     # the fit loop at 4,096 starts x 2,000 steps beside simulate's gradient, in one process
@@ -207,7 +218,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: c-ceiling, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: c-ceiling, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

@@ -109,12 +109,36 @@ ENTRY %main (p: f32[8,4], q: s32[]) -> f32[8,4] {
   ROOT %loop_dynamic_update_slice_fusion = f32[8,4]{1,0} fusion(f32[8,4]{1,0} %p, f32[1,4]{1,0} %u, s32[] %q), kind=kLoop, calls=%f
 }
 """
-    assert profiling.kernel_bytes(hlo) == {
+    kernels = profiling.kernels_of(hlo)
+    assert {name: k["bytes"] for name, k in kernels.items()} == {
         "loop_add_fusion_1": 256.0,
         "copy_2": 256.0,
         "custom_call_7": 128.0 + 128.0 + 64.0,
         "loop_dynamic_update_slice_fusion": 2.0 * (16 + 4),
     }
+    assert kernels["copy_2"] == dict(bytes=256.0, op="", stage="outside")
+
+
+@pytest.mark.parametrize(
+    "op_name, stage",
+    [
+        (
+            "jit(f)/vmap()/while/body/closed_call/checkpoint/fwd_position/vmap()/add",
+            "fwd_position",
+        ),
+        ("jit(f)/vmap()/while/body/closed_call/checkpoint/mul", "step"),
+        (
+            "jit(f)/vmap()/while/body/closed_call/checkpoint/fwd_velocity/jit(_take)/gather",
+            "fwd_velocity",
+        ),
+        ("jit(f)/vmap()/while/body/jit(_take)/gather", "step"),
+        ("checkpoint/fwd_acceleration/vmap()/add", "fwd_acceleration"),
+        ("jit(f)/vmap()/concatenate", "outside"),
+    ],
+)
+def test_stage_of_an_op(op_name, stage):
+    hlo = f'  %fusion.1 = f32[4]{{0}} fusion(f32[4]{{0}} %p), kind=kLoop, metadata={{op_name="{op_name}"}}\n'
+    assert profiling.kernels_of(hlo)["fusion_1"]["stage"] == stage
 
 
 def test_kinds_and_cuda_graphs(tmp_path):

@@ -586,6 +586,33 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     assert stores < 200, stores
 
 
+def test_own_smooth_force_with_a_wrench_equals_mjx_acceleration(baxter):
+    """Without constraint rows the step sums the smooth force itself, the end-effector body's
+    wrench through that body's Jacobian alone: one step with a wrench and torques equals MJX's
+    own `fwd_acceleration` and `euler` (``damping_solve="mjx"``), and the wrench moves it."""
+    mjx = mjx_backend.mjx
+    plant = mjx_backend.Plant(baxter)
+    assert not plant.has_constraints and plant.mx_advance is not None
+    d = plant.d0.replace(qvel=jnp.asarray(np.linspace(-1, 1, baxter.nv), jnp.float32))
+    d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
+    ctrl = jnp.asarray(np.linspace(-5, 5, baxter.nu), jnp.float32)
+    wrench = jnp.asarray([3.0, -2.0, 5.0, 0.4, -0.3, 0.2], jnp.float32)
+    step = lambda w, solve: mjx_backend._physics_step(
+        plant, plant.mx, plant.mx_advance, d, ctrl, w, None, solve
+    )
+    a, b = step(wrench, "unrolled"), step(wrench, "mjx")
+    for name in ("qpos", "qvel", "qacc", "time"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, name)),
+            np.asarray(getattr(b, name)),
+            rtol=1e-5,
+            atol=1e-6,
+            err_msg=name,
+        )
+    free = step(None, "unrolled")
+    assert float(jnp.abs(free.qacc - a.qacc).max()) > 1e-2
+
+
 def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
     """One step past a joint limit (constraint rows active): state, qacc and warm start as MJX's."""
     import mujoco
@@ -602,7 +629,7 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
         d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
         out.append(
             mjx_backend._physics_step(
-                plant, plant.mx, plant.mx_advance, d, ctrl, d.xfrc_applied, None, solve
+                plant, plant.mx, plant.mx_advance, d, ctrl, None, None, solve
             )
         )
     a, b = out

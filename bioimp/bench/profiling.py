@@ -119,8 +119,22 @@ def _shape_bytes(text: str) -> list[int]:
     ]
 
 
-def kernel_bytes(hlo: str) -> dict[str, float]:
-    """Bytes each kernel of a compiled program reads and writes, from its optimised HLO text.
+def _stage(op_name: str) -> str:
+    """The part of the step an op belongs to, from its JAX name: the first scope inside the
+    loop body (``fwd_position``, ``fwd_velocity``, ...; a JAX function name such as
+    ``jit(_take)`` names no stage), ``"step"`` for an op directly in the body (the law, the
+    DMP, the metrics), ``"outside"`` for one outside the loop."""
+    for marker in ("checkpoint/", "while/body/"):
+        if marker in op_name:
+            rest = op_name.rsplit(marker, 1)[1].removeprefix("closed_call/")
+            head, sep, _ = rest.partition("/")
+            return head if sep and not head.startswith(("jit(", "vmap(")) else "step"
+    return "outside"
+
+
+def kernels_of(hlo: str) -> dict[str, dict]:
+    """Each kernel of a compiled program: the bytes it reads and writes, and where it comes
+    from, from the program's optimised HLO text.
 
     A kernel is a top-level fusion, custom call or copy; its bytes are its operands' and its
     result's. A fusion that updates a buffer in place (a dynamic-update-slice or scatter)
@@ -131,7 +145,7 @@ def kernel_bytes(hlo: str) -> dict[str, float]:
       hlo: ``jax.jit(f).lower(...).compile().as_text()``.
 
     Returns:
-      Kernel name to bytes per launch.
+      Kernel name to ``{"bytes": per launch, "op": its JAX op name, "stage": `_stage`}``.
     """
     out = {}
     for line in hlo.splitlines():
@@ -142,9 +156,12 @@ def kernel_bytes(hlo: str) -> dict[str, float]:
         ins = _shape_bytes(operands)
         name = re.sub(r"\W", "_", m["name"])
         if kernel_kind(name) in ("dynamic-update-slice", "scatter") and ins:
-            out[name] = 2.0 * (sum(ins) - max(ins))
+            moved = 2.0 * (sum(ins) - max(ins))
         else:
-            out[name] = float(sum(ins) + sum(_shape_bytes(m["out"])))
+            moved = float(sum(ins) + sum(_shape_bytes(m["out"])))
+        op = re.search(r'op_name="([^"]*)"', m["rest"])
+        op = op.group(1) if op else ""
+        out[name] = dict(bytes=moved, op=op, stage=_stage(op))
     return out
 
 
@@ -289,10 +306,11 @@ def summarize(
       (copies included), per step; and ``graphs``: per CUDA graph, see `_graphs`.
       ``processes`` lists every process in the trace; with no device in it (a CPU run) the
       counts are zero and ``devices`` is empty. With ``hlo`` (the program's optimised HLO
-      text) each ``top`` kernel also has its ``bytes`` per launch (`kernel_bytes`) and
-      ``bytes_per_s`` while it runs, and ``hlo`` sums them: ``bytes_per_step`` over the
-      kernels found in the HLO, ``bytes_per_s`` over their time, ``found`` the share of the
-      kernel time they take.
+      text) each ``top`` kernel also has its ``bytes`` per launch, ``op`` and ``stage``
+      (`kernels_of`) and ``bytes_per_s`` while it runs, and ``hlo`` sums them:
+      ``bytes_per_step`` over the kernels found in the HLO, ``bytes_per_s`` over their time,
+      ``found`` the share of the kernel time they take, ``stages`` kernels, time and bytes per
+      step by stage.
 
     Raises:
       ValueError: ``steps`` is not positive.
@@ -316,7 +334,6 @@ def summarize(
     by_kind: dict[str, list[float]] = collections.defaultdict(list)
     for e in on_device:
         by_kind[kernel_kind(e["name"])].append(float(e.get("dur", 0.0)))
-    sizes = kernel_bytes(hlo) if hlo is not None else {}
     summary = dict(
         processes=sorted(
             {e["args"]["name"] for e in meta if e.get("name") == "process_name"}
@@ -347,19 +364,35 @@ def summarize(
         graphs=_graphs(on_device, steps),
     )
     if hlo is not None:
+        known = kernels_of(hlo)
         for k in summary["top"]:
-            if k["name"] in sizes:
-                k["bytes"] = sizes[k["name"]]
+            if k["name"] in known:
+                k.update(known[k["name"]])
                 k["bytes_per_s"] = (
                     k["bytes"] * k["count"] / (k["total_us"] * 1e-6 or 1e-30)
                 )
-        found = {n: d for n, d in by_name.items() if n in sizes}
+        found = {n: d for n, d in by_name.items() if n in known}
         found_us = sum(sum(d) for d in found.values())
-        moved = sum(sizes[n] * len(d) for n, d in found.items())
+        moved = sum(known[n]["bytes"] * len(d) for n, d in found.items())
+        stages = collections.defaultdict(lambda: [0, 0.0, 0.0])  # launches, us, bytes
+        for n, d in found.items():
+            st = stages[known[n]["stage"]]
+            st[0] += len(d)
+            st[1] += sum(d)
+            st[2] += known[n]["bytes"] * len(d)
         summary["hlo"] = dict(
             bytes_per_step=moved / steps,
             bytes_per_s=moved / (found_us * 1e-6) if found_us else 0.0,
             found=found_us / summary["kernel_us"] if summary["kernel_us"] else 0.0,
+            stages=[
+                dict(
+                    stage=name,
+                    kernels_per_step=n / steps,
+                    us_per_step=us / steps,
+                    bytes_per_step=b / steps,
+                )
+                for name, (n, us, b) in sorted(stages.items(), key=lambda kv: -kv[1][1])
+            ],
         )
     return summary
 
@@ -422,6 +455,14 @@ def format_summary(s: dict) -> str:
             f"kernels by the HLO's shapes: {h['bytes_per_step'] / 1e6:.1f} MB per step, "
             f"{h['bytes_per_s'] / 1e12:.2f} TB/s while they run ({h['found']:.0%} of kernel "
             "time found in the HLO)"
+        )
+        lines.append(
+            "by stage: "
+            + ", ".join(
+                f"{st['stage']} {st['kernels_per_step']:.1f}/step {st['us_per_step']:.1f} us "
+                f"{st['bytes_per_step'] / 1e6:.1f} MB"
+                for st in h["stages"][:6]
+            )
         )
     if s.get("kinds"):
         lines.append(

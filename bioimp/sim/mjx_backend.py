@@ -93,7 +93,7 @@ def plant_model(plant: Plant, params):
 
 
 def _physics_step(
-    plant, mx, mx_advance, d, ctrl, xfrc, qfrc=None, damping_solve="unrolled"
+    plant, mx, mx_advance, d, ctrl, wrench=None, qfrc=None, damping_solve="unrolled"
 ):
     """Actuation, acceleration, constraint solve where there are rows, Euler (`mjx.euler`).
 
@@ -102,25 +102,52 @@ def _physics_step(
     done here by `bioimp.sim._linalg.solve_spd` (the same Cholesky, unrolled) and `mjx.euler`
     then runs on a copy of the model with that step switched off, so it only advances the state
     with it. As in MuJoCo (and `mjx.euler`), ``qacc`` and the solver's next warm start stay the
-    undamped (constrained) acceleration. Without constraints
-    nothing else reads ``qacc_smooth``, so its solve and the factorisation of M are dead code that
-    XLA removes. Results equal `mjx.euler`'s up to float rounding (tests). ``mx`` and
-    ``mx_advance`` are the plant's (the nominal model's unless the plant differs); ``qfrc`` an
-    applied joint force (the plant's friction) or None.
+    undamped (constrained) acceleration. Without constraints nothing in the loop reads that
+    acceleration, so its solve is dead code that XLA removes; and the smooth force is summed
+    here rather than by `mjx.fwd_acceleration`, whose ``xfrc_accumulate`` maps the Cartesian
+    wrench of every body to joint space (a Jacobian per body, each step) where only the
+    end-effector's body can carry one: `_smooth_force`. Results equal MJX's own sequence up to
+    float rounding (tests). ``mx`` and ``mx_advance`` are the plant's (the nominal model's
+    unless the plant differs); ``wrench`` the (6,) ``xfrc_applied`` row of the end-effector's
+    body (`wrench_at_site`) or None; ``qfrc`` an applied joint force (the plant's friction) or
+    None.
     """
-    d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    d = d.replace(ctrl=ctrl)
     if qfrc is not None:
         d = d.replace(qfrc_applied=qfrc)
     d = mjx.fwd_actuation(mx, d)
-    d = mjx.fwd_acceleration(mx, d)
-    d = mjx.solve(mx, d) if plant.has_constraints else d.replace(qacc=d.qacc_smooth)
-    if mx_advance is None or damping_solve == "mjx":
-        return mjx.euler(mx, d)
-    h = mx.opt.timestep
-    m_damped = mjx.full_m(mx, d) + jnp.diag(h * mx.dof_damping)
-    qfrc = d.qfrc_smooth + d.qfrc_constraint if plant.has_constraints else d.qfrc_smooth
-    out = mjx.euler(mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc)))
+    if mx_advance is None or damping_solve == "mjx" or plant.has_constraints:
+        if wrench is not None:
+            d = d.replace(xfrc_applied=d.xfrc_applied.at[plant.body].set(wrench))
+        d = mjx.fwd_acceleration(mx, d)
+        d = mjx.solve(mx, d) if plant.has_constraints else d.replace(qacc=d.qacc_smooth)
+        if mx_advance is None or damping_solve == "mjx":
+            return mjx.euler(mx, d)
+        qfrc_total = d.qfrc_smooth + d.qfrc_constraint
+        m = mjx.full_m(mx, d)
+    else:
+        qfrc_total = _smooth_force(plant, mx, d, wrench)
+        m = mjx.full_m(mx, d)
+        qacc = _linalg.solve_spd(
+            m, qfrc_total
+        )  # the undamped acceleration (unread: dead)
+        d = d.replace(qfrc_smooth=qfrc_total, qacc_smooth=qacc, qacc=qacc)
+    m_damped = m + jnp.diag(mx.opt.timestep * mx.dof_damping)
+    out = mjx.euler(mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc_total)))
     return out.replace(qacc=d.qacc, qacc_warmstart=d.qacc)
+
+
+def _smooth_force(plant, mx, d, wrench):
+    """`mjx.fwd_acceleration`'s ``qfrc_smooth``: passive, actuator and applied forces less the
+    bias, with the end-effector body's Cartesian ``wrench`` (at its centre of mass, as
+    ``xfrc_applied`` is) mapped to joint space by that one body's Jacobian (`mjx.apply_ft`,
+    which ``xfrc_accumulate`` runs for every body, here for the one static body)."""
+    applied = d.qfrc_applied
+    if wrench is not None:
+        applied = applied + mjx.apply_ft(
+            mx, d, wrench[:3], wrench[3:], d.xipos[plant.body], plant.body
+        )
+    return d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + applied
 
 
 @jax.tree_util.register_dataclass
@@ -297,19 +324,18 @@ def _rollout(plant, opts, gains, reference, force, force_weights, plant_params):
             comp = jnp.zeros_like(d.qfrc_bias)
         q, q_dot = d.qpos, d.qvel
         cmd = command(gains, adapt, q, q_dot, x_r, x_r_dot, comp, limits, opts.law, jnp)
-        xfrc = d.xfrc_applied
+        wrench = None
         if "force" in x:
-            row = wrench_at_site(
+            wrench = wrench_at_site(
                 mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
             )
-            xfrc = xfrc.at[plant.body].set(row)
         d = _physics_step(
             plant,
             mx_plant,
             mx_advance,
             d,
             cmd.tau.astype(d.ctrl.dtype),
-            xfrc,
+            wrench,
             qfrc,
             opts.damping_solve,
         )
