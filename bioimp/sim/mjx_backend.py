@@ -128,9 +128,8 @@ def _physics_step(
     else:
         qfrc_total = _smooth_force(plant, mx, d, wrench)
         m = mjx.full_m(mx, d)
-        qacc = _linalg.solve_spd(
-            m, qfrc_total
-        )  # the undamped acceleration (unread: dead)
+        # the undamped acceleration, as MJX's qacc_smooth; nothing in the loop reads it
+        qacc = _linalg.solve_spd(m, qfrc_total)
         d = d.replace(qfrc_smooth=qfrc_total, qacc_smooth=qacc, qacc=qacc)
     m_damped = m + jnp.diag(mx.opt.timestep * mx.dof_damping)
     out = mjx.euler(mx_advance, d.replace(qacc=_linalg.solve_spd(m_damped, qfrc_total)))
