@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 TOP_KERNELS = 30
-COPY_BYTES = 1 << 30  # the array `copy_bandwidth` streams: far above any cache
+COPY_BYTES = 1 << 28  # the array `copy_bandwidth` streams: 256 MiB, far above any cache
 COPY_REPS = 10
 HLO_FILE = "program.hlo.txt.gz"  # a profiled program's optimised HLO, beside its trace
 _COPY_PREFIXES = ("memcpy", "memset")  # stream events that are transfers, not kernels
@@ -86,30 +86,14 @@ def trace(fn, args, log_dir: str) -> str:
     return path
 
 
-_DTYPE_BYTES = dict(
-    pred=1,
-    s8=1,
-    u8=1,
-    bf16=2,
-    f16=2,
-    s16=2,
-    u16=2,
-    f32=4,
-    s32=4,
-    u32=4,
-    f64=8,
-    s64=8,
-    u64=8,
-)
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2}
+_DTYPE_BYTES.update({"f32": 4, "s32": 4, "u32": 4, "f64": 8, "s64": 8, "u64": 8})
 _SHAPE = re.compile(r"\b(" + "|".join(_DTYPE_BYTES) + r")\[([\d,]*)\]")
 _INSTRUCTION = re.compile(
     r"^\s*(?:ROOT )?%(?P<name>[\w.\-]+) = (?P<out>.*?) (?P<op>[a-z][\w\-]*)\((?P<rest>.*)$"
 )
-_KERNEL_OPS = (
-    "fusion",
-    "custom-call",
-    "copy",
-)  # the optimised program's top-level kernels
+# the optimised program's top-level kernels
+_KERNEL_OPS = ("fusion", "custom-call", "copy")
 
 
 def _shape_bytes(text: str) -> list[int]:
@@ -167,9 +151,8 @@ def kernels_of(hlo: str) -> dict[str, dict]:
 
 def _cost(compiled) -> dict:
     cost = compiled.cost_analysis()
-    cost = (
-        cost[0] if isinstance(cost, (list, tuple)) else cost
-    )  # older jax: one per module
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per module
+        cost = cost[0]
     return {k: float(cost.get(k, 0.0)) for k in ("flops", "bytes accessed")}
 
 
