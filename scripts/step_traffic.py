@@ -82,13 +82,54 @@ def stage_rows(model, batch: int) -> list[dict]:
     return rows
 
 
+def program(mode: str, model, params, args):
+    """``make(unroll)`` for `profiling.step_cost`: the benchmark's forward or gradient, or the
+    forward with one random plant per configuration (``forward-plant``, compensation
+    ``bias`` or ``none``: ``forward-plant-none``), as `bioimp bench`'s plant part runs it."""
+    import jax
+    import numpy as np
+
+    from bioimp import sim
+    from bioimp.bench import _workload, harness
+
+    if mode in ("forward", "gradient"):
+        make = {"forward": _workload.forward_fn, "gradient": _workload.gradient_fn}[
+            mode
+        ]
+        return lambda unroll: make(model, params, args.steps, unroll=unroll)
+    if mode not in ("forward-plant", "forward-plant-none", "forward-none"):
+        raise SystemExit(f"--modes: unknown {mode!r}")
+    extra = {}
+    if "plant" in mode:
+        extra["plant"] = harness.random_plants(model, args.batch, np.float32)
+    if mode.endswith("none"):
+        extra["compensation"] = "none"
+    return lambda unroll: jax.jit(
+        lambda g: (
+            sim.simulate(
+                model,
+                params,
+                g,
+                n_steps=args.steps,
+                backend="mjx",
+                unroll=unroll,
+                **extra,
+            ).metrics
+        )
+    )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=64)
     p.add_argument(
         "--steps", type=int, default=100, help="loop length (the count is per step)"
     )
-    p.add_argument("--modes", default="forward,gradient")
+    p.add_argument(
+        "--modes",
+        default="forward,gradient",
+        help="comma-separated: forward, gradient, forward-none, forward-plant, forward-plant-none",
+    )
     p.add_argument("--bioimp", help="a folder holding the bioimp package to measure")
     p.add_argument(
         "--stages", action="store_true", help="the physics step stage by stage"
@@ -104,13 +145,7 @@ def main() -> None:
     gains = _workload.gains(model.nu, args.batch)
     rows = stage_rows(model, args.batch) if args.stages else []
     for mode in [] if args.stages else args.modes.split(","):
-        make = {"forward": _workload.forward_fn, "gradient": _workload.gradient_fn}[
-            mode
-        ]
-        cost = profiling.step_cost(
-            lambda unroll, make=make: make(model, params, args.steps, unroll=unroll),
-            (gains,),
-        )
+        cost = profiling.step_cost(program(mode, model, params, args), (gains,))
         row = dict(
             mode=mode,
             batch=args.batch,
@@ -119,7 +154,7 @@ def main() -> None:
             flops_per_configuration_step=cost["flops_per_step"] / args.batch,
         )
         print(
-            f"{mode:9s} {row['bytes_per_configuration_step'] / 1e3:8.1f} kB "
+            f"{mode:18s} {row['bytes_per_configuration_step'] / 1e3:8.1f} kB "
             f"{row['flops_per_configuration_step'] / 1e3:8.1f} kflop per configuration-step",
             flush=True,
         )
