@@ -586,6 +586,18 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     assert stores < 200, stores
 
 
+def _assert_same_fields(a, b, names):
+    """Two MJX Data agree on ``names`` to float32 rounding of one step."""
+    for name in names:
+        np.testing.assert_allclose(
+            np.asarray(getattr(a, name)),
+            np.asarray(getattr(b, name)),
+            rtol=1e-5,
+            atol=1e-6,
+            err_msg=name,
+        )
+
+
 def test_own_smooth_force_with_a_wrench_equals_mjx_acceleration(baxter):
     """Without constraint rows the step sums the smooth force itself, the end-effector body's
     wrench through that body's Jacobian alone: one step with a wrench and torques equals MJX's
@@ -601,14 +613,7 @@ def test_own_smooth_force_with_a_wrench_equals_mjx_acceleration(baxter):
         plant, plant.mx, plant.mx_advance, d, ctrl, w, None, solve
     )
     a, b = step(wrench, "unrolled"), step(wrench, "mjx")
-    for name in ("qpos", "qvel", "qacc", "time"):
-        np.testing.assert_allclose(
-            np.asarray(getattr(a, name)),
-            np.asarray(getattr(b, name)),
-            rtol=1e-5,
-            atol=1e-6,
-            err_msg=name,
-        )
+    _assert_same_fields(a, b, ("qpos", "qvel", "qacc", "time"))
     free = step(None, "unrolled")
     assert float(jnp.abs(free.qacc - a.qacc).max()) > 1e-2
 
@@ -634,14 +639,7 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
         )
     a, b = out
     assert float(jnp.abs(b.qacc).max()) > 1.0  # the limits push back
-    for name in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):
-        np.testing.assert_allclose(
-            np.asarray(getattr(a, name)),
-            np.asarray(getattr(b, name)),
-            rtol=1e-5,
-            atol=1e-6,
-            err_msg=name,
-        )
+    _assert_same_fields(a, b, ("qpos", "qvel", "qacc", "qacc_warmstart", "time"))
     # the switch the unrolled path relies on: it turns Euler's implicit damping (v / (1 + h d / I),
     # here done by the unrolled solve) into MuJoCo's explicit damping (v (1 - h d / I))
     damped = mujoco.MjModel.from_xml_string(

@@ -581,9 +581,9 @@ def profile_rows(
         ("gradient", gradient_fn, batch),
     ):
         g = gains(model.nu, size)
-        fn = make(model, params, steps, **options)
-        path = profiling.trace(fn, (g,), log_dir)
-        hlo = fn.lower(g).compile().as_text()
+        compiled = make(model, params, steps, **options).lower(g).compile()
+        path = profiling.trace(compiled, (g,), log_dir)
+        hlo = compiled.as_text()
         hlo_path = os.path.join(os.path.dirname(path), profiling.HLO_FILE)
         with gzip.open(hlo_path, "wt") as f:
             f.write(hlo)

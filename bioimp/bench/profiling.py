@@ -68,7 +68,7 @@ def trace(fn, args, log_dir: str) -> str:
     """Run ``fn(*args)`` under the profiler, after one call outside it (compile, warm up).
 
     Args:
-      fn: the function, typically `jax.jit`-wrapped.
+      fn: the function, typically `jax.jit`-wrapped or compiled (`jax.stages.Compiled`).
       args: its positional arguments.
       log_dir: the parent folder; each trace goes to a new folder under it, so traces never
         overwrite each other.

@@ -97,28 +97,14 @@ def rollout(
     if force is not None and site is None:
         raise BioimpError("force: the model has no site to apply it at")
     limits = robots.torque_limits(model)
+    args = (model, opts, g, x_r, x_r_dot, force, force_weights, nthread, plant)
+    context = dict(q_range=q_range, limits=limits, site=site)
     if engine == "compiled":
         loop = _compiled_loop()
         if loop is not None:
-            acc, traces = loop.rollout(
-                model,
-                opts,
-                g,
-                x_r,
-                x_r_dot,
-                force,
-                force_weights,
-                nthread,
-                plant,
-                q_range=q_range,
-                limits=limits,
-                site=site,
-            )
+            acc, traces = loop.rollout(*args, **context)
             return metrics.finalize(acc, np), traces
-    return _numpy_loop(
-        model, opts, g, x_r, x_r_dot, force, force_weights, nthread, plant,
-        q_range=q_range, limits=limits, site=site,
-    )  # fmt: skip
+    return _numpy_loop(*args, **context)
 
 
 def _numpy_loop(
