@@ -116,6 +116,7 @@ def _physics_step(
     if qfrc is not None:
         d = d.replace(qfrc_applied=qfrc)
     d = mjx.fwd_actuation(mx, d)
+    m = mjx.full_m(mx, d)  # unread on MJX's own path, where XLA drops it
     if mx_advance is None or damping_solve == "mjx" or plant.has_constraints:
         if wrench is not None:
             d = d.replace(xfrc_applied=d.xfrc_applied.at[plant.body].set(wrench))
@@ -124,10 +125,8 @@ def _physics_step(
         if mx_advance is None or damping_solve == "mjx":
             return mjx.euler(mx, d)
         qfrc_total = d.qfrc_smooth + d.qfrc_constraint
-        m = mjx.full_m(mx, d)
     else:
         qfrc_total = _smooth_force(plant, mx, d, wrench)
-        m = mjx.full_m(mx, d)
         # the undamped acceleration, as MJX's qacc_smooth; nothing in the loop reads it
         qacc = _linalg.solve_spd(m, qfrc_total)
         d = d.replace(qfrc_smooth=qfrc_total, qacc_smooth=qacc, qacc=qacc)
