@@ -17,6 +17,9 @@ from bioimp.sim import _remat, mjx_backend
 from .conftest import DT, NEUTRAL, REACH
 
 ONE_SECOND = 2000  # control steps at 2000 Hz
+# A torque that chatters at its limit: the share of steps at the limit agrees across backends
+# to this (20 of 400 steps; float32 and float64 MJX each differ from C by 7-9 net steps there)
+SATURATION_ATOL = 0.05
 # MJX runs float32, the C backend float64; over 1 s the metrics agree to better than this.
 PARITY_RTOL_F32 = 1e-3
 PARITY_RTOL_F64 = 1e-6
@@ -662,23 +665,36 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
 def test_saturation_is_the_fraction_of_steps_with_a_motor_at_its_limit(
     baxter, reach_dmp
 ):
-    """The metric against the C backend's own trace of the motor torques, and MJX against C."""
+    """The metric against each backend's own trace of the motor torques, and MJX against C.
+
+    With pi = 3000 the third configuration's torque chatters at its limit from about step 160
+    on: whether a given step lands on the limit is decided by rounding. MJX in float32 and in
+    float64 each differ from C in about a quarter of those steps while the joint angles agree
+    to 2e-5 rad, so the backends' fractions agree to SATURATION_ATOL, not to a step."""
     n = 400
     gains = adaptation.paper("pouring", pi=[1.2, 300.0, 3000.0])
-    c = bioimp.simulate(
-        baxter, reach_dmp, gains, n_steps=n, backend="mujoco", trace_every=1
-    )
     limits = bioimp.robots.torque_limits(baxter)
-    tau = c.traces["tau"]  # (3, n, 7)
-    at_limit = np.any((tau <= limits[:, 0]) | (tau >= limits[:, 1]), axis=-1)
-    np.testing.assert_array_equal(c.metrics["saturation"], at_limit.mean(axis=-1))
+    runs = {
+        backend: bioimp.simulate(
+            baxter, reach_dmp, gains, n_steps=n, backend=backend, trace_every=1
+        )
+        for backend in ("mujoco", "mjx")
+    }
+    for run in runs.values():
+        tau = np.asarray(run.traces["tau"])  # (3, n, 7)
+        at_limit = np.any((tau <= limits[:, 0]) | (tau >= limits[:, 1]), axis=-1)
+        # the same number of steps (MJX's metric is a float32 fraction)
+        np.testing.assert_allclose(
+            np.asarray(run.metrics["saturation"]), at_limit.mean(axis=-1), atol=0.5 / n
+        )
+    c, m = runs["mujoco"], runs["mjx"]
     assert c.metrics["saturation"][0] == 0.0 and c.metrics["saturation"][2] > 0.1
-    m = bioimp.simulate(baxter, reach_dmp, gains, n_steps=n, backend="mjx")
-    # float32 vs float64: a step whose torque is within rounding of its limit may count on one
-    # backend only; a few such steps at most
     np.testing.assert_allclose(
-        np.asarray(m.metrics["saturation"]), c.metrics["saturation"], atol=5 / n
+        np.asarray(m.metrics["saturation"]),
+        c.metrics["saturation"],
+        atol=SATURATION_ATOL,
     )
+    np.testing.assert_allclose(np.asarray(m.traces["q"]), c.traces["q"], atol=1e-4)
 
 
 @pytest.mark.parametrize("n_steps", [2.5, 0, -3, True])
