@@ -669,7 +669,7 @@ def test_saturation_is_the_fraction_of_steps_with_a_motor_at_its_limit(
 
     With pi = 3000 the third configuration's torque chatters at its limit from about step 160
     on: whether a given step lands on the limit is decided by rounding. MJX in float32 and in
-    float64 each differ from C in about a quarter of those steps while the joint angles agree
+    float64 each differ from C in a third or more of those steps while the joint angles agree
     to 2e-5 rad, so the backends' fractions agree to SATURATION_ATOL, not to a step."""
     n = 400
     gains = adaptation.paper("pouring", pi=[1.2, 300.0, 3000.0])
