@@ -406,6 +406,7 @@ def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
             np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-9, err_msg=name)
 
 
+@pytest.mark.xdist_group("ray")
 @pytest.mark.filterwarnings(
     "ignore:os.fork:RuntimeWarning"
 )  # Ray fork+execs its workers

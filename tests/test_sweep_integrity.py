@@ -581,6 +581,7 @@ def test_the_spec_chunk_size_is_not_part_of_the_identity(tmp_path, tiny):
     assert results.load(out)["config_id"].to_pylist() == list(range(12))
 
 
+@pytest.mark.xdist_group("ray")
 def test_a_local_ray_run_starts_without_forking_a_jax_process(tiny, tmp_path):
     """Ray is started before JAX starts its threads, so JAX's os.fork warning never shows."""
     pytest.importorskip("ray")
