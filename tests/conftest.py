@@ -1,5 +1,6 @@
 """Test set-up: bioimp is imported first so that its XLA flags are in place before JAX starts."""
 
+import os
 import tempfile
 
 import numpy as np
@@ -7,9 +8,12 @@ import pytest
 
 import bioimp
 
-# one persistent compilation cache for the whole run, new each run: a program that several tests
-# compile (the same model, options and shapes) compiles once
-bioimp.enable_compilation_cache(tempfile.mkdtemp(prefix="bioimp-test-cache-"))
+# one persistent compilation cache per test process, new each run: a program that several tests
+# compile (the same model, options and shapes) compiles once. Set as BIOIMP_CACHE_DIR, so sweeps
+# run in-process, the CLI's subprocesses and the notebooks' kernels use it too, and never the
+# user's ~/.cache/bioimp
+os.environ["BIOIMP_CACHE_DIR"] = tempfile.mkdtemp(prefix="bioimp-test-cache-")
+bioimp.enable_compilation_cache()
 
 DT = 0.0005  # s, the paper's 2000 Hz control rate (Sec. 4)
 NEUTRAL = np.array(

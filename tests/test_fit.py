@@ -116,6 +116,7 @@ def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
         make_optimizer("adam", {}, schedule={"name": "adam"})
 
 
+@pytest.mark.xdist_group("tiny-fit")
 def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     """The CLI: the loss falls, every file is written, the fitted gains load back as a sweep's
     [fixed], every number reported is re-evaluated on MJX and on the C engine in float64, and
@@ -271,15 +272,15 @@ def test_a_start_that_goes_non_finite_is_frozen_and_never_updated(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_gradients(tmp_path_factory):
-    """The tiny problem over 60 steps: its z, and the reverse-mode gradient and losses."""
-    import dataclasses
-
+    """The tiny problem (200 steps): its z, and the reverse-mode gradient and losses. It is the
+    program `test_a_tiny_fit_end_to_end` compiles, so in the same process (the tests' shared
+    xdist_group) it comes from the compilation cache."""
     import jax.numpy as jnp
 
     from bioimp.fit import run
 
     spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), TINY))
-    problem = dataclasses.replace(run.problem_of(spec), n_steps=60)
+    problem = run.problem_of(spec)
     z = jnp.asarray(
         bounds.to_z(problem.fit_params, fit_spec.initial_values(spec)), jnp.float32
     )
@@ -287,6 +288,7 @@ def tiny_gradients(tmp_path_factory):
     return problem, z, np.asarray(per_start), np.asarray(grad)
 
 
+@pytest.mark.xdist_group("tiny-fit")
 def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
     """`gradient = "forward"` (one jvp per parameter) against reverse mode, float32: the same
     losses bitwise, the same gradient to float rounding."""
@@ -303,17 +305,17 @@ def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
 
 
 @pytest.mark.slow  # the test command's time budget; run with -m slow
+@pytest.mark.xdist_group("tiny-fit")
 def test_truncated_backpropagation_keeps_the_values_and_cuts_the_gradient(
     tiny_gradients,
 ):
-    """A window of 15 steps (4 windows over 60): the losses are unchanged bitwise; the gradient
+    """A window of 50 steps (4 windows over 200): the losses are unchanged bitwise; the gradient
     is finite and another one. (How far it is from the full gradient depends on the window
-    against the horizon: here, 15 of 60 steps, it even points elsewhere; BENCHMARKS.md has the
-    measured cosines.)"""
+    against the horizon; BENCHMARKS.md has the measured cosines.)"""
     import dataclasses
 
     problem, z, losses, grad = tiny_gradients
-    cut = dataclasses.replace(problem, truncate_every=15)
+    cut = dataclasses.replace(problem, truncate_every=50)
     (_, (per_start, _, _)), got = cut.step(z)
     got = np.asarray(got)
     np.testing.assert_array_equal(np.asarray(per_start), losses)
