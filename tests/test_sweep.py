@@ -406,26 +406,6 @@ def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
             np.testing.assert_allclose(four, one, rtol=1e-5, atol=1e-9, err_msg=name)
 
 
-@pytest.mark.xdist_group("ray")
-@pytest.mark.filterwarnings(
-    "ignore:os.fork:RuntimeWarning"
-)  # Ray fork+execs its workers
-def test_ray_run_equals_local_run(tmp_path):
-    """The chunks as Ray tasks on a local Ray instance give bitwise the local run's columns."""
-    pytest.importorskip("ray")
-    path = tmp_path / "s.toml"
-    path.write_text(SMALL)
-    s = spec.load(path)
-    local = tmp_path / "local"
-    execute.run(s, local, backend="mujoco", progress=False)
-    via_ray = tmp_path / "ray"
-    meta = execute.run(s, via_ray, backend="mujoco", progress=False, ray_address=None)
-    assert meta["events"][-1]["runner"] == "ray" and meta["status"] == "complete"
-    a, b = _metric_columns(results.load(local)), _metric_columns(results.load(via_ray))
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-
-
 def test_cli_sweep_prints_the_best_and_plots(tmp_path, capsys):
     path = tmp_path / "g.toml"
     path.write_text(

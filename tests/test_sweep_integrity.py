@@ -581,16 +581,35 @@ def test_the_spec_chunk_size_is_not_part_of_the_identity(tmp_path, tiny):
     assert results.load(out)["config_id"].to_pylist() == list(range(12))
 
 
+# the tiny sweep with task axes too: a payload and a goal offset travel in Ray's chunk specs
+RAY_SPEC = (
+    TINY
+    + """"task.payload_mass" = { range = [0.0, 1.0] }
+"task.goal_offset.E1" = { values = [-0.05, 0.0, 0.05] }
+"""
+)
+
+
 @pytest.mark.xdist_group("ray")
-def test_a_local_ray_run_starts_without_forking_a_jax_process(tiny, tmp_path):
-    """Ray is started before JAX starts its threads, so JAX's os.fork warning never shows."""
+def test_a_local_ray_run_starts_without_forking_a_jax_process_and_equals_the_local_run(
+    tmp_path,
+):
+    """`bioimp sweep --ray` on a local Ray instance: Ray is started before JAX starts its
+    threads, so JAX's os.fork warning never shows, and the chunks as Ray tasks give bitwise the
+    rows of the same sweep run locally."""
     pytest.importorskip("ray")
-    out = tmp_path / "out"
-    cmd = _sweep_cmd(tiny, out, "--ray")
+    path = _write(tmp_path / "ray.toml", RAY_SPEC)
+    out = tmp_path / "ray"
+    cmd = _sweep_cmd(path, out, "--ray")
     done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "os.fork" not in done.stderr
-    assert results.metadata(out)["events"][-1]["runner"] == "ray"
+    meta = results.metadata(out)
+    assert meta["events"][-1]["runner"] == "ray" and meta["status"] == "complete"
+    local = tmp_path / "local"
+    assert _sweep(path, local) == 0
+    assert results.metadata(local)["events"][-1]["runner"] != "ray"
+    _assert_same_rows(local, out)
 
 
 def test_a_changed_mjcf_include_is_refused(tmp_path, capsys):
