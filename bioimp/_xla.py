@@ -80,3 +80,12 @@ def enable_compilation_cache(path: str | None = None) -> str:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def ensure_compilation_cache() -> str:
+    """The persistent compilation cache a run compiles into: a directory already set (by
+    `enable_compilation_cache`, ``jax.config`` or ``$JAX_COMPILATION_CACHE_DIR``) is kept as it
+    is, with its thresholds; else `enable_compilation_cache()`'s. Returns the directory."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or enable_compilation_cache()

@@ -7,10 +7,12 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+import bioimp
 from bioimp import adaptation, cli, tasks
 from bioimp.errors import BioimpError
 from bioimp.sweep import design, execute, plan, results, spec, store
@@ -351,7 +353,15 @@ def test_overlapped_chunks_write_what_the_serial_loop_writes(tmp_path, monkeypat
         return read
 
     monkeypatch.setattr(execute, "launch", traced)
-    execute.run(s, tmp_path / "overlap", backend="mjx", progress=False)
+    # a cache directory the caller chose is the one the sweep compiles into
+    tests_cache = jax.config.jax_compilation_cache_dir
+    mine = bioimp.enable_compilation_cache(str(tmp_path / "my-cache"))
+    monkeypatch.delenv("BIOIMP_CACHE_DIR")
+    try:
+        execute.run(s, tmp_path / "overlap", backend="mjx", progress=False)
+        assert jax.config.jax_compilation_cache_dir == mine
+    finally:
+        jax.config.update("jax_compilation_cache_dir", tests_cache)
     assert events.index(("dispatch", 4)) < events.index(("read", 0))
     assert events.index(("dispatch", 8)) < events.index(("read", 4))
     execute.run(s, tmp_path / "serial", backend="mjx", progress=False, pipeline=False)

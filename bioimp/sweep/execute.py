@@ -149,7 +149,7 @@ def _run_locked(
     pipeline=True,
 ):
     if plan.backend == "mjx":
-        _xla.enable_compilation_cache()
+        _xla.ensure_compilation_cache()
     # again under the lock: another process may have written here since the first look
     state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
     manifest = store.read_manifest(out_dir) if state == "resume" else None
