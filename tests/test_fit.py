@@ -14,6 +14,10 @@ from bioimp.fit import bounds, loss, make_optimizer
 from bioimp.fit import spec as fit_spec
 from bioimp.sweep import spec as sweep_spec
 
+# one worker under -n: several fits compile the same programs (the tiny problem's reverse-mode
+# step, its float64 evaluations), which then come from that process's compilation cache
+pytestmark = pytest.mark.xdist_group("fit")
+
 JOINTS = ("S0", "S1", "E0", "E1", "W0", "W1", "W2")
 
 # 2 starts x 3 iterations x 200 steps of the pouring task: one gradient compile, then seconds
@@ -116,7 +120,6 @@ def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
         make_optimizer("adam", {}, schedule={"name": "adam"})
 
 
-@pytest.mark.xdist_group("tiny-fit")
 def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     """The CLI: the loss falls, every file is written, the fitted gains load back as a sweep's
     [fixed], every number reported is re-evaluated on MJX and on the C engine in float64, and
@@ -273,7 +276,7 @@ def test_a_start_that_goes_non_finite_is_frozen_and_never_updated(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_gradients(tmp_path_factory):
     """The tiny problem (200 steps): its z, and the reverse-mode gradient and losses. It is the
-    program `test_a_tiny_fit_end_to_end` compiles, so in the same process (the tests' shared
+    program `test_a_tiny_fit_end_to_end` compiles, so in the same process (the module's
     xdist_group) it comes from the compilation cache."""
     import jax.numpy as jnp
 
@@ -288,7 +291,6 @@ def tiny_gradients(tmp_path_factory):
     return problem, z, np.asarray(per_start), np.asarray(grad)
 
 
-@pytest.mark.xdist_group("tiny-fit")
 def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
     """`gradient = "forward"` (one jvp per parameter) against reverse mode, float32: the same
     losses bitwise, the same gradient to float rounding."""
@@ -305,7 +307,6 @@ def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
 
 
 @pytest.mark.slow  # the test command's time budget; run with -m slow
-@pytest.mark.xdist_group("tiny-fit")
 def test_truncated_backpropagation_keeps_the_values_and_cuts_the_gradient(
     tiny_gradients,
 ):
