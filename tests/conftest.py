@@ -1,6 +1,8 @@
 """Test set-up: bioimp is imported first so that its XLA flags are in place before JAX starts."""
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
@@ -11,8 +13,9 @@ import bioimp
 # one persistent compilation cache per test process, new each run: a program that several tests
 # compile (the same model, options and shapes) compiles once. Set as BIOIMP_CACHE_DIR, so sweeps
 # run in-process, the CLI's subprocesses and the notebooks' kernels use it too, and never the
-# user's ~/.cache/bioimp
+# user's ~/.cache/bioimp. Removed when the process ends (about 25 MB a worker)
 os.environ["BIOIMP_CACHE_DIR"] = tempfile.mkdtemp(prefix="bioimp-test-cache-")
+atexit.register(shutil.rmtree, os.environ["BIOIMP_CACHE_DIR"], ignore_errors=True)
 bioimp.enable_compilation_cache()
 
 DT = 0.0005  # s, the paper's 2000 Hz control rate (Sec. 4)

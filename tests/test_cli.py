@@ -263,3 +263,27 @@ def test_commands_that_compute_nothing_do_not_load_the_simulator(argv):
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout
     assert out.strip().endswith("loaded: []"), out
+
+
+def test_the_suite_removes_its_own_compilation_caches_when_the_process_ends(tmp_path):
+    """`bench.suite` compiles into temporary caches of its own (never the user's); they are
+    removed at exit, so repeated benchmarks do not fill the temporary folder."""
+    import subprocess
+    import sys
+
+    code = (
+        "import glob, os, tempfile\n"
+        "from bioimp import bench\n"
+        "bench.suite(parts=('cpu',), steps=5, c_batch=2)\n"
+        "print(len(glob.glob(os.path.join(tempfile.gettempdir(), 'bioimp-*cache-*'))))\n"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env,
+    ).stdout
+    assert out.strip() == "1", out  # there while the suite runs
+    assert not list(tmp_path.glob("bioimp-*cache-*"))

@@ -10,11 +10,13 @@ Python loop over ``mj_step1`` / law / ``mj_step2``; ``physics`` is the C engine 
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import gzip
 import inspect
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -612,6 +614,13 @@ def profile_rows(
     return rows
 
 
+def _temporary_dir(prefix: str) -> str:
+    """A new temporary folder, removed when the process ends."""
+    path = tempfile.mkdtemp(prefix=prefix)
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
+
+
 def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
     """Time to a first result of two fresh processes on one persistent cache: cold, then warm.
 
@@ -884,9 +893,10 @@ def suite(
     """
     parts = check_names("parts", parts, SUITE_PARTS)
     variants = check_variants(variants, steps)
-    bioimp.enable_compilation_cache(tempfile.mkdtemp(prefix="bioimp-suite-cache-"))
+    # the suite compiles into a cache of its own (never the user's), removed when the process ends
+    bioimp.enable_compilation_cache(_temporary_dir("bioimp-suite-cache-"))
     if "compile" in parts:
-        cache_dir = cache_dir or tempfile.mkdtemp(prefix="bioimp-cache-")
+        cache_dir = cache_dir or _temporary_dir("bioimp-cache-")
     if "profile" in parts:
         profile_dir = profile_dir or tempfile.mkdtemp(prefix="bioimp-profile-")
     model, params = reference()
