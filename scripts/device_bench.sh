@@ -28,6 +28,9 @@
 #                                                  # the chunk size; quickstart cold and warm
 #   BASE=DIR bash scripts/device_bench.sh "$OUT" forward-ab  # forward at 32,768: the bioimp/
 #                                                  # copied to DIR against this tree's, in turns
+#   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
+#                                                  # plants: the bioimp/ copied to DIR against
+#                                                  # this tree's, in turns
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -94,6 +97,16 @@ case "$what" in
     # the fit loop at 4,096 starts x 2,000 steps beside simulate's gradient, in one process
     bench --suite --parts gradient-variants,fit --variants '[{}]' --steps 2000 \
       --json "$out/fit_bench.json" --markdown "$out/fit_bench.md"
+    ;;
+  plant-ab)
+    # the plant part (MJX at 32,768 x 2000, C at 64) of an earlier bioimp/ at $PLANT_BASE
+    # (git archive REV bioimp | tar -x -C DIR) against this tree's, in turns
+    for turn in 1 2; do
+      (cd "$PLANT_BASE" && PYTHONPATH=/tmp/site bench --suite --parts plant --batches 32768 \
+        --batch 64 --steps 2000 --json "$out/plant_base_$turn.json")
+      bench --suite --parts plant --batches 32768 --batch 64 --steps 2000 \
+        --json "$out/plant_head_$turn.json"
+    done
     ;;
   plant)
     # nominal and per-configuration plants: the C backend at 1,024, MJX at 32,768

@@ -292,6 +292,59 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5 * scale)
 
 
+BRANCHED = """
+<mujoco>
+  <worldbody>
+    <body name="a" pos="0 0 1">
+      <joint type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.04" mass="1.5"/>
+      <body name="b" pos="0.3 0 0">
+        <joint type="hinge" axis="1 0 0"/>
+        <geom type="box" size="0.05 0.1 0.02" pos="0.05 0.02 0" mass="0.7"/>
+      </body>
+      <body name="c" pos="0.15 0 0" euler="30 0 45">
+        <joint type="hinge" axis="0 0 1"/>
+        <joint type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0 0.25 0.1" size="0.03" mass="0.9"/>
+      </body>
+    </body>
+    <body name="d" pos="1 0 0.5">
+      <joint type="hinge" axis="1 1 0"/>
+      <geom type="box" size="0.1 0.05 0.03" pos="0 0.1 0" mass="2.0"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("compensation", ["bias", "gravity"])
+def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(compensation):
+    """`_bias_force` sums RNE's tree passes as products; on a model with a branch, a body with
+    two joints and a second tree it equals MJX's own RNE (float64)."""
+    from mujoco import mjx
+
+    from bioimp.sim import mjx_backend
+
+    model = mujoco.MjModel.from_xml_string(BRANCHED)
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model)
+        for _ in range(3):
+            d = mjx.make_data(mx).replace(
+                qpos=jnp.asarray(rng.uniform(-1, 1, model.nq)),
+                qvel=jnp.asarray(rng.uniform(-2, 2, model.nv)),
+            )
+            d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
+            got = mjx_backend._nominal_compensation(mx, d, compensation)
+            want = (
+                d.qfrc_bias
+                if compensation == "bias"
+                else mjx_backend._gravity_torque(mx, d)
+            )
+            assert float(jnp.max(jnp.abs(want))) > 1.0
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-10)
+
+
 @pytest.mark.parametrize(
     "name, message",
     [

@@ -42,22 +42,66 @@ def _gravity_torque(mx, d):
     return mjx.rne(mx, still).qfrc_bias
 
 
-def _nominal_cinert(mx, d):
-    """The nominal model's composite inertias (``cinert``: triu of the rotational inertia about
-    the frame origin, mass times offset, mass; as `mjx.com_pos` computes them) in the frame the
-    plant's step used (centred at the plant's subtree centre of mass of each root), with the
-    nominal centres of mass placed on the plant's body frames."""
-    # the nominal centres of mass on the plant's body frames (a plant may move one, com_offset)
-    xipos = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, mx.body_ipos)
-    offset = xipos - d.subtree_com[jnp.asarray(mx.body_rootid)]
+def _tree_sums(mx):
+    """The kinematic tree's sums as constant 0/1 matrices: ``up[b, i]`` is 1 where dof ``i``
+    moves body ``b`` (its body is ``b`` or an ancestor of it), ``down[i, b]`` is 1 where body
+    ``b`` is in the subtree that dof ``i`` moves. RNE's forward pass (each body's acceleration
+    sums the dofs above it) and its backward pass (each dof's force sums the bodies below it)
+    are then one product each, where MJX's `scan.body_tree` takes one step per tree level."""
+    parent = np.asarray(mx.body_parentid)
+    dof_body = np.asarray(mx.dof_bodyid)
+    nbody = parent.shape[0]
+    above = np.eye(nbody)  # above[b, a]: a is b or an ancestor of b
+    for b in range(1, nbody):
+        above[b] = above[parent[b]]
+        above[b, b] = 1.0
+    up = above[:, dof_body]
+    return up, up.T
 
-    def one(inertia, ximat, off, mass):
-        h = jnp.cross(off, -jnp.eye(3, dtype=off.dtype))
-        rot = (ximat * inertia) @ ximat.T + (h @ h.T) * mass
-        rows, cols = [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]
-        return jnp.concatenate([rot[rows, cols], off * mass, mass[None]])
 
-    return jax.vmap(one)(mx.body_inertia, d.ximat, offset, mx.body_mass)
+def _bias_force(mx, d, velocity: bool):
+    """The nominal model's bias force at the motion dofs, velocities and body poses of ``d``:
+    RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), gravity alone where
+    ``velocity`` is False. Each body's spatial inertia is applied at its centre of mass rather
+    than assembled as MJX's composite inertia ``cinert``: for a motion (w, v) at the frame's
+    origin o, with r the centre of mass less o, the momentum is m v_c (v_c = v + w x r) and
+    its moment about o is R (I * R^T w) + r x m v_c, where R is the inertia frame
+    (``ximat``) and I the principal inertia. RNE's two tree scans are the products of
+    `_tree_sums`. The sums run in another order than MJX's, so results agree to float
+    rounding (tests)."""
+    dtype = d.xpos.dtype
+    up, down = _tree_sums(mx)
+    subtree_mass = jnp.asarray(down @ np.asarray(mx.body_mass), dtype)[:, None]
+    up, down = jnp.asarray(up, dtype), jnp.asarray(down, dtype)
+    gravity = jnp.asarray(mx.opt.gravity, dtype)
+    if mx.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+        gravity = jnp.zeros_like(gravity)
+    mass = jnp.asarray(mx.body_mass, dtype)[:, None]
+    inertia = jnp.asarray(mx.body_inertia, dtype)
+    rot = d.ximat
+    # the nominal centres of mass on the plant's body frames, from the frame's origin
+    com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
+    r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
+
+    def momentum(w, v):  # the spatial inertia times motions (..., nbody, 3): (moment, momentum)
+        lin = mass * (v + jnp.cross(w, r))
+        local = inertia * jnp.einsum("bji,...bj->...bi", rot, w)  # I * R^T w
+        return jnp.einsum("bij,...bj->...bi", rot, local) + jnp.cross(r, lin), lin
+
+    if not velocity:  # each body's weight m (-g) at its centre of mass: the subtree sums need
+        # only the sums of m and m r below each dof
+        moment = jnp.cross(down @ (mass * r), -gravity)
+        return jnp.sum(d.cdof * jnp.concatenate([moment, subtree_mass * -gravity], -1), -1)
+    # the acceleration with zero joint acceleration (gravity as the base's upward
+    # acceleration, the dofs' velocity products), and the velocity: their momenta at once
+    cacc = up @ (d.cdof_dot * d.qvel[:, None])
+    motion = jnp.stack([cacc, d.cvel])
+    motion = motion.at[0, :, 3:].add(-gravity)
+    ang, lin = momentum(motion[..., :3], motion[..., 3:])
+    w, v = d.cvel[:, :3], d.cvel[:, 3:]
+    ang = ang[0] + jnp.cross(w, ang[1]) + jnp.cross(v, lin[1])
+    lin = lin[0] + jnp.cross(w, lin[1])
+    return jnp.sum(d.cdof * (down @ jnp.concatenate([ang, lin], -1)), -1)
 
 
 def _nominal_compensation(mx, d, compensation: str):
@@ -66,15 +110,12 @@ def _nominal_compensation(mx, d, compensation: str):
     masses, inertias and centres of mass. The joints' kinematics are shared (a plant differs
     from the nominal model in its masses, inertias, centres of mass and joints' dynamics, not
     its link geometry, `bioimp.sim._plant`), so the plant's motion dofs and velocities serve as
-    they are: only the composite inertias change, expressed in the plant's frame
-    (`_nominal_cinert`). The bias force does not depend on that frame's
-    origin, and this skips the nominal model's own centre-of-mass and velocity passes."""
+    they are, and so do its body poses, on which the nominal centres of mass are placed
+    (`_bias_force`). This skips the nominal model's own kinematics, centre-of-mass and
+    velocity passes."""
     if compensation == "none":
         return jnp.zeros_like(d.qfrc_bias)
-    nominal = d.tree_replace({"_impl.cinert": _nominal_cinert(mx, d)})
-    if compensation == "gravity":
-        return _gravity_torque(mx, nominal)
-    return mjx.rne(mx, nominal).qfrc_bias
+    return _bias_force(mx, d, velocity=compensation == "bias")
 
 
 def plant_model(plant: Plant, params):
