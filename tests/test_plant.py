@@ -318,7 +318,9 @@ BRANCHED = """
 
 
 @pytest.mark.parametrize("compensation", ["bias", "gravity"])
-def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(compensation):
+def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
+    compensation,
+):
     """`_bias_force` sums RNE's tree passes as products; on a model with a branch, a body with
     two joints and a second tree it equals MJX's own RNE (float64)."""
     from mujoco import mjx

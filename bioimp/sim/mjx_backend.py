@@ -83,15 +83,19 @@ def _bias_force(mx, d, velocity: bool):
     com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
     r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
 
-    def momentum(w, v):  # the spatial inertia times motions (..., nbody, 3): (moment, momentum)
+    # the spatial inertia times motions (..., nbody, 3): (moment about o, momentum)
+    def momentum(w, v):
         lin = mass * (v + jnp.cross(w, r))
         local = inertia * jnp.einsum("bji,...bj->...bi", rot, w)  # I * R^T w
         return jnp.einsum("bij,...bj->...bi", rot, local) + jnp.cross(r, lin), lin
 
-    if not velocity:  # each body's weight m (-g) at its centre of mass: the subtree sums need
-        # only the sums of m and m r below each dof
+    # gravity alone: each body's weight m (-g) at its centre of mass, whose subtree sums need
+    # only the sums of m and m r below each dof
+    if not velocity:
         moment = jnp.cross(down @ (mass * r), -gravity)
-        return jnp.sum(d.cdof * jnp.concatenate([moment, subtree_mass * -gravity], -1), -1)
+        return jnp.sum(
+            d.cdof * jnp.concatenate([moment, subtree_mass * -gravity], -1), -1
+        )
     # the acceleration with zero joint acceleration (gravity as the base's upward
     # acceleration, the dofs' velocity products), and the velocity: their momenta at once
     cacc = up @ (d.cdof_dot * d.qvel[:, None])
