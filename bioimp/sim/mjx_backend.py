@@ -83,11 +83,15 @@ def _bias_force(mx, d, velocity: bool):
     com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
     r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
 
-    # the spatial inertia times motions (..., nbody, 3): (moment about o, momentum)
+    # the spatial inertia times motions (..., nbody, 3): (moment about o, momentum), with
+    # local = I R^T w; the 3x3 products are written out as sums of columns, which XLA fuses
+    # with the rest (an einsum here is a separate dot kernel: 1.4 kB more per
+    # configuration-step by XLA:CPU's count)
     def momentum(w, v):
         lin = mass * (v + jnp.cross(w, r))
-        local = inertia * jnp.einsum("bji,...bj->...bi", rot, w)  # I * R^T w
-        return jnp.einsum("bij,...bj->...bi", rot, local) + jnp.cross(r, lin), lin
+        local = inertia * sum(rot[:, i, :] * w[..., i : i + 1] for i in range(3))
+        moment = sum(rot[:, :, i] * local[..., i : i + 1] for i in range(3))
+        return moment + jnp.cross(r, lin), lin
 
     # gravity alone: each body's weight m (-g) at its centre of mass, whose subtree sums need
     # only the sums of m and m r below each dof
@@ -99,10 +103,10 @@ def _bias_force(mx, d, velocity: bool):
     # the acceleration with zero joint acceleration (gravity as the base's upward
     # acceleration, the dofs' velocity products), and the velocity: their momenta at once
     cacc = up @ (d.cdof_dot * d.qvel[:, None])
-    motion = jnp.stack([cacc, d.cvel])
-    motion = motion.at[0, :, 3:].add(-gravity)
-    ang, lin = momentum(motion[..., :3], motion[..., 3:])
     w, v = d.cvel[:, :3], d.cvel[:, 3:]
+    ang, lin = momentum(
+        jnp.stack([cacc[:, :3], w]), jnp.stack([cacc[:, 3:] - gravity, v])
+    )
     ang = ang[0] + jnp.cross(w, ang[1]) + jnp.cross(v, lin[1])
     lin = lin[0] + jnp.cross(w, lin[1])
     return jnp.sum(d.cdof * (down @ jnp.concatenate([ang, lin], -1)), -1)
