@@ -246,6 +246,14 @@ def test_reproduce_with_a_mismatch_writes_its_figure_and_records_it(tmp_path, ca
     assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
 
 
+def _mjx_gravity(mx, d):
+    """MJX's own gravity torque: its RNE at the pose with zero velocity."""
+    from mujoco import mjx
+
+    still = mjx.com_vel(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
+    return mjx.rne(mx, still).qfrc_bias
+
+
 @pytest.mark.parametrize("compensation", ["bias", "gravity"])
 def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
     compensation,
@@ -283,7 +291,7 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
         if compensation == "bias":
             want = nominal.qfrc_bias
         else:
-            want = mjx_backend._gravity_torque(mx, nominal)
+            want = _mjx_gravity(mx, nominal)
         plant_own = d.qfrc_bias
         scale = float(jnp.max(jnp.abs(want)))
         assert (
@@ -338,11 +346,7 @@ def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
             )
             d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
             got = mjx_backend._nominal_compensation(mx, d, compensation)
-            want = (
-                d.qfrc_bias
-                if compensation == "bias"
-                else mjx_backend._gravity_torque(mx, d)
-            )
+            want = d.qfrc_bias if compensation == "bias" else _mjx_gravity(mx, d)
             assert float(jnp.max(jnp.abs(want))) > 1.0
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-10)
 

@@ -36,12 +36,6 @@ from bioimp.sim._remat import checkpointed_scan
 MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
 
 
-def _gravity_torque(mx, d):
-    """Gravity alone: the bias force at the current pose with zero velocity."""
-    still = mjx.com_vel(mx, d.replace(qvel=jnp.zeros_like(d.qvel)))
-    return mjx.rne(mx, still).qfrc_bias
-
-
 def _tree_sums(mx):
     """The kinematic tree's sums as constant 0/1 matrices: ``up[b, i]`` is 1 where dof ``i``
     moves body ``b`` (its body is ``b`` or an ancestor of it), ``down[i, b]`` is 1 where body
@@ -60,7 +54,9 @@ def _tree_sums(mx):
 
 
 def _bias_force(mx, d, velocity: bool):
-    """The nominal model's bias force at the motion dofs, velocities and body poses of ``d``:
+    """The bias force of model ``mx`` at the motion dofs, velocities and body poses of ``d``
+    (the nominal model's at the plant's state, `_nominal_compensation`, or gravity alone on the
+    nominal plant):
     RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), gravity alone where
     ``velocity`` is False. Each body's spatial inertia is applied at its centre of mass rather
     than assembled as MJX's composite inertia ``cinert``: for a motion (w, v) at the frame's
@@ -366,7 +362,7 @@ def _rollout(plant, opts, gains, reference, force, force_weights, plant_params):
         elif opts.compensation == "bias":
             comp = d.qfrc_bias
         elif opts.compensation == "gravity":
-            comp = _gravity_torque(mx, d)
+            comp = _bias_force(mx, d, velocity=False)
         else:
             comp = jnp.zeros_like(d.qfrc_bias)
         q, q_dot = d.qpos, d.qvel
