@@ -339,14 +339,19 @@ def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
     rng = np.random.default_rng(5)
     with jax.enable_x64(True):
         mx = mjx.put_model(model)
-        for _ in range(3):
-            d = mjx.make_data(mx).replace(
-                qpos=jnp.asarray(rng.uniform(-1, 1, model.nq)),
-                qvel=jnp.asarray(rng.uniform(-2, 2, model.nv)),
-            )
+
+        @jax.jit
+        def both(qpos, qvel):  # the compensation and MJX's own, at one state
+            d = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
             d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
-            got = mjx_backend._nominal_compensation(mx, d, compensation)
             want = d.qfrc_bias if compensation == "bias" else _mjx_gravity(mx, d)
+            return mjx_backend._nominal_compensation(mx, d, compensation), want
+
+        for _ in range(3):
+            got, want = both(
+                jnp.asarray(rng.uniform(-1, 1, model.nq)),
+                jnp.asarray(rng.uniform(-2, 2, model.nv)),
+            )
             assert float(jnp.max(jnp.abs(want))) > 1.0
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-10)
 
