@@ -325,17 +325,22 @@ BRANCHED = """
 """
 
 
-@pytest.mark.parametrize("compensation", ["bias", "gravity"])
+@pytest.mark.parametrize(
+    "compensation, gravity", [("bias", True), ("gravity", True), ("bias", False)]
+)
 def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
-    compensation,
+    compensation, gravity
 ):
     """`_bias_force` sums RNE's tree passes as products; on a model with a branch, a body with
-    two joints and a second tree it equals MJX's own RNE (float64)."""
+    two joints and a second tree it equals MJX's own RNE (float64), also with the model's
+    gravity switched off."""
     from mujoco import mjx
 
     from bioimp.sim import mjx_backend
 
     model = mujoco.MjModel.from_xml_string(BRANCHED)
+    if not gravity:
+        model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
     rng = np.random.default_rng(5)
     with jax.enable_x64(True):
         mx = mjx.put_model(model)
@@ -352,7 +357,7 @@ def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
                 jnp.asarray(rng.uniform(-1, 1, model.nq)),
                 jnp.asarray(rng.uniform(-2, 2, model.nv)),
             )
-            assert float(jnp.max(jnp.abs(want))) > 1.0
+            assert float(jnp.max(jnp.abs(want))) > 1e-3
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-10)
 
 

@@ -54,11 +54,10 @@ def _tree_sums(mx):
 
 
 def _bias_force(mx, d, velocity: bool):
-    """The bias force of model ``mx`` at the motion dofs, velocities and body poses of ``d``
-    (the nominal model's at the plant's state, `_nominal_compensation`, or gravity alone on the
-    nominal plant):
-    RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), gravity alone where
-    ``velocity`` is False. Each body's spatial inertia is applied at its centre of mass rather
+    """The bias force of model ``mx`` at the motion dofs, velocities and body poses of ``d``:
+    RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), or gravity alone where
+    ``velocity`` is False. ``mx`` is the nominal model and ``d`` the plant's state under a
+    plant (`_nominal_compensation`), or both the nominal model's. Each body's spatial inertia is applied at its centre of mass rather
     than assembled as MJX's composite inertia ``cinert``: for a motion (w, v) at the frame's
     origin o, with r the centre of mass less o, the momentum is m v_c (v_c = v + w x r) and
     its moment about o is R (I * R^T w) + r x m v_c, where R is the inertia frame
@@ -75,7 +74,7 @@ def _bias_force(mx, d, velocity: bool):
     mass = jnp.asarray(mx.body_mass, dtype)[:, None]
     inertia = jnp.asarray(mx.body_inertia, dtype)
     rot = d.ximat
-    # the nominal centres of mass on the plant's body frames, from the frame's origin
+    # the model's centres of mass on the body frames of d, from the frame's origin
     com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
     r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
 
