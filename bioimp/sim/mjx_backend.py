@@ -57,26 +57,33 @@ def _bias_force(mx, d, velocity: bool):
     """The bias force of model ``mx`` at the motion dofs, velocities and body poses of ``d``:
     RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), or gravity alone where
     ``velocity`` is False. ``mx`` is the nominal model and ``d`` the plant's state under a
-    plant (`_nominal_compensation`), or both the nominal model's. Each body's spatial inertia is applied at its centre of mass rather
-    than assembled as MJX's composite inertia ``cinert``: for a motion (w, v) at the frame's
-    origin o, with r the centre of mass less o, the momentum is m v_c (v_c = v + w x r) and
-    its moment about o is R (I * R^T w) + r x m v_c, where R is the inertia frame
-    (``ximat``) and I the principal inertia. RNE's two tree scans are the products of
-    `_tree_sums`. The sums run in another order than MJX's, so results agree to float
-    rounding (tests)."""
+    plant (`_nominal_compensation`), or both the nominal model's. Each body's spatial inertia
+    is applied at its centre of mass rather than assembled as MJX's composite inertia
+    ``cinert``: for a motion (w, v) at the frame's origin o, with r the centre of mass less o,
+    the momentum is m v_c (v_c = v + w x r) and its moment about o is R (I * R^T w) + r x m v_c,
+    where R is the inertia frame (``ximat``) and I the principal inertia. RNE's two tree scans
+    are the products of `_tree_sums`. The sums run in another order than MJX's, so results
+    agree to float rounding (tests)."""
     dtype = d.xpos.dtype
     up, down = _tree_sums(mx)
-    subtree_mass = jnp.asarray(down @ np.asarray(mx.body_mass), dtype)[:, None]
-    up, down = jnp.asarray(up, dtype), jnp.asarray(down, dtype)
     gravity = jnp.asarray(mx.opt.gravity, dtype)
     if mx.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
         gravity = jnp.zeros_like(gravity)
     mass = jnp.asarray(mx.body_mass, dtype)[:, None]
-    inertia = jnp.asarray(mx.body_inertia, dtype)
-    rot = d.ximat
     # the model's centres of mass on the body frames of d, from the frame's origin
     com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
     r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
+
+    # gravity alone: each body's weight m (-g) at its centre of mass, whose subtree sums need
+    # only the sums of m and m r below each dof
+    if not velocity:
+        subtree_mass = jnp.asarray(down @ np.asarray(mx.body_mass), dtype)[:, None]
+        moment = jnp.cross(jnp.asarray(down, dtype) @ (mass * r), -gravity)
+        weight = subtree_mass * -gravity
+        return jnp.sum(d.cdof * jnp.concatenate([moment, weight], -1), -1)
+
+    up, down = jnp.asarray(up, dtype), jnp.asarray(down, dtype)
+    inertia, rot = jnp.asarray(mx.body_inertia, dtype), d.ximat
 
     # the spatial inertia times motions (..., nbody, 3): (moment about o, momentum), with
     # local = I R^T w; the 3x3 products are written out as sums of columns, which XLA fuses
@@ -88,13 +95,6 @@ def _bias_force(mx, d, velocity: bool):
         moment = sum(rot[:, :, i] * local[..., i : i + 1] for i in range(3))
         return moment + jnp.cross(r, lin), lin
 
-    # gravity alone: each body's weight m (-g) at its centre of mass, whose subtree sums need
-    # only the sums of m and m r below each dof
-    if not velocity:
-        moment = jnp.cross(down @ (mass * r), -gravity)
-        return jnp.sum(
-            d.cdof * jnp.concatenate([moment, subtree_mass * -gravity], -1), -1
-        )
     # the acceleration with zero joint acceleration (gravity as the base's upward
     # acceleration, the dofs' velocity products), and the velocity: their momenta at once
     cacc = up @ (d.cdof_dot * d.qvel[:, None])
