@@ -195,6 +195,47 @@ def _model_param(name, parts, joint_names, body_names, where) -> Param:
     return Param(name, "model", field, _joint(parts[2], joint_names, where))
 
 
+def _sets_same(a: Param, b: Param) -> bool:
+    """True if ``a`` and ``b`` both set one value (a gain, a joint's gain, a plant parameter),
+    so that only one of them can be simulated. Factors (``<gain>.scale``, ``model.mass_scale``)
+    multiply what is set and goal offsets add, so those compose."""
+    if (a.kind, a.target) != (b.kind, b.target) or a.factor or b.factor:
+        return False
+    if (a.kind, a.target) in (("condition", "goal_offset"), ("model", "mass_scale")):
+        return False
+    return a.joint is None or b.joint is None or a.joint == b.joint
+
+
+def refuse_overlaps(named, fixed=()) -> None:
+    """Raise naming both entries if two of ``named`` set the same value, or one of them sets
+    for every joint a gain that ``fixed`` (the [fixed] table's names) already sets.
+
+    Args:
+      named: ``(where, Param)`` pairs in the order written, e.g. ``("axes.beta", param)``.
+      fixed: gain names of the spec's [fixed] table.
+    """
+    named = list(named)
+    for i, (where, p) in enumerate(named):
+        for other, q in named[:i]:
+            if _sets_same(p, q):
+                joint = p.joint or q.joint
+                what = f"{p.target} of joint {joint}" if joint else p.target
+                hint = (
+                    f" ({p.target}.scale would scale every joint's instead)"
+                    if p.target in JOINT_GAINS
+                    else ""
+                )
+                raise BioimpError(
+                    f"{where}: sets {what}, which {other} sets too; only one value can be "
+                    f"simulated, so drop one{hint}"
+                )
+        if p.kind == "gain" and not p.factor and p.joint is None and p.target in fixed:
+            raise BioimpError(
+                f"{where}: replaces fixed.{p.target} in every configuration, so the fixed "
+                "value would be unused; drop one"
+            )
+
+
 def plant_inputs(params, values: dict, model, xp=np) -> dict:
     """Keyword arguments of `bioimp.sim.plant_params` for a batch of configurations.
 

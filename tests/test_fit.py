@@ -98,6 +98,11 @@ def test_loss_is_the_sweep_score_by_default():
         (("pi = {", '"task.tau" = {'), "parameters.task.tau: only gains are fitted"),
         (("effort = 0.005", "effort = -1"), "loss.effort: must be a number >= 0"),
         (("starts = 2", "starts = 0"), r"starts: must be in \[1,"),
+        (
+            ('"beta.S0" = {', "alpha = {"),
+            "parameters.alpha: sets alpha of joint S0, which parameters.alpha.S0 sets",
+        ),
+        (("[loss]", "[fixed]\npi = 1.0\n[loss]"), "parameters.pi: replaces fixed.pi"),
     ],
 )
 def test_bad_fit_specs_are_refused_by_name(tmp_path, change, message):
@@ -403,6 +408,11 @@ def test_the_robust_aggregates():
             r"robust.pi: only plant parameters \(model.\*\) are sampled",
         ),
         ("plants = 2", "robust: name at least one plant parameter"),
+        (
+            '"model.friction.W2" = { range = [0, 1] }\n'
+            '"model.friction" = { range = [0, 1] }',
+            "robust.model.friction: sets friction of joint W2",
+        ),
         (
             'cvar_alpha = 0\n"model.armature" = { range = [0.01, 0.05] }',
             r"robust.cvar_alpha: must be in \(0, 1\]",

@@ -114,11 +114,37 @@ def _metric_columns(table):
             "score: unknown",
         ),
         ("task = 'pouring'\n[axes]\n", "axes: at least one axis"),
+        (  # one joint's value set twice: the later axis would silently win
+            "task = 'pouring'\n[axes]\n'beta.W2' = { values = [1] }\n"
+            "beta = { values = [0.5, 0.6] }",
+            "axes.beta: sets beta of joint W2, which axes.beta.W2 sets too",
+        ),
+        (
+            "task = 'pouring'\n[axes]\n'model.damping' = { values = [1] }\n"
+            "'model.damping.W2' = { values = [2] }",
+            "axes.model.damping.W2: sets damping of joint W2, which axes.model.damping",
+        ),
+        (
+            "task = 'pouring'\n[fixed]\npi = 2.0\n[axes]\npi = { values = [1] }",
+            "axes.pi: replaces fixed.pi in every configuration",
+        ),
     ],
 )
 def test_bad_specs_name_the_field(tmp_path, body, message):
     with pytest.raises(BioimpError, match=message):
         _spec(tmp_path, body)
+
+
+def test_factors_offsets_and_one_joint_over_fixed_compose(tmp_path):
+    """What composes is accepted: a factor on what is set, goal offsets that add, a plant's
+    mass factors that multiply, and one joint of a gain whose other joints [fixed] sets."""
+    _spec(
+        tmp_path,
+        "task = 'pouring'\n[fixed]\nbeta = 0.5\n[axes]\n'beta.W2' = { values = [1] }\n"
+        "'beta.scale' = { values = [1, 2] }\n'task.goal_offset' = { values = [0.1] }\n"
+        "'task.goal_offset.W2' = { values = [0.1] }\n'model.mass_scale' = { values = [1] }\n"
+        "'model.mass_scale.left_hand' = { values = [2] }",
+    )
 
 
 def test_missing_spec_file():

@@ -130,6 +130,7 @@ def from_table(table: dict, model, seed: int) -> Robust:
         param.check([lo, hi], f"{where}.range")
         ranges[name] = (lo, hi, scale)
         param_list.append(param)
+    params.refuse_overlaps((f"robust.{p.name}", p) for p in param_list)
     if not param_list:
         raise BioimpError(
             'robust: name at least one plant parameter, e.g. "model.mass_scale" = '

@@ -188,9 +188,9 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
             'parameters: at least one is needed, e.g. "alpha.S0" = { bounds = [1, 20] }'
         )
     fit_params = tuple(_parameter(n, t, joint_names) for n, t in table.items())
-    targets = [(p.param.target, p.param.joint, p.param.factor) for p in fit_params]
-    if len(set(targets)) != len(targets):
-        raise BioimpError("parameters: a gain (or one joint of it) is named twice")
+    params.refuse_overlaps(
+        ((f"parameters.{p.name}", p.param) for p in fit_params), fixed
+    )
 
     weights = loss.weights(fields.table(raw, "loss", "tracking = 1.0"))
     optimizer = dict(fields.table(raw, "optimizer", 'name = "adam"'))

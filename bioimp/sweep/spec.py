@@ -251,6 +251,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         )
     body_names = robots.body_names(task.model())
     axes = tuple(parse_axis(n, t, joint_names, body_names) for n, t in axes_raw.items())
+    params.refuse_overlaps(((f"axes.{a.name}", a.param) for a in axes), fixed)
     if design == "grid":
         for a in axes:
             if a.values is None and a.num is None:
