@@ -110,6 +110,56 @@ def test_bad_fit_specs_are_refused_by_name(tmp_path, change, message):
         fit_spec.load(_write(tmp_path, TINY.replace(*change)))
 
 
+def _tiny_sweep(tmp_path, name, body, stop_after=None):
+    """A few configurations of 0.01 s on the C engine (no compile): a sweep to start from."""
+    from bioimp.sweep import execute
+
+    path = _write(tmp_path, f'name = "{name}"\nduration = 0.01\n{body}', f"{name}.toml")
+    out = tmp_path / name
+    execute.run(
+        sweep_spec.load(path),
+        out,
+        backend="mujoco",
+        progress=False,
+        stop_after=stop_after,
+        chunk_size=2,
+    )
+    return out
+
+
+def test_a_fit_starts_from_a_finished_sweep_of_its_task_or_says_why_not(tmp_path):
+    """``init = DIR``: the starts are the sweep's best rows for the parameters it swept (the
+    others random); a sweep not finished, of another task, or sweeping none of the fitted
+    parameters is refused by name before anything runs."""
+    from bioimp.sweep import results
+
+    pouring = 'task = "pouring"\n[axes]\npi = { values = [0.6, 0.9, 1.5, 2.5] }\n'
+    done = _tiny_sweep(tmp_path, "done", pouring)
+    fit = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{done}"')
+    spec = fit_spec.load(_write(tmp_path, fit))
+    assert fit_spec.init_columns(spec) == ["pi"]
+    values = fit_spec.initial_values(spec)
+    best = results.best(results.load(done), spec.starts)["pi"].to_numpy()
+    np.testing.assert_array_equal(values[:, 2], np.clip(best, 0.5, 3.0))
+    assert values[0, 2] != values[1, 2]  # two different rows, not one value repeated
+
+    partial = _tiny_sweep(tmp_path, "partial", pouring, stop_after=1)
+    saw = _tiny_sweep(
+        tmp_path, "saw", 'task = "sawing"\n[axes]\npi = { values = [1.0, 2.0] }\n'
+    )
+    other = _tiny_sweep(
+        tmp_path, "other", 'task = "pouring"\n[axes]\na = { values = [0.04, 0.06] }\n'
+    )
+    for out, message in (
+        (partial, "init: the sweep in .* is 'partial' \\(2 of 4 configurations\\)"),
+        (saw, "init: the sweep in .* ran task 'sawing', not 'pouring'"),
+        (other, "init: the sweep in .* swept a, none of the parameters fitted"),
+    ):
+        text = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{out}"')
+        with pytest.raises(BioimpError, match=message):
+            fit_spec.load(_write(tmp_path, text))
+
+
 def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
     make_optimizer("sgd", {"learning_rate": 0.1, "momentum": 0.9})
     make_optimizer(

@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
-from bioimp.fit.spec import FitSpec, initial_values, optimizer_of
+from bioimp.fit.spec import FitSpec, init_columns, initial_values, optimizer_of
 from bioimp.sweep import store
 
 CHECKPOINT = (
@@ -147,6 +147,13 @@ def run(
     _check_dir(out_dir, overwrite)
     problem = problem_of(spec)
     init = initial_values(spec)
+    if spec.init is not None:
+        seeded = init_columns(spec)
+        rest = [n for n in problem.names if n not in seeded]
+        log(
+            f"starts from the best rows of {spec.init} for {', '.join(seeded)}"
+            + (f"; {', '.join(rest)} drawn at random" if rest else "")
+        )
     optimizer = optimizer_of(spec)
     created = not os.path.exists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -237,6 +244,7 @@ def _run_locked(
         "stopped_early": result.stopped_early,
         "best_start": best,
         "initial_values": dict(zip(problem.names, map(float, init[best]), strict=True)),
+        "initial_values_from_sweep": init_columns(spec),
         "fitted_values": dict(
             zip(problem.names, map(float, result.values[best]), strict=True)
         ),

@@ -192,6 +192,8 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         ((f"parameters.{p.name}", p.param) for p in fit_params), fixed
     )
 
+    if init is not None:
+        _check_init(init, task_name, inputs, fit_params)
     weights = loss.weights(fields.table(raw, "loss", "tracking = 1.0"))
     optimizer = dict(fields.table(raw, "optimizer", 'name = "adam"'))
     optimizer.setdefault("name", "adam")
@@ -264,6 +266,54 @@ def _parameter(name: str, table, joint_names) -> bounds.FitParam:
     if init is not None:
         init = fields.number(init, f"{where}.init")
     return bounds.FitParam(param, lo, hi, scale, init)
+
+
+def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
+    """Refuse a sweep to start from that cannot seed this fit: one not finished, one of another
+    task (or of a task file, demonstration or robot whose content changed since), or one that
+    swept none of the fitted parameters (every start would be random)."""
+    from bioimp.sweep import store
+
+    meta = store.read_manifest(init)
+    if meta is None or "spec" not in meta:
+        raise BioimpError(f"init: {init}/sweep.json is not a sweep manifest")
+    if meta.get("status") != "complete":
+        done, total = meta.get("configs_done"), meta.get("n_configs")
+        raise BioimpError(
+            f"init: the sweep in {init} is {meta.get('status')!r} ({done} of {total} "
+            "configurations); its best rows are not yet its best, so finish it first "
+            f"(bioimp sweep {os.path.join(init, 'spec.toml')} --out {init})"
+        )
+    theirs = {r: f["sha256"] for r, f in meta.get("inputs", {}).items()}
+    ours = {r: f["sha256"] for r, f in inputs.items()}
+    if meta["spec"].get("task") != task_name or theirs != ours:
+        changed = sorted(
+            r for r in set(theirs) | set(ours) if theirs.get(r) != ours.get(r)
+        )
+        why = (
+            f"task {meta['spec'].get('task')!r}, not {task_name!r}"
+            if meta["spec"].get("task") != task_name
+            else f"another {', '.join(changed)} (its content changed since)"
+        )
+        raise BioimpError(
+            f"init: the sweep in {init} ran {why}; its best gains are not this task's"
+        )
+    swept = [a["name"] for a in meta["spec"].get("axes", [])]
+    if not any(p.name in swept for p in fit_params):
+        raise BioimpError(
+            f"init: the sweep in {init} swept {', '.join(swept)}, none of the parameters "
+            f"fitted ({', '.join(p.name for p in fit_params)}), so no start would come from it"
+        )
+
+
+def init_columns(spec: FitSpec) -> list[str]:
+    """The fitted parameters whose starts come from the ``init`` sweep's best rows."""
+    if spec.init is None:
+        return []
+    from bioimp.sweep import store
+
+    swept = {a["name"] for a in store.read_manifest(spec.init)["spec"]["axes"]}
+    return [p.name for p in spec.parameters if p.name in swept]
 
 
 def initial_values(spec: FitSpec) -> np.ndarray:
