@@ -296,9 +296,8 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
             f" ({report['diverged']} diverged, capped)" if report["diverged"] else ""
         )
         print(f"  {metric} {index}{extra}: {shown}")
-    for name in sensitivity.run_module.OWNED:
-        if os.path.exists(os.path.join(out, name)):
-            print(f"wrote {os.path.join(out, name)}")
+    for name in meta["files"]:
+        print(f"wrote {os.path.join(out, name)}")
     return 0
 
 

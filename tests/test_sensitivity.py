@@ -165,6 +165,19 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
     assert cli.main(argv) == 2
     assert "finished study" in capsys.readouterr().err
     assert cli.main(argv + ["--overwrite"]) == 0
+    # a replaced study leaves none of its figures beside the new one's tables, and the run
+    # names only what it wrote
+    capsys.readouterr()
+    assert cli.main(argv + ["--overwrite", "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert not list(out.glob("*.png")) and ".png" not in text
+    assert f"wrote {out / 'indices.parquet'}" in text
+    assert json.loads((out / "sensitivity.json").read_text())["files"] == [
+        "indices.parquet",
+        "indices.csv",
+        "spec.toml",
+        "sensitivity.json",
+    ]
 
 
 def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
@@ -509,3 +522,19 @@ def test_bootstrap_intervals_repeat_for_every_seed_including_zero(method):
     ]
     assert confs[0] == confs[1]
     assert confs[0] != confs[2]
+
+
+@pytest.mark.parametrize("text", [LOCAL, DGSM_ISHIGAMI])
+@pytest.mark.parametrize("where", ["argument", "spec"])
+def test_the_gradient_methods_refuse_the_c_backend_before_anything_runs(
+    tmp_path, text, where
+):
+    """Elasticities and DGSM need MJX's autodiff: the C backend, asked for by argument or in
+    the spec, is refused rather than silently replaced, and nothing is written."""
+    out = tmp_path / "out"
+    with pytest.raises(BioimpError, match="backend: .* come from autodiff through MJX"):
+        if where == "spec":
+            text = text.replace('method = "', 'backend = "mujoco"\nmethod = "')
+        spec = sens_spec.load(_write(tmp_path, text))
+        sensitivity.run(spec, out, backend="mujoco", progress=False)
+    assert not out.exists()

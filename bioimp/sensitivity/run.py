@@ -73,6 +73,16 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
         )
 
 
+def _remove_own_files(out_dir: str) -> None:
+    """Delete the files of the study that `_check_dir` let this run replace (with --overwrite)
+    or of one that never finished, so that no figure or table of it stays beside the new
+    study's (OUT/samples is the sweep's, which checks and replaces it itself)."""
+    for name in OWNED:
+        path = os.path.join(out_dir, name)
+        if os.path.isfile(path):
+            os.unlink(path)
+
+
 def prepared(values: np.ndarray, max_diverged: float):
     """``(values with non-finite ones capped, count, refused reason or None)`` (module doc)."""
     bad = ~np.isfinite(values)
@@ -215,17 +225,19 @@ def run(
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     _check_dir(out_dir, overwrite)
+    if spec.method in ("local", "dgsm") and backend not in (None, "mjx"):
+        what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
+        raise BioimpError(
+            f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
+            'them (use "mjx" or leave it out)'
+        )
+    _remove_own_files(out_dir)
     t0 = time.perf_counter()
     if spec.method == "local":
         return _run_local(spec, out_dir, plots, t0)
     if spec.method == "dgsm":
         from bioimp.sensitivity import dgsm
 
-        if backend not in (None, "mjx"):
-            raise BioimpError(
-                f"backend: DGSM's derivatives come from autodiff through MJX; {backend!r} "
-                "cannot give them (use mjx or leave it out)"
-            )
         backend = "mjx"
         evaluator = evaluator or dgsm.evaluator(spec)
     manifest = execute.run(
@@ -304,12 +316,15 @@ def _write(spec, out_dir, rows, meta, plots) -> dict:
     text = io.BytesIO()
     pacsv.write_csv(indices, text)
     provenance.write_bytes(os.path.join(out_dir, "indices.csv"), text.getvalue())
+    written = ["indices.parquet", "indices.csv"]
     if spec.text:
         provenance.write_text(os.path.join(out_dir, "spec.toml"), spec.text)
+        written.append("spec.toml")
     if plots and rows:
         from bioimp.sensitivity import plots as drawing
 
-        drawing.draw(spec, indices, out_dir)
+        written += [os.path.basename(p) for p in drawing.draw(spec, indices, out_dir)]
+    meta["files"] = [*written, "sensitivity.json"]
     provenance.write_json(os.path.join(out_dir, "sensitivity.json"), meta)
     meta["indices"] = indices
     return meta

@@ -168,11 +168,12 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         from bioimp.sensitivity import dgsm
 
         dgsm.check_params(sweep.axes)
-        if sweep.backend not in (None, "mjx"):
-            raise BioimpError(
-                f"backend: DGSM's derivatives come from autodiff through MJX; {sweep.backend!r} "
-                'cannot give them (use "mjx" or leave it out)'
-            )
+    if method in ("dgsm", "local") and sweep.backend not in (None, "mjx"):
+        what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[method]
+        raise BioimpError(
+            f"backend: {what} come from autodiff through MJX; {sweep.backend!r} cannot "
+            'give them (use "mjx" or leave it out)'
+        )
     names = [a.name for a in sweep.axes]
     if method == "local":  # no samples: one forward-mode run at the nominal point
         return SensitivitySpec(
