@@ -134,6 +134,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from bioimp import reproduce, tasks
 
     _check_out_dir(args.out)
+    reproduce.check_out_dir(args.out, args.overwrite)
     mismatch = (
         None if args.mismatch is None else reproduce.parse_mismatch(args.mismatch)
     )
@@ -148,7 +149,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             + ", ".join(f"{k} = {v:g}" for k, v in mismatch.items())
         )
     rep = reproduce.run(task, backend=args.backend, mismatch=mismatch)
-    paths = reproduce.write(rep, args.out)
+    paths = reproduce.write(rep, args.out, args.overwrite)
     m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}
     if rep.dmp_fit_rmse is not None:
         print(f"DMP fit to the demonstration: RMSE {rep.dmp_fit_rmse:.2e} rad")
@@ -471,6 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("mjx", "mujoco"),
         default=None,
         help="physics backend (default: mjx with a GPU, else mujoco)",
+    )
+    rep.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier reproduction's files in --out",
     )
     rep.add_argument(
         "--mismatch",

@@ -29,6 +29,7 @@ from bioimp.tasks import Task
 
 MAX_TRACE_ROWS = 5000
 OUTPUT_FILES = ("figure.png", "profile.csv", "metrics.json")
+SCRATCH = ".reproduce-"  # the prefix of `write`'s temporary directory inside the output
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -167,11 +168,34 @@ def summary(rep: Reproduction) -> dict:
     }
 
 
-def write(rep: Reproduction, out_dir) -> list[str]:
-    """Write `OUTPUT_FILES` into ``out_dir`` (created if needed); returns their paths."""
+def check_out_dir(out_dir, overwrite: bool = False) -> None:
+    """Refuse ``out_dir`` if it holds anything `write` does not write, or an earlier
+    reproduction while ``overwrite`` is False; called before the closed loop runs, and again by
+    `write`."""
     out_dir = os.fspath(out_dir)
+    if not os.path.isdir(out_dir):
+        return
+    entries = sorted(e for e in os.listdir(out_dir) if not e.startswith(SCRATCH))
+    foreign = [e for e in entries if e not in OUTPUT_FILES]
+    if foreign:
+        raise BioimpError(
+            f"out: {out_dir} holds {', '.join(foreign)}, which reproduce does not write; "
+            "use another --out"
+        )
+    if entries and not overwrite:
+        raise BioimpError(
+            f"out: {out_dir} holds an earlier reproduction ({', '.join(entries)}); give "
+            "--overwrite to replace it"
+        )
+
+
+def write(rep: Reproduction, out_dir, overwrite: bool = False) -> list[str]:
+    """Write `OUTPUT_FILES` into ``out_dir`` (created if needed; refused as
+    `check_out_dir` refuses); returns their paths."""
+    out_dir = os.fspath(out_dir)
+    check_out_dir(out_dir, overwrite)
     os.makedirs(out_dir, exist_ok=True)
-    scratch = tempfile.mkdtemp(prefix=".reproduce-", dir=out_dir)
+    scratch = tempfile.mkdtemp(prefix=SCRATCH, dir=out_dir)
     try:
         fig = figures.reproduction(rep)
         fig.savefig(os.path.join(scratch, "figure.png"), dpi=110)

@@ -121,7 +121,7 @@ print(
     f"effort {float(m['effort']):.3f} (N m)^2, saturation {float(m['saturation']):.3f}, "
     f"diverged {bool(m['diverged'])}"
 )
-paths = reproduce.write(rep, OUT / "pouring")
+paths = reproduce.write(rep, OUT / "pouring", overwrite=True)  # a rerun replaces it
 print("wrote", *paths, sep="\n  ")
 
 # %% [markdown]

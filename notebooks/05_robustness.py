@@ -69,9 +69,8 @@ print(
 MISMATCH = {"mass_scale": 1.2, "payload_mass": 0.5}
 nominal = reproduce.run(task, backend=BACKEND)
 wrong = reproduce.run(task, backend=BACKEND, mismatch=MISMATCH)
-reproduce.write(
-    wrong, OUT / "pouring_mismatch"
-)  # figure.png, profile.csv, metrics.json
+# figure.png, profile.csv, metrics.json; a rerun of the notebook replaces them
+reproduce.write(wrong, OUT / "pouring_mismatch", overwrite=True)
 
 for label, rep in (("nominal plant", nominal), ("mismatched plant", wrong)):
     m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}

@@ -70,6 +70,21 @@ def test_reproduce_a_task_file_from_the_command_line(tmp_path, capsys):
     ]
     meta = json.loads((out / "metrics.json").read_text())
     assert meta["task"]["payload"]["mass"] == 1.0 and meta["task"]["n_steps"] == 500
+    # an earlier reproduction is replaced only when asked, and a directory holding anything
+    # else is refused, each before the closed loop runs
+    argv = ["reproduce", str(task), "--out", str(out), "--backend", "mujoco"]
+    before = (out / "metrics.json").read_bytes()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds an earlier reproduction" in err and "--overwrite" in err
+    assert (out / "metrics.json").read_bytes() == before
+    assert cli.main(argv + ["--overwrite"]) == 0
+    assert "closed loop on mujoco" in capsys.readouterr().out
+    (out / "notes.txt").write_text("mine")
+    assert cli.main(argv + ["--overwrite"]) == 2
+    captured = capsys.readouterr()
+    assert "holds notes.txt, which reproduce does not write" in captured.err
+    assert "closed loop" not in captured.out + captured.err
 
 
 def test_reproduce_unknown_task_fails_cleanly(tmp_path, capsys):
