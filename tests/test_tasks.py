@@ -224,7 +224,27 @@ base = "sawing"
         (
             "[demonstration]\nfile = 'demo.csv'\nrate = -1",
             {},
-            "rate: must be a positive",
+            "demonstration.rate: must be a finite number > 0",
+        ),
+        (
+            "control_rate = 0\n[demonstration]\nfile = 'demo.csv'\nrate = 100",
+            {},
+            "task.control_rate: must be a finite number > 0, got 0",
+        ),
+        (
+            "duration = nan\n[reference]\nposture = [0,0,0,0,0,0,0]",
+            {},
+            "task.duration: must be a finite number > 0, got nan",
+        ),
+        (
+            "duration = 1e-5\n[reference]\nposture = [0,0,0,0,0,0,0]",
+            {},
+            "task.duration: 1e-05 s is shorter than one control step",
+        ),
+        (
+            "duration = 1\n[reference]\nposture = ['a',0,0,0,0,0,0]",
+            {},
+            "reference.posture: must be a list of 7 angles",
         ),
         ("[demonstration]\nfile = 'demo.csv'", {}, "demonstration.rate: required"),
         ("duration = 1\n", {}, "exactly one of"),

@@ -26,6 +26,7 @@ Paths are relative to the task file. Every error names the field it is about.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -67,7 +68,8 @@ def _unknown(where: str, keys, allowed) -> None:
         )
 
 
-def _number(table: dict, key: str, where: str, default=None):
+def _number(table: dict, key: str, where: str, default=None, positive=False):
+    """A finite number (``positive``: > 0) of ``table``, else ``default``, else an error."""
     if key not in table:
         if default is None:
             raise BioimpError(f"{where}.{key}: required")
@@ -75,6 +77,9 @@ def _number(table: dict, key: str, where: str, default=None):
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise BioimpError(f"{where}.{key}: must be a number, got {value!r}")
+    if not math.isfinite(value) or (positive and not value > 0):
+        rule = "a finite number > 0" if positive else "finite"
+        raise BioimpError(f"{where}.{key}: must be {rule}, got {value!r}")
     return float(value)
 
 
@@ -101,7 +106,7 @@ def load(path) -> Task:
         robot = _path(base, robot, "robot")
     model = robots.load(robot)
     names = robots.joint_names(model)
-    rate = _number(spec, "control_rate", "task", DEFAULT_RATE_HZ)
+    rate = _number(spec, "control_rate", "task", DEFAULT_RATE_HZ, positive=True)
 
     inputs = [("task file", os.path.abspath(path))]
     demo = posture = None
@@ -121,10 +126,24 @@ def load(path) -> Task:
             (model.nu,),
             names,
         )
-        demo = resample(values, _number(d, "rate", "demonstration"), rate, smooth=True)
+        demo = resample(
+            values,
+            _number(d, "rate", "demonstration", positive=True),
+            rate,
+            smooth=True,
+        )
         default_duration = (len(demo) - 1) / rate
     else:
-        posture = np.asarray(spec["reference"].get("posture", []), float)
+        posture = spec["reference"].get("posture", [])
+        if not isinstance(posture, list) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in posture
+        ):
+            raise BioimpError(
+                f"reference.posture: must be a list of {model.nu} angles (rad), got "
+                f"{posture!r}"
+            )
+        posture = np.asarray(posture, float)
         if posture.shape != (model.nu,):
             raise BioimpError(
                 f"reference.posture: needs {model.nu} angles ({', '.join(names)}), "
@@ -133,8 +152,12 @@ def load(path) -> Task:
         default_duration = None
     if "duration" not in spec and default_duration is None:
         raise BioimpError("task.duration: required with a fixed posture")
-    duration = _number(spec, "duration", "task", default_duration)
+    duration = _number(spec, "duration", "task", default_duration, positive=True)
     n_steps = round(duration * rate)
+    if n_steps < 1:
+        raise BioimpError(
+            f"task.duration: {duration:g} s is shorter than one control step at {rate:g} Hz"
+        )
 
     force = None
     if "force" in spec:
@@ -144,7 +167,9 @@ def load(path) -> Task:
         force_file = _path(base, f["file"], "force.file")
         inputs.append(("force", os.path.abspath(force_file)))
         values, _ = read_table(force_file, "force.file", (3, 6))
-        values = resample(values, _number(f, "rate", "force"), rate, smooth=False)
+        values = resample(
+            values, _number(f, "rate", "force", positive=True), rate, smooth=False
+        )
         if len(values) < n_steps:
             raise BioimpError(
                 f"force.file: covers {(len(values) - 1) / rate:.3f} s, shorter than the "
