@@ -355,6 +355,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _out_path(text: str) -> str:
+    """An output path: not empty (an empty one would fall back to the default silently)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must be a path, got an empty string")
+    return text
+
+
+def _file_path(text: str) -> str:
+    """A file to write at the end of a long run: its directory must exist now."""
+    text = _out_path(text)
+    folder = os.path.dirname(os.path.abspath(text))
+    if not os.path.isdir(folder):
+        raise argparse.ArgumentTypeError(f"{folder} is not an existing directory")
+    if os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is a directory, not a file")
+    return text
+
+
 class _Parser(argparse.ArgumentParser):
     """Bad arguments end as every bad input does: one ``error: ...`` line, exit status 2."""
 
@@ -407,7 +425,10 @@ def build_parser() -> argparse.ArgumentParser:
         "controller), rollout (mujoco.rollout alone: the ceiling of mujoco)",
     )
     bench.add_argument(
-        "--json", default=None, help="also write the results to this JSON file"
+        "--json",
+        type=_file_path,
+        default=None,
+        help="also write the results to this JSON file",
     )
     bench.add_argument(
         "--suite",
@@ -465,7 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
         "task", help="built-in task (pouring, handover, sawing) or a task file"
     )
     rep.add_argument(
-        "--out", required=True, help="output directory (created if needed)"
+        "--out",
+        type=_out_path,
+        required=True,
+        help="output directory (created if needed)",
     )
     rep.add_argument(
         "--backend",
@@ -493,7 +517,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sw.add_argument("spec", help="sweep spec, e.g. sweeps/quickstart.toml")
     sw.add_argument(
-        "--out", default=None, help="output directory (default: runs/<name>)"
+        "--out",
+        type=_out_path,
+        default=None,
+        help="output directory (default: runs/<name>)",
     )
     sw.add_argument(
         "--backend",
@@ -538,7 +565,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ft.add_argument("spec", help="fit spec, e.g. sweeps/fit_pouring.toml")
     ft.add_argument(
-        "--out", default=None, help="output directory (default: runs/<name>)"
+        "--out",
+        type=_out_path,
+        default=None,
+        help="output directory (default: runs/<name>)",
     )
     ft.add_argument(
         "--overwrite", action="store_true", help="replace an earlier fit in --out"
@@ -552,7 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     se.add_argument("spec", help="sensitivity spec, e.g. studies/pouring_morris.toml")
     se.add_argument(
-        "--out", default=None, help="output directory (default: runs/<name>)"
+        "--out",
+        type=_out_path,
+        default=None,
+        help="output directory (default: runs/<name>)",
     )
     se.add_argument(
         "--backend",

@@ -399,6 +399,17 @@ def test_a_design_value_error_leaves_an_existing_directory_untouched(
     assert _tree(finished) == before
 
 
+def test_a_bench_json_path_in_no_directory_is_refused_before_the_benchmark(
+    tmp_path, capsys
+):
+    target = tmp_path / "missing" / "rows.json"
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", "--backends", "mujoco", "--json", str(target)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "is not an existing directory" in err
+    assert "--json" in err and not target.parent.exists()
+
+
 def test_non_utf8_spec_and_a_directory_as_spec(tmp_path, capsys):
     path = tmp_path / "latin1.toml"
     path.write_bytes("task = 'handover' # caf\xe9\n".encode("latin-1"))
@@ -415,6 +426,7 @@ def test_non_utf8_spec_and_a_directory_as_spec(tmp_path, capsys):
         (["--chunk-size", "0"], "--chunk-size: must be a positive integer"),
         (["--chunk-size", "-1"], "--chunk-size: must be a positive integer"),
         (["--top", "-1"], "--top: must be a positive integer"),
+        (["--out", " "], "--out: must be a path, got an empty string"),
     ],
 )
 def test_bad_flags_are_named(tiny, tmp_path, flags, message, capsys):
