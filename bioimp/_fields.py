@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+import sys
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from bioimp import adaptation, params, provenance
 from bioimp.errors import BioimpError
 
 MAX_SEED = 2**63 - 1
+MAX_STEPS = 10**8  # control steps of one run: 14 hours at 2000 Hz
 # A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 
@@ -112,10 +114,22 @@ def digests(task) -> dict:
     return out
 
 
+def mjx_precision() -> str | None:
+    """``"float64"`` where JAX runs in double precision (``JAX_ENABLE_X64``), and so do MJX's
+    programs; None for MJX's default, float32. Read without importing JAX."""
+    jax = sys.modules.get("jax")
+    if jax is not None:
+        on = bool(jax.config.jax_enable_x64)
+    else:
+        on = os.environ.get("JAX_ENABLE_X64", "").lower() in ("1", "true", "yes")
+    return "float64" if on else None
+
+
 def identity(resolved: dict, inputs: dict, **extra) -> dict:
     """What makes two runs' results exchangeable: the resolved spec (a task file by its
     content, not its path), the digest of every file the task reads, bioimp's version (a new
-    release may compute other numbers) and ``extra`` (e.g. the backend)."""
+    release may compute other numbers) and ``extra`` (e.g. the backend, and the precision of
+    an MJX run in float64); an ``extra`` of None is left out."""
     from bioimp import __version__
 
     resolved = dict(resolved)
@@ -124,7 +138,7 @@ def identity(resolved: dict, inputs: dict, **extra) -> dict:
     return {
         **resolved,
         "inputs": {role: f["sha256"] for role, f in sorted(inputs.items())},
-        **extra,
+        **{k: v for k, v in extra.items() if v is not None},
         "bioimp": __version__,
     }
 
@@ -155,6 +169,11 @@ def duration(raw: dict, task) -> float | None:
         raise BioimpError(
             f"duration: {value:g} s is shorter than one control step "
             f"({task.dt:g} s at {task.control_rate:g} Hz)"
+        )
+    if round(value * task.control_rate) > MAX_STEPS:
+        raise BioimpError(
+            f"duration: {value:g} s is {round(value * task.control_rate):,} control steps at "
+            f"{task.control_rate:g} Hz, more than the {MAX_STEPS:,} one run may take"
         )
     return value
 

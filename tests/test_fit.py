@@ -96,13 +96,25 @@ def test_loss_is_the_sweep_score_by_default():
             "init: .* is not a sweep",
         ),
         (("pi = {", '"task.tau" = {'), "parameters.task.tau: only gains are fitted"),
-        (("effort = 0.005", "effort = -1"), "loss.effort: must be a number >= 0"),
+        (
+            ("effort = 0.005", "effort = -1"),
+            "loss.effort: must be a finite number >= 0",
+        ),
         (("starts = 2", "starts = 0"), r"starts: must be in \[1,"),
         (
             ('"beta.S0" = {', "alpha = {"),
             "parameters.alpha: sets alpha of joint S0, which parameters.alpha.S0 sets",
         ),
         (("[loss]", "[fixed]\npi = 1.0\n[loss]"), "parameters.pi: replaces fixed.pi"),
+        (
+            ("learning_rate = 0.2", 'learning_rate = "0.2"'),
+            "optimizer.learning_rate: must be a number",
+        ),
+        (
+            ("learning_rate = 0.2", "learning_rate = -0.2"),
+            "optimizer.learning_rate: must be > 0",
+        ),
+        (("effort = 0.005", "effort = inf"), "loss.effort: must be a finite number"),
     ],
 )
 def test_bad_fit_specs_are_refused_by_name(tmp_path, change, message):

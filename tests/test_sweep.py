@@ -114,6 +114,23 @@ def _metric_columns(table):
             "score: unknown",
         ),
         ("task = 'pouring'\n[axes]\n", "axes: at least one axis"),
+        (
+            "task = 'pouring'\nduration = 1e9\n[axes]\npi = { values = [1] }",
+            "duration: 1e.09 s is 2,000,000,000,000 control steps at 2000 Hz, more than",
+        ),
+        (
+            "task = 'pouring'\nduration = 1.0\n[axes]\n'task.tau' = { values = [1, 1e6] }",
+            "axes.task.tau: a tau of 1e.06 s makes every run 2,000,000,000 control steps",
+        ),
+        (
+            "task = 'pouring'\n[axes]\npi = { values = [1, 2], num = 3 }",
+            "axes.pi.num: a values axis takes its points from the list",
+        ),
+        (
+            "task = 'pouring'\ndesign = 'sobol'\nsamples = 8\n[axes]\n"
+            "pi = { range = [1, 2], num = 3 }",
+            "axes.pi.num: a sobol design draws its own 8 points",
+        ),
         (  # one joint's value set twice: the later axis would silently win
             "task = 'pouring'\n[axes]\n'beta.W2' = { values = [1] }\n"
             "beta = { values = [0.5, 0.6] }",
@@ -230,6 +247,27 @@ def test_padding_keeps_chunk_shapes_equal(tmp_path):
 
 
 # --- runs ---------------------------------------------------------------------------------------
+
+
+def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identity(
+    tmp_path,
+):
+    """With JAX in double precision MJX's model is float64, so the sweep's inputs are too (they
+    were float32, and the loop refused the mix); its results are not exchangeable with a float32
+    run's, so the precision is part of the identity and a float32 resume is refused."""
+    import jax
+
+    s = _spec(
+        tmp_path,
+        "task = 'pouring'\nduration = 0.002\n[axes]\npi = { values = [1, 1.2] }",
+    )
+    out = tmp_path / "out"
+    with jax.enable_x64(True):
+        meta = execute.run(s, out, backend="mjx", progress=False)
+    assert meta["status"] == "complete" and meta["identity"]["precision"] == "float64"
+    assert np.all(np.isfinite(results.load(out)["rmse"].to_numpy()))
+    with pytest.raises(BioimpError, match="the spec differs in precision"):
+        execute.run(s, out, backend="mjx", progress=False)
 
 
 def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):

@@ -11,6 +11,8 @@ reported loss (and so early stopping and the choice of the best start), not the 
 
 from __future__ import annotations
 
+import math
+
 from bioimp.errors import BioimpError
 
 TERMS = ("tracking", "effort", "max_error", "stiffness", "saturation")
@@ -26,8 +28,12 @@ def weights(given: dict | None) -> dict:
             f"loss: unknown term(s) {', '.join(extra)}; allowed: {', '.join(TERMS)}"
         )
     for name, w in out.items():
-        if isinstance(w, bool) or not isinstance(w, int | float) or not w >= 0:
-            raise BioimpError(f"loss.{name}: must be a number >= 0, got {w!r}")
+        if (
+            isinstance(w, bool)
+            or not isinstance(w, int | float)
+            or not 0 <= w < math.inf
+        ):
+            raise BioimpError(f"loss.{name}: must be a finite number >= 0, got {w!r}")
     if not any(out.values()):
         raise BioimpError("loss: the weights are all zero; set tracking = 1.0 at least")
     return {k: float(v) for k, v in out.items()}

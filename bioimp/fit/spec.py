@@ -199,6 +199,15 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     optimizer.setdefault("name", "adam")
     if "learning_rate" not in optimizer and "schedule" not in optimizer:
         optimizer["learning_rate"] = 0.1
+    if (
+        "learning_rate" in optimizer
+    ):  # a string or a negative rate passes optax's constructor
+        rate = fields.number(optimizer["learning_rate"], "optimizer.learning_rate")
+        if not rate > 0:
+            raise BioimpError(
+                f"optimizer.learning_rate: must be > 0 (a negative one ascends), got {rate:g}"
+            )
+        optimizer["learning_rate"] = rate
     for key in ("clip",):
         if key in optimizer:
             optimizer[key] = fields.number(optimizer[key], f"optimizer.{key}")

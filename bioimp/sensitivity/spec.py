@@ -145,6 +145,10 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
                 raise BioimpError(
                     f"axes.{name}: a sensitivity parameter needs range = [lo, hi]"
                 )
+            if isinstance(table, dict) and "num" in table:
+                raise BioimpError(
+                    f"axes.{name}.num: the method chooses the points in the range; drop num"
+                )
     d = len(axes_raw) if isinstance(axes_raw, dict) else 0
     n = (
         1

@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from bioimp import adaptation, params, robots, sim, tasks
-from bioimp._fields import digests
+from bioimp._fields import digests, mjx_precision
 from bioimp.errors import BioimpError
 from bioimp.sweep import design
 from bioimp.sweep.spec import SweepSpec
@@ -271,8 +271,12 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
         rows = np.concatenate([ids, np.full(plan.chunk_size - len(ids), ids[-1])])
     c, n = len(rows), len(plan.joint_names)
     fields = gain_fields(plan, rows)
+    # MJX runs in JAX's default float (float32, or float64 under JAX_ENABLE_X64), C in float64
+    dtype = np.float64
+    if plan.backend == "mjx" and mjx_precision() is None:
+        dtype = np.float32
     if plan.backend == "mjx":
-        gains = adaptation.make(n, **fields, batch_shape=(c,), dtype=np.float32)
+        gains = adaptation.make(n, **fields, batch_shape=(c,), dtype=dtype)
     else:
         gains = adaptation.make(n, **fields, batch_shape=(c,), xp=np)
 
@@ -286,6 +290,5 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
         plan.model,
     )
     if kwargs:
-        dtype = np.float32 if plan.backend == "mjx" else np.float64
         plant = sim.plant_params(plan.model, (c,), **kwargs, dtype=dtype)
     return ids, gains, goal, tau, weights, plant

@@ -151,7 +151,10 @@ class SweepSpec:
         part of it: rows are keyed by config id."""
         resolved = self.to_json()
         del resolved["chunk_size"]  # how the work is cut, not what it computes
-        return fields.identity(resolved, self.inputs, backend=backend)
+        precision = fields.mjx_precision() if backend == "mjx" else None
+        return fields.identity(
+            resolved, self.inputs, backend=backend, precision=precision
+        )
 
     def hash(self, backend: str) -> str:
         """SHA-256 of `identity`, 16 hex digits."""
@@ -177,6 +180,10 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
             f"{where}: give exactly one of values = [...] or range = [lo, hi]"
         )
     if "values" in table:
+        if "num" in table:
+            raise BioimpError(
+                f"{where}.num: a values axis takes its points from the list; drop num"
+            )
         if not isinstance(table["values"], list) or not table["values"]:
             raise BioimpError(f"{where}.values: must be a non-empty list of numbers")
         values = tuple(fields.number(v, f"{where}.values") for v in table["values"])
@@ -252,12 +259,16 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     body_names = robots.body_names(task.model())
     axes = tuple(parse_axis(n, t, joint_names, body_names) for n, t in axes_raw.items())
     params.refuse_overlaps(((f"axes.{a.name}", a.param) for a in axes), fixed)
-    if design == "grid":
-        for a in axes:
-            if a.values is None and a.num is None:
-                raise BioimpError(
-                    f"axes.{a.name}: a grid axis needs values = [...] or range with num = N"
-                )
+    for a in axes:
+        if design == "grid" and a.values is None and a.num is None:
+            raise BioimpError(
+                f"axes.{a.name}: a grid axis needs values = [...] or range with num = N"
+            )
+        if design != "grid" and a.num is not None:
+            raise BioimpError(
+                f"axes.{a.name}.num: a {design} design draws its own {samples} points "
+                "(samples); num applies to grid axes only, so drop it"
+            )
     has_dmp = task.demonstration is not None
     for a in axes:
         if a.kind == "condition" and a.target in ("goal_offset", "tau") and not has_dmp:
@@ -270,6 +281,16 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
                 f"axes.{a.name}: task {task.name!r} has no external force"
             )
 
+    for a in axes:  # a slower movement lengthens every configuration's run (see above)
+        if a.kind == "condition" and a.target == "tau":
+            stretch = max(1.0, max(a.values or a.range) / task.dmp.tau)
+            steps = round((duration or task.duration) * task.control_rate * stretch)
+            if steps > fields.MAX_STEPS:
+                raise BioimpError(
+                    f"axes.{a.name}: a tau of {max(a.values or a.range):g} s makes every run "
+                    f"{steps:,} control steps, more than the {fields.MAX_STEPS:,} one run "
+                    "may take"
+                )
     score = {
         "tracking": 1.0,
         "effort": 0.0,
