@@ -221,3 +221,28 @@ def run_name(raw: dict, source: str, default: str) -> str:
             "separators, not starting with a dot): it names the output directory runs/<name>"
         )
     return name
+
+
+def spec_copy(text: str, task: str) -> str | None:
+    """The text of a run's OUT/spec.toml: the spec as given (``text``), its task line made
+    absolute where the task (``task``, resolved) is a file named relative to the spec, so the
+    copy runs the same task from wherever it lies; None without a text."""
+    import tomllib
+
+    if not text:
+        return None
+    raw = tomllib.loads(text)
+    if raw.get("task") == task:
+        return text
+    line = re.compile(
+        r"^(\s*(?:task|\"task\"|'task')\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M
+    )
+    quoted = '"' + task.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    copy, n = line.subn(lambda m: m.group(1) + quoted + m.group(3), text, count=1)
+    try:
+        ok = n == 1 and tomllib.loads(copy) == {**raw, "task": task}
+    except tomllib.TOMLDecodeError:
+        ok = False
+    if ok:
+        return copy
+    return f"# task resolved to {quoted}\n" + text

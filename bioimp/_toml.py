@@ -13,7 +13,8 @@ def read_text(path, field: str, what: str) -> str:
     path came in) and call the file ``what`` ("task file", "sweep spec")."""
     path = os.fspath(path)
     if os.path.isdir(path):
-        raise BioimpError(f"{field}: {path!r} is a directory, not a {what} file")
+        noun = what if what.endswith("file") else f"{what} file"
+        raise BioimpError(f"{field}: {path!r} is a directory, not a {noun}")
     if not os.path.isfile(path):
         raise BioimpError(f"{field}: no such {what} {path!r}")
     try:

@@ -563,7 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
         "fit",
         help="fit gains by gradient descent through the closed loop (a fit spec, TOML)",
     )
-    ft.add_argument("spec", help="fit spec, e.g. sweeps/fit_pouring.toml")
+    ft.add_argument("spec", help="fit spec, e.g. fits/pouring.toml")
     ft.add_argument(
         "--out",
         type=_out_path,
@@ -578,7 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
     ft.set_defaults(func=_cmd_fit)
     se = sub.add_parser(
         "sensitivity",
-        help="global sensitivity of the metrics to gains, conditions and plant (Morris, Sobol)",
+        help="sensitivity of the metrics to gains, conditions and plant (Morris, Sobol, "
+        "DGSM, local elasticities)",
     )
     se.add_argument("spec", help="sensitivity spec, e.g. studies/pouring_morris.toml")
     se.add_argument(

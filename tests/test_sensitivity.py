@@ -1,6 +1,7 @@
 """Sensitivity studies (`bioimp.sensitivity`, `bioimp sensitivity`): SALib through the sweep path."""
 
 import json
+import tomllib
 
 import numpy as np
 import pyarrow as pa
@@ -538,3 +539,27 @@ def test_the_gradient_methods_refuse_the_c_backend_before_anything_runs(
         spec = sens_spec.load(_write(tmp_path, text))
         sensitivity.run(spec, out, backend="mujoco", progress=False)
     assert not out.exists()
+
+
+def test_the_spec_copy_names_a_relative_task_file_absolutely(tmp_path):
+    """OUT/spec.toml of a study whose task file is named relative to the spec points at that
+    same file from wherever the copy lies (as a sweep's copy does)."""
+    (tmp_path / "tasks").mkdir()
+    (tmp_path / "specs").mkdir()
+    (tmp_path / "tasks" / "hold.toml").write_text(
+        "duration = 0.25\n[reference]\nposture = [0.0, -0.55, 0.0, 0.75, 0.0, 1.26, 0.0]\n"
+        '[gains]\nbase = "sawing"\n'
+    )
+    text = MORRIS.replace('task = "pouring"', 'task = "../tasks/hold.toml"')
+    spec = sens_spec.load(_write(tmp_path / "specs", text))
+
+    def pi_squared(plan, chunk):
+        m = _zero_metrics(plan, chunk)
+        m["rmse"] = plan.values["pi"][chunk.ids] ** 2
+        return evaluate.rows(plan, chunk, m)
+
+    out = tmp_path / "out"
+    sensitivity.run(spec, out, progress=False, plots=False, evaluator=pi_squared)
+    copy = tomllib.loads((out / "spec.toml").read_text())
+    assert copy["task"] == str(tmp_path / "tasks" / "hold.toml")
+    assert sens_spec.load(out / "spec.toml").sweep.task == spec.sweep.task

@@ -204,7 +204,8 @@ def test_a_changed_input_file_is_refused_naming_it(tmp_path, changed, capsys):
         name = "demo.csv"
     assert _sweep(spec_path, out) == 2
     err = capsys.readouterr().err
-    assert f"the {changed} file" in err and name in err
+    noun = changed if changed.endswith("file") else f"{changed} file"  # not "file file"
+    assert f"the {noun} {tmp_path}" in err and name in err
     assert _tree(out) == before
 
 

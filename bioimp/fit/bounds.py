@@ -48,7 +48,8 @@ class FitParam:
         where = f"parameters.{self.name}"
         if self.param.kind != "gain":
             raise BioimpError(
-                f"{where}: only gains are fitted; a task condition is fixed per fit"
+                f"{where}: only gains are fitted; a task condition or a plant parameter "
+                "(model.*) is fixed per fit (a [robust] table samples plants)"
             )
         if self.scale not in SCALES:
             raise BioimpError(

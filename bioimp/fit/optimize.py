@@ -128,7 +128,7 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
         if not (callable(fn) and str(kind).endswith("schedule")):
             raise BioimpError(
                 f"optimizer.schedule.name: {kind!r} is not an optax schedule (e.g. "
-                "cosine_decay_schedule, exponential_decay, linear_schedule)"
+                "cosine_decay_schedule, linear_schedule, warmup_cosine_decay_schedule)"
             )
         try:
             args["learning_rate"] = fn(**schedule)

@@ -10,7 +10,7 @@
     OUT/loss.png         loss against iteration, every start
     OUT/before.png, OUT/after.png   the task's reproduction figure with the initial and the
                          fitted gains (the layout of the paper's Figs. 3-5)
-    OUT/spec.toml        the spec as given
+    OUT/spec.toml        the spec as given (a relative task path written as an absolute one)
 
 The directory rules are the sweep's (`bioimp.sweep.store`): a directory is used only if it is new,
 empty, or a fit directory (it has fit.json) and ``overwrite`` is given; only the files above are
@@ -34,6 +34,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bioimp import _fields as fields
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
@@ -274,7 +275,8 @@ def _run_locked(
         "environment": provenance.environment(),
     }
     if spec.text:
-        provenance.write_text(os.path.join(out_dir, "spec.toml"), spec.text)
+        copy = fields.spec_copy(spec.text, spec.task)
+        provenance.write_text(os.path.join(out_dir, "spec.toml"), copy)
     table = pa.table(result.columns())
     buffer = io.BytesIO()
     pq.write_table(table, buffer)

@@ -12,7 +12,7 @@
                            the DGSM bound)
     OUT/tornado.png        per metric, its change with each parameter alone at the low and the
                            high end of its range, the rest nominal (``oat_low``, ``oat_high``)
-    OUT/spec.toml          the spec as given
+    OUT/spec.toml          the spec as given (a relative task path made absolute)
 
 Diverged samples: SALib's estimators need every sample's output. Per metric, the samples whose
 value is not finite (a diverged run's metrics are NaN; a failed run's score is inf) are counted;
@@ -35,6 +35,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from bioimp import _fields as fields
 from bioimp import provenance
 from bioimp.errors import BioimpError
 from bioimp.sensitivity import methods
@@ -318,7 +319,8 @@ def _write(spec, out_dir, rows, meta, plots) -> dict:
     provenance.write_bytes(os.path.join(out_dir, "indices.csv"), text.getvalue())
     written = ["indices.parquet", "indices.csv"]
     if spec.text:
-        provenance.write_text(os.path.join(out_dir, "spec.toml"), spec.text)
+        copy = fields.spec_copy(spec.text, spec.sweep.task)
+        provenance.write_text(os.path.join(out_dir, "spec.toml"), copy)
         written.append("spec.toml")
     if plots and rows:
         from bioimp.sensitivity import plots as drawing

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from bioimp import _fields as fields
 from bioimp import _xla, provenance
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
@@ -26,31 +27,6 @@ from bioimp.sweep.evaluate import evaluate_chunk, launch
 from bioimp.sweep.spec import SweepSpec
 
 MANIFEST_FORMAT = 2
-
-
-def _spec_copy(spec: SweepSpec) -> str | None:
-    """The text of OUT/spec.toml: the spec as given, its task line made absolute where the task
-    is a file named relative to the spec (so the copy resumes from wherever it lies)."""
-    import re
-    import tomllib
-
-    if not spec.text:
-        return None
-    raw = tomllib.loads(spec.text)
-    if raw.get("task") == spec.task:
-        return spec.text
-    line = re.compile(
-        r"^(\s*(?:task|\"task\"|'task')\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M
-    )
-    quoted = '"' + spec.task.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    text, n = line.subn(lambda m: m.group(1) + quoted + m.group(3), spec.text, count=1)
-    try:
-        ok = n == 1 and tomllib.loads(text) == {**raw, "task": spec.task}
-    except tomllib.TOMLDecodeError:
-        ok = False
-    if ok:
-        return text
-    return f"# task resolved to {quoted}\n" + spec.text
 
 
 def run(
@@ -105,7 +81,7 @@ def run(
     try:
         plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
         identity = spec.identity(plan.backend)
-        copy = _spec_copy(spec)
+        copy = fields.spec_copy(spec.text, spec.task)
         store.inspect(
             out_dir, plan.spec_hash, identity, overwrite, copy
         )  # refuses early

@@ -125,7 +125,8 @@ def describe_difference(old: dict, identity: dict) -> str:
         before = recorded.get("inputs", {}).get(role)
         if before is not None and before != digest:
             path = (old.get("inputs") or {}).get(role, {}).get("path", role)
-            changed.append(f"the {role} file {path} changed since")
+            noun = role if role.endswith("file") else f"{role} file"
+            changed.append(f"the {noun} {path} changed since")
     keys = sorted(k for k in set(recorded) | set(identity) if k != "inputs")
     fields = [k for k in keys if recorded.get(k) != identity.get(k)]
     if fields:
