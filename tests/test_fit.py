@@ -549,3 +549,20 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
     np.testing.assert_allclose(
         meta["evaluation"]["fitted"]["mjx"]["loss"], meta["loss"]["fitted"], rtol=1e-5
     )
+
+
+def test_a_fit_under_jax_enable_x64_is_refused_before_anything_runs(tmp_path):
+    """A fit builds its MJX inputs in float32; with JAX in float64 it is refused by name (it
+    failed inside the compiled loop), and nothing is written."""
+    import jax
+
+    from bioimp.fit import run
+
+    spec = fit_spec.load(_write(tmp_path, TINY))
+    out = tmp_path / "out"
+    with (
+        jax.enable_x64(True),
+        pytest.raises(BioimpError, match="JAX_ENABLE_X64: a fit"),
+    ):
+        run.run(spec, out, progress=False, plots=False)
+    assert not out.exists()

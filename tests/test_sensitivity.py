@@ -563,3 +563,18 @@ def test_the_spec_copy_names_a_relative_task_file_absolutely(tmp_path):
     copy = tomllib.loads((out / "spec.toml").read_text())
     assert copy["task"] == str(tmp_path / "tasks" / "hold.toml")
     assert sens_spec.load(out / "spec.toml").sweep.task == spec.sweep.task
+
+
+def test_a_gradient_study_under_jax_enable_x64_is_refused_before_anything_runs(
+    tmp_path,
+):
+    import jax
+
+    spec = sens_spec.load(_write(tmp_path, LOCAL))
+    out = tmp_path / "out"
+    with (
+        jax.enable_x64(True),
+        pytest.raises(BioimpError, match="JAX_ENABLE_X64: a local study"),
+    ):
+        sensitivity.run(spec, out, progress=False)
+    assert not out.exists()

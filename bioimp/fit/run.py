@@ -145,6 +145,7 @@ def run(
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
+    fields.refuse_float64("a fit")
     _check_dir(out_dir, overwrite)
     problem = problem_of(spec)
     init = initial_values(spec)

@@ -226,6 +226,8 @@ def run(
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     _check_dir(out_dir, overwrite)
+    if spec.method in ("local", "dgsm"):
+        fields.refuse_float64(f"a {spec.method} study")
     if spec.method in ("local", "dgsm") and backend not in (None, "mjx"):
         what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
         raise BioimpError(
