@@ -11,7 +11,6 @@ import json
 import math
 import os
 import re
-import sys
 
 import numpy as np
 
@@ -116,13 +115,10 @@ def digests(task) -> dict:
 
 def mjx_precision() -> str | None:
     """``"float64"`` where JAX runs in double precision (``JAX_ENABLE_X64``), and so do MJX's
-    programs; None for MJX's default, float32. Read without importing JAX."""
-    jax = sys.modules.get("jax")
-    if jax is not None:
-        on = bool(jax.config.jax_enable_x64)
-    else:
-        on = os.environ.get("JAX_ENABLE_X64", "").lower() in ("1", "true", "yes")
-    return "float64" if on else None
+    programs; None for MJX's default, float32."""
+    import jax
+
+    return "float64" if jax.config.jax_enable_x64 else None
 
 
 def refuse_float64(what: str) -> None:
@@ -233,26 +229,33 @@ def run_name(raw: dict, source: str, default: str) -> str:
     return name
 
 
-def spec_copy(text: str, task: str) -> str | None:
-    """The text of a run's OUT/spec.toml: the spec as given (``text``), its task line made
-    absolute where the task (``task``, resolved) is a file named relative to the spec, so the
-    copy runs the same task from wherever it lies; None without a text."""
+def spec_copy(text: str, resolved: dict) -> str | None:
+    """The text of a run's OUT/spec.toml: the spec as given (``text``), each top-level path
+    of ``resolved`` (key -> the resolved path: ``task``, a fit's ``init``) written absolute
+    where the spec named it relative to itself, so the copy runs the same inputs from wherever
+    it lies; None without a text."""
     import tomllib
 
     if not text:
         return None
     raw = tomllib.loads(text)
-    if raw.get("task") == task:
-        return text
-    line = re.compile(
-        r"^(\s*(?:task|\"task\"|'task')\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$", re.M
-    )
-    quoted = '"' + task.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    copy, n = line.subn(lambda m: m.group(1) + quoted + m.group(3), text, count=1)
-    try:
-        ok = n == 1 and tomllib.loads(copy) == {**raw, "task": task}
-    except tomllib.TOMLDecodeError:
-        ok = False
-    if ok:
-        return copy
-    return f"# task resolved to {quoted}\n" + text
+    resolved = {k: v for k, v in resolved.items() if v is not None and raw.get(k) != v}
+    copy, notes = text, []
+    for key, path in resolved.items():
+        line = re.compile(
+            rf"^(\s*(?:{key}|\"{key}\"|'{key}')\s*=\s*)(\"[^\"\n]*\"|'[^'\n]*')(.*)$",
+            re.M,
+        )
+        quoted = '"' + path.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        edited, n = line.subn(
+            lambda m, q=quoted: m.group(1) + q + m.group(3), copy, count=1
+        )
+        try:
+            ok = n == 1 and tomllib.loads(edited) == {**tomllib.loads(copy), key: path}
+        except tomllib.TOMLDecodeError:
+            ok = False
+        if ok:
+            copy = edited
+        else:
+            notes.append(f"# {key} resolved to {quoted}\n")
+    return "".join(notes) + copy

@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from bioimp import _fields as fields
 from bioimp import cli, params
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss, make_optimizer
@@ -149,11 +150,22 @@ def test_a_fit_starts_from_a_finished_sweep_of_its_task_or_says_why_not(tmp_path
     done = _tiny_sweep(tmp_path, "done", pouring)
     fit = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{done}"')
     spec = fit_spec.load(_write(tmp_path, fit))
-    assert fit_spec.init_columns(spec) == ["pi"]
+    assert fit_spec.seeded_starts(spec) == {
+        "sweep": str(done),
+        "parameters": ["pi"],
+        "starts": 2,
+    }
     values = fit_spec.initial_values(spec)
     best = results.best(results.load(done), spec.starts)["pi"].to_numpy()
     np.testing.assert_array_equal(values[:, 2], np.clip(best, 0.5, 3.0))
     assert values[0, 2] != values[1, 2]  # two different rows, not one value repeated
+    # OUT/spec.toml (as the fit writes it) names the sweep absolutely: it loads from anywhere
+    (tmp_path / "elsewhere").mkdir()
+    relative = fit.replace(f'init = "{done}"', 'init = "done"')
+    spec = fit_spec.load(_write(tmp_path, relative))
+    copy = fields.spec_copy(relative, {"task": spec.task, "init": spec.init})
+    moved = fit_spec.load(_write(tmp_path / "elsewhere", copy, "spec.toml"))
+    assert moved.init == spec.init == str(done) and moved.hash() == spec.hash()
 
     partial = _tiny_sweep(tmp_path, "partial", pouring, stop_after=1)
     saw = _tiny_sweep(
@@ -552,8 +564,8 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
 
 
 def test_a_fit_under_jax_enable_x64_is_refused_before_anything_runs(tmp_path):
-    """A fit builds its MJX inputs in float32; with JAX in float64 it is refused by name (it
-    failed inside the compiled loop), and nothing is written."""
+    """A fit builds its MJX inputs in float32; with JAX in float64 (whose model the compiled
+    loop would not mix with them) it is refused by name, and nothing is written."""
     import jax
 
     from bioimp.fit import run

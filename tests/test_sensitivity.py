@@ -533,11 +533,15 @@ def test_the_gradient_methods_refuse_the_c_backend_before_anything_runs(
     """Elasticities and DGSM need MJX's autodiff: the C backend, asked for by argument or in
     the spec, is refused rather than silently replaced, and nothing is written."""
     out = tmp_path / "out"
-    with pytest.raises(BioimpError, match="backend: .* come from autodiff through MJX"):
-        if where == "spec":
-            text = text.replace('method = "', 'backend = "mujoco"\nmethod = "')
+    message = "backend: .* come from autodiff through MJX"
+    if where == "spec":  # refused as the spec loads
+        text = text.replace('method = "', 'backend = "mujoco"\nmethod = "')
+        with pytest.raises(BioimpError, match=message):
+            sens_spec.load(_write(tmp_path, text))
+    else:
         spec = sens_spec.load(_write(tmp_path, text))
-        sensitivity.run(spec, out, backend="mujoco", progress=False)
+        with pytest.raises(BioimpError, match=message):
+            sensitivity.run(spec, out, backend="mujoco", progress=False)
     assert not out.exists()
 
 

@@ -252,9 +252,10 @@ def test_padding_keeps_chunk_shapes_equal(tmp_path):
 def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identity(
     tmp_path,
 ):
-    """With JAX in double precision MJX's model is float64, so the sweep's inputs are too (they
-    were float32, and the loop refused the mix); its results are not exchangeable with a float32
-    run's, so the precision is part of the identity and a float32 resume is refused."""
+    """With JAX in double precision MJX's model is float64, so the sweep's inputs are too (the
+    loop refuses a mix of float32 and float64); its results are not exchangeable with a float32
+    run's, so the precision is part of the identity and a float32 resume is refused. A float32
+    run's identity has no precision entry, as before there was one, so its hash is unchanged."""
     import jax
 
     s = _spec(
@@ -268,6 +269,9 @@ def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identi
     assert np.all(np.isfinite(results.load(out)["rmse"].to_numpy()))
     with pytest.raises(BioimpError, match="the spec differs in precision"):
         execute.run(s, out, backend="mjx", progress=False)
+    assert "precision" not in s.identity("mjx") and "precision" not in s.identity(
+        "mujoco"
+    )
 
 
 def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):

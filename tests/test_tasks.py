@@ -242,6 +242,11 @@ base = "sawing"
             "task.duration: 1e-05 s is shorter than one control step",
         ),
         (
+            "duration = 1e9\n[reference]\nposture = [0,0,0,0,0,0,0]",
+            {},
+            "task.duration: 1e.09 s at 2000 Hz is 2,000,000,000,000 control steps, more than",
+        ),
+        (
             "duration = 1\n[reference]\nposture = ['a',0,0,0,0,0,0]",
             {},
             "reference.posture: must be a list of 7 angles",

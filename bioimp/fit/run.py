@@ -38,7 +38,7 @@ from bioimp import _fields as fields
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
-from bioimp.fit.spec import FitSpec, init_columns, initial_values, optimizer_of
+from bioimp.fit.spec import FitSpec, initial_values, optimizer_of, seeded_starts
 from bioimp.sweep import store
 
 CHECKPOINT = (
@@ -149,12 +149,14 @@ def run(
     _check_dir(out_dir, overwrite)
     problem = problem_of(spec)
     init = initial_values(spec)
-    if spec.init is not None:
-        seeded = init_columns(spec)
-        rest = [n for n in problem.names if n not in seeded]
+    seeded = seeded_starts(spec)
+    if seeded is not None:
+        rest = [n for n in problem.names if n not in seeded["parameters"]]
         log(
-            f"starts from the best rows of {spec.init} for {', '.join(seeded)}"
+            f"{seeded['starts']} of {spec.starts} starts from the best rows of {spec.init} "
+            f"for {', '.join(seeded['parameters'])}"
             + (f"; {', '.join(rest)} drawn at random" if rest else "")
+            + ("; the other starts at random" if seeded["starts"] < spec.starts else "")
         )
     optimizer = optimizer_of(spec)
     created = not os.path.exists(out_dir)
@@ -163,7 +165,15 @@ def run(
         with store.Lock(out_dir):
             _check_dir(out_dir, overwrite)
             return _run_locked(
-                spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log
+                spec,
+                problem,
+                (init, seeded),
+                optimizer,
+                out_dir,
+                overwrite,
+                progress,
+                plots,
+                log,
             )
     except BioimpError:
         if created and not os.listdir(out_dir):
@@ -172,8 +182,9 @@ def run(
 
 
 def _run_locked(
-    spec, problem, init, optimizer, out_dir, overwrite, progress, plots, log
+    spec, problem, starts, optimizer, out_dir, overwrite, progress, plots, log
 ):
+    init, seeded = starts  # the starting values, and what the init sweep gave them
     started = store.now()
 
     def report(it, losses, norms):
@@ -246,7 +257,7 @@ def _run_locked(
         "stopped_early": result.stopped_early,
         "best_start": best,
         "initial_values": dict(zip(problem.names, map(float, init[best]), strict=True)),
-        "initial_values_from_sweep": init_columns(spec),
+        "initial_values_from_sweep": seeded,
         "fitted_values": dict(
             zip(problem.names, map(float, result.values[best]), strict=True)
         ),
@@ -276,7 +287,7 @@ def _run_locked(
         "environment": provenance.environment(),
     }
     if spec.text:
-        copy = fields.spec_copy(spec.text, spec.task)
+        copy = fields.spec_copy(spec.text, {"task": spec.task, "init": spec.init})
         provenance.write_text(os.path.join(out_dir, "spec.toml"), copy)
     table = pa.table(result.columns())
     buffer = io.BytesIO()

@@ -207,7 +207,6 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
             raise BioimpError(
                 f"optimizer.learning_rate: must be > 0 (a negative one ascends), got {rate:g}"
             )
-        optimizer["learning_rate"] = rate
     for key in ("clip",):
         if key in optimizer:
             optimizer[key] = fields.number(optimizer[key], f"optimizer.{key}")
@@ -281,9 +280,14 @@ def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
     """Refuse a sweep to start from that cannot seed this fit: one not finished, one of another
     task (or of a task file, demonstration or robot whose content changed since), or one that
     swept none of the fitted parameters (every start would be random)."""
-    from bioimp.sweep import store
+    from bioimp.sweep import results, store
 
-    meta = store.read_manifest(init)
+    try:
+        meta = store.read_manifest(init)
+    except (
+        BioimpError
+    ) as err:  # its message names --out, which is not where this came from
+        raise BioimpError(f"init: {str(err).split(': ', 1)[1]}") from None
     if meta is None or "spec" not in meta:
         raise BioimpError(f"init: {init}/sweep.json is not a sweep manifest")
     if meta.get("status") != "complete":
@@ -313,16 +317,29 @@ def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
             f"init: the sweep in {init} swept {', '.join(swept)}, none of the parameters "
             f"fitted ({', '.join(p.name for p in fit_params)}), so no start would come from it"
         )
+    score = results.load(init)["score"].to_numpy()
+    if not np.isfinite(score).any():
+        raise BioimpError(
+            f"init: every configuration of the sweep in {init} failed (diverged or saturated), "
+            "so no start would come from it"
+        )
 
 
-def init_columns(spec: FitSpec) -> list[str]:
-    """The fitted parameters whose starts come from the ``init`` sweep's best rows."""
+def seeded_starts(spec: FitSpec) -> dict | None:
+    """What the ``init`` sweep gives the starts (None without one): ``parameters``, the fitted
+    parameters it swept, and ``starts``, how many starts take its best rows (its finite rows,
+    at most ``spec.starts``; the others are drawn at random)."""
     if spec.init is None:
-        return []
-    from bioimp.sweep import store
+        return None
+    from bioimp.sweep import results, store
 
     swept = {a["name"] for a in store.read_manifest(spec.init)["spec"]["axes"]}
-    return [p.name for p in spec.parameters if p.name in swept]
+    rows = results.best(results.load(spec.init), spec.starts).num_rows
+    return {
+        "sweep": spec.init,
+        "parameters": [p.name for p in spec.parameters if p.name in swept],
+        "starts": int(rows),
+    }
 
 
 def initial_values(spec: FitSpec) -> np.ndarray:

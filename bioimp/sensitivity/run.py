@@ -77,7 +77,9 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
 def _remove_own_files(out_dir: str) -> None:
     """Delete the files of the study that `_check_dir` let this run replace (with --overwrite)
     or of one that never finished, so that no figure or table of it stays beside the new
-    study's (OUT/samples is the sweep's, which checks and replaces it itself)."""
+    study's (OUT/samples is the sweep's, which checks and replaces it itself). Called once the
+    new study's indices are computed: a study refused before it runs leaves the old one as it
+    was; one stopped while it evaluates leaves the old files beside samples it replaced."""
     for name in OWNED:
         path = os.path.join(out_dir, name)
         if os.path.isfile(path):
@@ -234,7 +236,6 @@ def run(
             f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
             'them (use "mjx" or leave it out)'
         )
-    _remove_own_files(out_dir)
     t0 = time.perf_counter()
     if spec.method == "local":
         return _run_local(spec, out_dir, plots, t0)
@@ -301,6 +302,9 @@ def _run_local(spec, out_dir, plots, t0) -> dict:
 
 def _write(spec, out_dir, rows, meta, plots) -> dict:
     os.makedirs(out_dir, exist_ok=True)
+    _remove_own_files(
+        out_dir
+    )  # once the new study is computed, not before it is checked
     keys = ("metric", "parameter", "index", "value", "conf", "diverged")
     columns = {k: [r[k] for r in rows] for k in keys}
     indices = pa.table(
@@ -321,7 +325,7 @@ def _write(spec, out_dir, rows, meta, plots) -> dict:
     provenance.write_bytes(os.path.join(out_dir, "indices.csv"), text.getvalue())
     written = ["indices.parquet", "indices.csv"]
     if spec.text:
-        copy = fields.spec_copy(spec.text, spec.sweep.task)
+        copy = fields.spec_copy(spec.text, {"task": spec.sweep.task})
         provenance.write_text(os.path.join(out_dir, "spec.toml"), copy)
         written.append("spec.toml")
     if plots and rows:

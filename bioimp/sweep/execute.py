@@ -81,7 +81,7 @@ def run(
     try:
         plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
         identity = spec.identity(plan.backend)
-        copy = fields.spec_copy(spec.text, spec.task)
+        copy = fields.spec_copy(spec.text, {"task": spec.task})
         store.inspect(
             out_dir, plan.spec_hash, identity, overwrite, copy
         )  # refuses early

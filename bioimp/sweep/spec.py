@@ -147,8 +147,9 @@ class SweepSpec:
         }
 
     def identity(self, backend: str) -> dict:
-        """`bioimp._fields.identity` of the resolved spec and the backend. The chunking is not
-        part of it: rows are keyed by config id."""
+        """`bioimp._fields.identity` of the resolved spec, the backend and, for an MJX run in
+        float64 (``JAX_ENABLE_X64``), the precision. The chunking is not part of it: rows are
+        keyed by config id."""
         resolved = self.to_json()
         del resolved["chunk_size"]  # how the work is cut, not what it computes
         precision = fields.mjx_precision() if backend == "mjx" else None
