@@ -113,6 +113,16 @@ def digests(task) -> dict:
     return out
 
 
+def check_steps(steps: int, before: str, after: str = "") -> None:
+    """Raise if a run of ``steps`` control steps is longer than `MAX_STEPS`: the message is
+    ``before`` (the field and what made the steps), the count, then ``after``."""
+    if steps > MAX_STEPS:
+        raise BioimpError(
+            f"{before} {steps:,} control steps{after}, more than the {MAX_STEPS:,} one run "
+            "may take"
+        )
+
+
 def mjx_precision() -> str | None:
     """``"float64"`` where JAX runs in double precision (``JAX_ENABLE_X64``), and so do MJX's
     programs; None for MJX's default, float32."""
@@ -176,11 +186,11 @@ def duration(raw: dict, task) -> float | None:
             f"duration: {value:g} s is shorter than one control step "
             f"({task.dt:g} s at {task.control_rate:g} Hz)"
         )
-    if round(value * task.control_rate) > MAX_STEPS:
-        raise BioimpError(
-            f"duration: {value:g} s is {round(value * task.control_rate):,} control steps at "
-            f"{task.control_rate:g} Hz, more than the {MAX_STEPS:,} one run may take"
-        )
+    check_steps(
+        round(value * task.control_rate),
+        f"duration: {value:g} s is",
+        f" at {task.control_rate:g} Hz",
+    )
     return value
 
 

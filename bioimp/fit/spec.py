@@ -199,9 +199,8 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     optimizer.setdefault("name", "adam")
     if "learning_rate" not in optimizer and "schedule" not in optimizer:
         optimizer["learning_rate"] = 0.1
-    if (
-        "learning_rate" in optimizer
-    ):  # a string or a negative rate passes optax's constructor
+    # a string or a negative rate passes optax's constructor: refused here
+    if "learning_rate" in optimizer:
         rate = fields.number(optimizer["learning_rate"], "optimizer.learning_rate")
         if not rate > 0:
             raise BioimpError(
@@ -286,10 +285,10 @@ def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
         meta = store.read_manifest(init)
     except (
         BioimpError
-    ) as err:  # its message names --out, which is not where this came from
-        raise BioimpError(f"init: {str(err).split(': ', 1)[1]}") from None
+    ):  # its message is about --out, not where this directory came from
+        meta = None
     if meta is None or "spec" not in meta:
-        raise BioimpError(f"init: {init}/sweep.json is not a sweep manifest")
+        raise BioimpError(f"init: {init}/sweep.json is not a readable sweep manifest")
     if meta.get("status") != "complete":
         done, total = meta.get("configs_done"), meta.get("n_configs")
         raise BioimpError(

@@ -228,14 +228,14 @@ def run(
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     _check_dir(out_dir, overwrite)
-    if spec.method in ("local", "dgsm"):
+    if spec.method in ("local", "dgsm"):  # autodiff through MJX, in float32
         fields.refuse_float64(f"a {spec.method} study")
-    if spec.method in ("local", "dgsm") and backend not in (None, "mjx"):
-        what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
-        raise BioimpError(
-            f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
-            'them (use "mjx" or leave it out)'
-        )
+        if backend not in (None, "mjx"):
+            what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
+            raise BioimpError(
+                f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
+                'them (use "mjx" or leave it out)'
+            )
     t0 = time.perf_counter()
     if spec.method == "local":
         return _run_local(spec, out_dir, plots, t0)
@@ -302,9 +302,8 @@ def _run_local(spec, out_dir, plots, t0) -> dict:
 
 def _write(spec, out_dir, rows, meta, plots) -> dict:
     os.makedirs(out_dir, exist_ok=True)
-    _remove_own_files(
-        out_dir
-    )  # once the new study is computed, not before it is checked
+    # once the new study is computed, not before it is checked
+    _remove_own_files(out_dir)
     keys = ("metric", "parameter", "index", "value", "conf", "diverged")
     columns = {k: [r[k] for r in rows] for k in keys}
     indices = pa.table(

@@ -272,12 +272,11 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
     c, n = len(rows), len(plan.joint_names)
     fields = gain_fields(plan, rows)
     # MJX runs in JAX's default float (float32, or float64 under JAX_ENABLE_X64), C in float64
-    dtype = np.float64
-    if plan.backend == "mjx" and mjx_precision() is None:
-        dtype = np.float32
     if plan.backend == "mjx":
+        dtype = np.float64 if mjx_precision() else np.float32
         gains = adaptation.make(n, **fields, batch_shape=(c,), dtype=dtype)
     else:
+        dtype = np.float64
         gains = adaptation.make(n, **fields, batch_shape=(c,), xp=np)
 
     goal, tau, weights = condition_inputs(

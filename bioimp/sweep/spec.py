@@ -285,13 +285,10 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     for a in axes:  # a slower movement lengthens every configuration's run (see above)
         if a.kind == "condition" and a.target == "tau":
             stretch = max(1.0, max(a.values or a.range) / task.dmp.tau)
-            steps = round((duration or task.duration) * task.control_rate * stretch)
-            if steps > fields.MAX_STEPS:
-                raise BioimpError(
-                    f"axes.{a.name}: a tau of {max(a.values or a.range):g} s makes every run "
-                    f"{steps:,} control steps, more than the {fields.MAX_STEPS:,} one run "
-                    "may take"
-                )
+            fields.check_steps(
+                round((duration or task.duration) * task.control_rate * stretch),
+                f"axes.{a.name}: a tau of {max(a.values or a.range):g} s makes every run",
+            )
     score = {
         "tracking": 1.0,
         "effort": 0.0,

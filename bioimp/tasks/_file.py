@@ -158,13 +158,9 @@ def load(path) -> Task:
         raise BioimpError(
             f"task.duration: {duration:g} s is shorter than one control step at {rate:g} Hz"
         )
-    from bioimp._fields import MAX_STEPS
+    from bioimp._fields import check_steps
 
-    if n_steps > MAX_STEPS:
-        raise BioimpError(
-            f"task.duration: {duration:g} s at {rate:g} Hz is {n_steps:,} control steps, more "
-            f"than the {MAX_STEPS:,} one run may take"
-        )
+    check_steps(n_steps, f"task.duration: {duration:g} s at {rate:g} Hz is")
 
     force = None
     if "force" in spec:
