@@ -181,6 +181,80 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
     ]
 
 
+def test_a_replacing_study_stopped_midway_leaves_no_old_indices_beside_its_samples(
+    tmp_path,
+):
+    """--overwrite: the old study's tables and figures go once the new samples directory is
+    accepted, before its samples change; a study stopped then resumes without --overwrite,
+    and one refused before that leaves the old study whole."""
+    out = tmp_path / "out"
+    text = ISHIGAMI.replace("base_samples = 1024", "base_samples = 64")
+    text = text.replace("seed = 0", "seed = 0\nchunk_size = 64")
+    old = sens_spec.load(_write(tmp_path, text))
+    sensitivity.run(old, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    assert (out / "sensitivity.json").exists() and (out / "sobol.png").exists()
+    new = sens_spec.load(
+        _write(tmp_path, text.replace("seed = 0", "seed = 1"), "n.toml")
+    )
+    # refused before it runs (the C backend has no gradients): the old study stays whole
+    dgsm_text = text.replace('method = "sobol"', 'method = "dgsm"').replace(
+        "[sobol]", "[dgsm]"
+    )
+    dgsm_spec = sens_spec.load(_write(tmp_path, dgsm_text, "d.toml"))
+    with pytest.raises(BioimpError, match="backend: DGSM's derivatives"):
+        sensitivity.run(
+            dgsm_spec, out, backend="mujoco", overwrite=True, progress=False
+        )
+    assert (out / "sensitivity.json").exists() and (out / "sobol.png").exists()
+    calls, stop_at = [], [2]
+
+    def stopped_after_one_chunk(plan, chunk):
+        calls.append(chunk.start)
+        if len(calls) == stop_at[0]:
+            raise KeyboardInterrupt
+        return _ishigami(plan, chunk)
+
+    with pytest.raises(KeyboardInterrupt, match="run the same command again"):
+        sensitivity.run(
+            new,
+            out,
+            backend="mujoco",
+            overwrite=True,
+            progress=False,
+            evaluator=stopped_after_one_chunk,
+        )
+    assert sorted(p.name for p in out.iterdir()) == ["samples"]
+    assert (
+        json.loads((out / "samples" / "sweep.json").read_text())["status"] == "partial"
+    )
+    # not finished, so no --overwrite is needed to go on; the chunk computed is kept
+    calls.clear()
+    stop_at[0] = None
+    meta = sensitivity.run(
+        new, out, backend="mujoco", progress=False, evaluator=stopped_after_one_chunk
+    )
+    assert meta["seed"] == 1 and 0 not in calls and len(calls) > 0
+    assert json.loads((out / "sensitivity.json").read_text())["spec_hash"] == new.hash()
+
+
+def test_a_study_directory_has_one_writer(tmp_path):
+    """A second study into a directory another one is writing is refused by name, and the
+    running one's files are untouched."""
+    from bioimp.sweep import store
+
+    out = tmp_path / "out"
+    spec = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64")))
+    out.mkdir()
+    with store.Lock(str(out), "sensitivity study"):
+        with pytest.raises(
+            BioimpError, match="being written by another bioimp sensitivity study"
+        ):
+            sensitivity.run(
+                spec, out, backend="mujoco", progress=False, evaluator=_ishigami
+            )
+        assert sorted(p.name for p in out.iterdir()) == [".lock"]
+
+
 def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
     """One failed sample makes the score infinite there; with max_diverged = 0 the score is
     refused, the other metrics analysed, and every figure drawn (the refused metric's panels
@@ -313,11 +387,33 @@ def test_local_elasticities_match_central_differences(tmp_path):
         assert any(abs(r["value"]) > 1e-3 for r in rows if r["parameter"] == name)
 
 
+def test_a_local_study_replaces_a_sampled_ones_samples_only_with_overwrite(tmp_path):
+    """A local study takes no samples: into a directory with a sampled study's samples (even an
+    unfinished one's) it needs --overwrite, and then those samples go with that study."""
+    out = tmp_path / "out"
+    sampled = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64")))
+    sensitivity.run(sampled, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    (
+        out / "sensitivity.json"
+    ).unlink()  # as a study stopped before its indices leaves it
+    local = sens_spec.load(_write(tmp_path, LOCAL, "l.toml"))
+    with pytest.raises(BioimpError, match="holds the samples of a sampled study"):
+        sensitivity.run(local, out, progress=False)
+    assert (out / "samples" / "sweep.json").exists()
+    sensitivity.run_module._remove_samples(str(out))
+    assert not (out / "samples").exists()
+
+
 @pytest.mark.slow  # the test command's time budget; run with -m slow
 def test_a_local_study_writes_its_indices(tmp_path, capsys):
     out = tmp_path / "out"
     path = _write(tmp_path, LOCAL)
-    assert cli.main(["sensitivity", str(path), "--out", str(out), "--no-progress"]) == 0
+    sampled = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64"), "i.toml"))
+    sensitivity.run(sampled, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    argv = ["sensitivity", str(path), "--out", str(out), "--no-progress"]
+    assert cli.main(argv) == 2  # a finished sampled study is there
+    assert cli.main([*argv, "--overwrite"]) == 0
+    assert not (out / "samples").exists()  # the replaced study's samples went with it
     assert "rmse elasticity" in capsys.readouterr().out
     meta = json.loads((out / "sensitivity.json").read_text())
     assert meta["nominal_values"] == {

@@ -162,7 +162,7 @@ def run(
     created = not os.path.exists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     try:
-        with store.Lock(out_dir):
+        with store.Lock(out_dir, "fit"):
             _check_dir(out_dir, overwrite)
             return _run_locked(
                 spec,

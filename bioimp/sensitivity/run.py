@@ -40,7 +40,7 @@ from bioimp import provenance
 from bioimp.errors import BioimpError
 from bioimp.sensitivity import methods
 from bioimp.sensitivity.spec import SensitivitySpec
-from bioimp.sweep import execute, results
+from bioimp.sweep import execute, results, store
 
 SAMPLES = "samples"
 OWNED = (
@@ -56,13 +56,13 @@ OWNED = (
 )
 
 
-def _check_dir(out_dir: str, overwrite: bool) -> None:
+def _check_dir(out_dir: str, overwrite: bool, local: bool) -> None:
     if not os.path.exists(out_dir):
         return
     if not os.path.isdir(out_dir):
         raise BioimpError(f"out: {out_dir} exists and is not a directory")
     entries = sorted(os.listdir(out_dir))
-    foreign = [e for e in entries if e not in OWNED and e != SAMPLES]
+    foreign = [e for e in entries if e not in (*OWNED, SAMPLES, store.LOCK)]
     if foreign:
         raise BioimpError(
             f"out: {out_dir} holds {', '.join(foreign)}, which a sensitivity study does not "
@@ -72,18 +72,35 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
         raise BioimpError(
             f"out: {out_dir} holds a finished study; give --overwrite to replace it"
         )
+    if local and SAMPLES in entries and not overwrite:
+        raise BioimpError(
+            f"out: {out_dir} holds the samples of a sampled study, which a local study (it "
+            "takes none) would delete; give --overwrite to replace them"
+        )
 
 
 def _remove_own_files(out_dir: str) -> None:
-    """Delete the files of the study that `_check_dir` let this run replace (with --overwrite)
-    or of one that never finished, so that no figure or table of it stays beside the new
-    study's (OUT/samples is the sweep's, which checks and replaces it itself). Called once the
-    new study's indices are computed: a study refused before it runs leaves the old one as it
-    was; one stopped while it evaluates leaves the old files beside samples it replaced."""
+    """Delete the top-level files of the study this run replaces (with --overwrite) or of one
+    that never finished, so that no table or figure of it stays beside the new study's samples
+    or indices. A sampled study calls it once its samples directory is accepted, under that
+    directory's lock and before the samples change; a local one once its elasticities are
+    computed. A study refused before that leaves the old one as it was."""
     for name in OWNED:
         path = os.path.join(out_dir, name)
         if os.path.isfile(path):
             os.unlink(path)
+
+
+def _remove_samples(out_dir: str) -> None:
+    """A local study takes no samples: those of the sampled study it replaces go with that
+    study's files (only what a sweep wrote, as `bioimp.sweep.store.clear` deletes)."""
+    path = os.path.join(out_dir, SAMPLES)
+    if not os.path.isdir(path):
+        return
+    with store.Lock(path):
+        store.clear(path)
+    if not os.listdir(path):
+        os.rmdir(path)
 
 
 def prepared(values: np.ndarray, max_diverged: float):
@@ -227,7 +244,8 @@ def run(
     function whose indices are known.
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
-    _check_dir(out_dir, overwrite)
+    local = spec.method == "local"
+    _check_dir(out_dir, overwrite, local)
     if spec.method in ("local", "dgsm"):  # autodiff through MJX, in float32
         fields.refuse_float64(f"a {spec.method} study")
         if backend not in (None, "mjx"):
@@ -236,9 +254,26 @@ def run(
                 f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
                 'them (use "mjx" or leave it out)'
             )
+    created = not os.path.exists(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    try:
+        with store.Lock(out_dir, "sensitivity study"):
+            _check_dir(
+                out_dir, overwrite, local
+            )  # again: another study may have run here
+            if local:
+                return _run_local(spec, out_dir, plots)
+            return _run_sampled(
+                spec, out_dir, backend, overwrite, progress, plots, evaluator, log
+            )
+    except BioimpError:
+        if created and not os.listdir(out_dir):
+            os.rmdir(out_dir)  # refused: leave no trace
+        raise
+
+
+def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, log):
     t0 = time.perf_counter()
-    if spec.method == "local":
-        return _run_local(spec, out_dir, plots, t0)
     if spec.method == "dgsm":
         from bioimp.sensitivity import dgsm
 
@@ -252,6 +287,7 @@ def run(
         progress=progress,
         evaluator=evaluator,
         log=log,
+        on_accepted=lambda state: _remove_own_files(out_dir),
     )
     evaluated_s = time.perf_counter() - t0
     table = results.load(os.path.join(out_dir, SAMPLES))
@@ -276,9 +312,10 @@ def run(
     return _write(spec, out_dir, rows, meta, plots)
 
 
-def _run_local(spec, out_dir, plots, t0) -> dict:
+def _run_local(spec, out_dir, plots) -> dict:
     from bioimp.sensitivity import local
 
+    t0 = time.perf_counter()
     rows, nominal = local.elasticities(spec)
     rows = [{**r, "diverged": 0} for r in rows]
     _, n_steps = local.metric_function(spec)
@@ -297,13 +334,12 @@ def _run_local(spec, out_dir, plots, t0) -> dict:
         "evaluation_wall_s": time.perf_counter() - t0,
         "environment": provenance.environment(),
     }
+    _remove_own_files(out_dir)
+    _remove_samples(out_dir)
     return _write(spec, out_dir, rows, meta, plots)
 
 
 def _write(spec, out_dir, rows, meta, plots) -> dict:
-    os.makedirs(out_dir, exist_ok=True)
-    # once the new study is computed, not before it is checked
-    _remove_own_files(out_dir)
     keys = ("metric", "parameter", "index", "value", "conf", "diverged")
     columns = {k: [r[k] for r in rows] for k in keys}
     indices = pa.table(

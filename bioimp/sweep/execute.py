@@ -42,6 +42,7 @@ def run(
     log=None,
     evaluator=None,
     pipeline: bool = True,
+    on_accepted=None,
 ) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the manifest written to sweep.json.
 
@@ -60,6 +61,9 @@ def run(
         model function standing in for the simulator, which checks an analysis end to end.
       pipeline: on MJX, dispatch each chunk before the one before it is read and written
         (the default); False runs them one after the other (the same files, tested).
+      on_accepted: called with `store.inspect`'s answer (``"new"``, ``"resume"`` or
+        ``"overwrite"``) once the directory is accepted under its lock, before anything in it
+        changes (a study removes its own files of an earlier study there).
 
     Returns:
       The manifest; ``manifest["events"][-1]`` is this invocation.
@@ -101,6 +105,7 @@ def run(
                     log,
                     evaluator or evaluate_chunk,
                     pipeline,
+                    on_accepted,
                 )
         except BioimpError:
             if created and not os.listdir(out_dir):
@@ -123,11 +128,14 @@ def _run_locked(
     log,
     evaluate=evaluate_chunk,
     pipeline=True,
+    on_accepted=None,
 ):
     if plan.backend == "mjx":
         _xla.ensure_compilation_cache()
     # again under the lock: another process may have written here since the first look
     state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
+    if on_accepted is not None:
+        on_accepted(state)
     manifest = store.read_manifest(out_dir) if state == "resume" else None
     if state == "overwrite":
         gone = store.clear(out_dir)

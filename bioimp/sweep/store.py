@@ -240,10 +240,12 @@ def clear(out_dir: str) -> list[str]:
 class Lock:
     """An exclusive advisory lock (``flock``) on OUT/.lock, which records the owner's pid, host
     and start; the kernel drops the lock when its process dies, so a killed run never blocks the
-    next. ``with Lock(out_dir):`` raises `BioimpError` at once if another process holds it."""
+    next. ``with Lock(out_dir):`` raises `BioimpError` at once if another process holds it;
+    ``writer`` names what holds such a directory in that message (a sweep, a fit, a study)."""
 
-    def __init__(self, out_dir: str):
+    def __init__(self, out_dir: str, writer: str = "sweep"):
         self.path = os.path.join(out_dir, LOCK)
+        self.writer = writer
         self.fd = None
 
     def __enter__(self) -> Lock:
@@ -256,7 +258,7 @@ class Lock:
                 os.close(fd)
                 raise BioimpError(
                     f"out: {os.path.dirname(self.path)} is being written by another bioimp "
-                    f"sweep ({owner}); wait for it to finish or use another --out"
+                    f"{self.writer} ({owner}); wait for it to finish or use another --out"
                 ) from None
             try:  # the file may have been unlinked by a finishing owner before we locked it
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
