@@ -20,6 +20,9 @@ A parameter name is one of::
                                                 Coulomb friction N m; kg added at the end
                                                 effector's body (mass and inertia)
 
+``model.payload_mass`` is in the plant for the whole run; ``task.payload_mass`` is the task's
+held object, a weight released where the task releases it. Both may be set: their weights add.
+
 This module owns the grammar (`parse`), each parameter's valid values (`Param.bound`) and natural
 scale (log for positive gains), and how a batch of values becomes the effective gain fields of a
 batch of configurations (`gain_fields`), checked with the law's rules (`find_invalid`) and read

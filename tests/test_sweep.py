@@ -274,6 +274,37 @@ def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identi
     )
 
 
+def test_a_ray_worker_in_another_precision_than_the_driver_is_refused_by_name(tmp_path):
+    """A worker computes its own plan's hash: one whose JAX precision differs from the driver's
+    says so, rather than blaming another bioimp install; any other difference says that."""
+    import jax
+
+    from bioimp.sweep import distributed
+    from bioimp.sweep import plan as planning
+
+    s = _spec(
+        tmp_path, "task = 'pouring'\nduration = 0.002\n[axes]\npi = { values = [1] }"
+    )
+    with jax.enable_x64(True):
+        driver = planning.make(s, backend="mjx")
+    chunk = driver.chunks()[0]
+    with pytest.raises(BioimpError, match="runs MJX in float32, the driver in float64"):
+        distributed._remote_chunk(
+            s,
+            "mjx",
+            driver.chunk_size,
+            chunk,
+            str(tmp_path),
+            driver.spec_hash,
+            "float64",
+        )
+    with pytest.raises(BioimpError, match="install the same bioimp on every node"):
+        distributed._remote_chunk(
+            s, "mjx", driver.chunk_size, chunk, str(tmp_path), "0" * 16, None
+        )
+    assert not list(tmp_path.glob("*.parquet"))
+
+
 def test_a_sweep_writes_parquet_metadata_and_resumes(tmp_path):
     s = _spec(tmp_path, SMALL)
     out = tmp_path / "out"

@@ -22,17 +22,25 @@ MAX_RETRIES = 3
 CONNECT_TIMEOUT_S = 10.0
 
 
-def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash):
+def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash, precision=None):
+    """One chunk on a worker; ``spec_hash`` and ``precision`` (`bioimp._fields.mjx_precision`)
+    are the driver's, so that a worker whose rows would not mix with the driver's refuses."""
+    from bioimp import _fields as fields
     from bioimp.sweep import plan as planning
     from bioimp.sweep import store
     from bioimp.sweep.evaluate import evaluate_chunk
 
     t = time.perf_counter()
     plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
-    if (
-        plan.spec_hash != spec_hash
-    ):  # another bioimp on this node: its rows would not mix
-        raise BioimpError(
+    if plan.spec_hash != spec_hash:
+        here = fields.mjx_precision() if backend == "mjx" else None
+        if here != precision:  # float32 is None: MJX's default
+            raise BioimpError(
+                f"--ray: a worker on {socket.gethostname()} runs MJX in {here or 'float32'}, "
+                f"the driver in {precision or 'float32'}; set JAX_ENABLE_X64 alike on every "
+                "node (its rows would not mix with the driver's)"
+            )
+        raise BioimpError(  # another bioimp on this node: its rows would not mix
             f"--ray: a worker on {socket.gethostname()} computes spec hash {plan.spec_hash}, "
             f"the driver {spec_hash}; install the same bioimp on every node"
         )
@@ -75,9 +83,20 @@ class Cluster:
         task = ray.remote(num_gpus=1 if gpus else 0, max_retries=MAX_RETRIES)(
             _remote_chunk
         )
+        from bioimp import _fields as fields
+
         spec = dataclasses.replace(plan.spec)  # a plain, picklable copy
+        precision = fields.mjx_precision() if plan.backend == "mjx" else None
         pending = [
-            task.remote(spec, plan.backend, plan.chunk_size, c, out_dir, plan.spec_hash)
+            task.remote(
+                spec,
+                plan.backend,
+                plan.chunk_size,
+                c,
+                out_dir,
+                plan.spec_hash,
+                precision,
+            )
             for c in chunks
         ]
         try:
