@@ -131,14 +131,11 @@ def mjx_precision() -> str | None:
     return "float64" if jax.config.jax_enable_x64 else None
 
 
-def refuse_float64(what: str) -> None:
-    """Raise if JAX runs in double precision: ``what`` (a fit, a gradient study) builds its MJX
-    inputs in float32, which the float64 model of ``JAX_ENABLE_X64`` would not accept."""
-    if mjx_precision() is not None:
-        raise BioimpError(
-            f"JAX_ENABLE_X64: {what} runs MJX in float32, and JAX is set to float64; unset "
-            "JAX_ENABLE_X64 (or jax_enable_x64) for it (sweeps and the C backend run either)"
-        )
+def mjx_dtype():
+    """The float dtype of MJX's programs (`mjx_precision`): float64 or float32."""
+    import jax.numpy as jnp
+
+    return jnp.float64 if mjx_precision() else jnp.float32
 
 
 def identity(resolved: dict, inputs: dict, **extra) -> dict:

@@ -323,10 +323,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         f"(compile {meta['compile_s']:.1f} s), "
         f"{meta['config_steps_per_s'] or 0:,.0f} configuration-steps of gradient/s"
     )
+    precision = meta["environment"]["jax_precision"]
     for label in ("initial", "fitted"):
         c, m = ev[label]["mujoco"], ev[label]["mjx"]
         print(
-            f"  {label:>7}: loss {m['loss']:.6g} (MJX float32), {c['loss']:.6g} (C float64); "
+            f"  {label:>7}: loss {m['loss']:.6g} (MJX {precision}), {c['loss']:.6g} (C float64); "
             f"rmse {c['rmse']:.4g} rad, effort {c['effort']:.4g} (N m)^2"
         )
     for name, value in meta["fitted_values"].items():

@@ -38,12 +38,14 @@ def versions() -> dict:
 
 
 def environment() -> dict:
-    """JAX backend and device, CPU count, XLA flags and `versions()`."""
+    """JAX backend, precision (float64 under JAX_ENABLE_X64) and device, CPU count, XLA flags
+    and `versions()`."""
     import jax
 
     dev = jax.devices()[0]
     return {
         "jax_backend": jax.default_backend(),
+        "jax_precision": "float64" if jax.config.jax_enable_x64 else "float32",
         "device": getattr(dev, "device_kind", dev.platform),
         "n_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),

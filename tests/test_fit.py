@@ -563,18 +563,21 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
     )
 
 
-def test_a_fit_under_jax_enable_x64_is_refused_before_anything_runs(tmp_path):
-    """A fit builds its MJX inputs in float32; with JAX in float64 (whose model the compiled
-    loop would not mix with them) it is refused by name, and nothing is written."""
+def test_a_fit_under_jax_enable_x64_runs_mjx_in_float64(tmp_path):
+    """With JAX in double precision a fit builds its MJX inputs in float64 (the model's), says
+    so, and its MJX re-evaluation then agrees with the C engine's to float64 rounding."""
     import jax
 
     from bioimp.fit import run
 
-    spec = fit_spec.load(_write(tmp_path, TINY))
-    out = tmp_path / "out"
-    with (
-        jax.enable_x64(True),
-        pytest.raises(BioimpError, match="JAX_ENABLE_X64: a fit"),
-    ):
-        run.run(spec, out, progress=False, plots=False)
-    assert not out.exists()
+    text = TINY.replace("duration = 0.1", "duration = 0.02").replace(
+        "iterations = 3", "iterations = 2"
+    )
+    spec = fit_spec.load(_write(tmp_path, text))
+    with jax.enable_x64(True):
+        meta = run.run(spec, tmp_path / "out", progress=False, plots=False)
+    assert meta["environment"]["jax_precision"] == "float64"
+    assert np.isfinite(meta["loss"]["fitted"])
+    for label in ("initial", "fitted"):
+        ev = meta["evaluation"][label]
+        np.testing.assert_allclose(ev["mjx"]["loss"], ev["mujoco"]["loss"], rtol=1e-6)

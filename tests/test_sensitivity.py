@@ -523,17 +523,25 @@ effort = 0.005
 """
 
 
-def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
-    """The forward-mode derivatives a DGSM study writes (MJX, float32; gains, a plant parameter,
-    a goal offset and tau) against central differences in the unit coordinate of the same sweep points on
-    the C backend (float64, h = 1e-4): within 1e-2 of each metric's largest derivative."""
+@pytest.mark.parametrize("precision, tolerance", [("float32", 1e-2), ("float64", 1e-5)])
+def test_dgsm_derivatives_match_central_differences_of_the_c_backend(
+    tmp_path, precision, tolerance
+):
+    """The forward-mode derivatives a DGSM study writes (MJX in float32, or in float64 under
+    JAX_ENABLE_X64; gains, a plant parameter, a goal offset and tau) against central
+    differences in the unit coordinate of the same sweep points on the C backend (float64,
+    h = 1e-4): within 1e-2 (float32) or 1e-5 (float64) of each metric's largest derivative."""
     import dataclasses
+
+    import jax
 
     from bioimp.sensitivity import dgsm
     from bioimp.sweep import execute
 
     spec = sens_spec.load(_write(tmp_path, DGSM_POURING))
-    sensitivity.run(spec, tmp_path / "out", progress=False, plots=False)
+    with jax.enable_x64(precision == "float64"):
+        meta = sensitivity.run(spec, tmp_path / "out", progress=False, plots=False)
+    assert meta["environment"]["jax_precision"] == precision
     got = results.load(tmp_path / "out" / "samples").to_pylist()[: len(spec.unit)]
     axes, h = spec.sweep.axes, 1e-4
     points = {a.name: [] for a in axes}
@@ -559,7 +567,10 @@ def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
         chunk_size=n,
         extra_columns=(),
     )
-    execute.run(fd_spec, tmp_path / "fd", backend="mujoco", progress=False)
+    with jax.enable_x64(
+        precision == "float64"
+    ):  # the DMP's reference is rolled out in JAX
+        execute.run(fd_spec, tmp_path / "fd", backend="mujoco", progress=False)
     fd_rows = results.load(tmp_path / "fd").to_pylist()[:n]
     for metric in spec.metrics:
         auto = np.array([[r[dgsm.column(metric, a.name)] for a in axes] for r in got])
@@ -567,7 +578,9 @@ def test_dgsm_derivatives_match_central_differences_of_the_c_backend(tmp_path):
         central = (values[..., 0] - values[..., 1]) / (2 * h)
         scale = np.max(np.abs(central))
         assert scale > 0
-        np.testing.assert_allclose(auto, central, atol=1e-2 * scale, err_msg=metric)
+        np.testing.assert_allclose(
+            auto, central, atol=tolerance * scale, err_msg=metric
+        )
 
 
 def _unit(axis, value):
@@ -663,18 +676,3 @@ def test_the_spec_copy_names_a_relative_task_file_absolutely(tmp_path):
     copy = tomllib.loads((out / "spec.toml").read_text())
     assert copy["task"] == str(tmp_path / "tasks" / "hold.toml")
     assert sens_spec.load(out / "spec.toml").sweep.task == spec.sweep.task
-
-
-def test_a_gradient_study_under_jax_enable_x64_is_refused_before_anything_runs(
-    tmp_path,
-):
-    import jax
-
-    spec = sens_spec.load(_write(tmp_path, LOCAL))
-    out = tmp_path / "out"
-    with (
-        jax.enable_x64(True),
-        pytest.raises(BioimpError, match="JAX_ENABLE_X64: a local study"),
-    ):
-        sensitivity.run(spec, out, progress=False)
-    assert not out.exists()

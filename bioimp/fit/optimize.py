@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bioimp import adaptation, params, robots, sim
+from bioimp import _fields, adaptation, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 from bioimp.fit import robust as robust_mod
@@ -174,7 +174,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
     plants = None
     if robust is not None:
         plants = jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, jnp.float32), robust.plants
+            lambda a: jnp.asarray(a, _fields.mjx_dtype()), robust.plants
         )
     # forward mode keeps no residuals: the steps' checkpoints would only add barriers
     checkpoints = {"checkpoint_every": None} if problem.gradient == "forward" else {}
@@ -294,7 +294,7 @@ def fit(
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     optimizer = optimizer or optax.adam(0.1)
     z = jnp.asarray(
-        bounds.to_z(problem.fit_params, np.asarray(init, float)), jnp.float32
+        bounds.to_z(problem.fit_params, np.asarray(init, float)), _fields.mjx_dtype()
     )
     state = optimizer.init(z)
     n_starts, n_params = z.shape
@@ -482,14 +482,18 @@ def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
     if xp is np:
         return adaptation.make(model.nu, **fields, batch_shape=(len(values),), xp=np)
     return adaptation.make(
-        model.nu, **fields, batch_shape=(len(values),), dtype=dtype or jnp.float32
+        model.nu,
+        **fields,
+        batch_shape=(len(values),),
+        dtype=dtype or _fields.mjx_dtype(),
     )
 
 
 def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
-    """The metrics and loss of (S, P) values by the forward simulator: ``"mjx"`` (float32, as
-    fitted) or ``"mujoco"`` (the C engine, float64). With sampled plants the metrics are their
-    mean over the plants, ``loss`` the aggregate, and ``loss_per_plant`` (S, M) each plant's."""
+    """The metrics and loss of (S, P) values by the forward simulator: ``"mjx"`` (as fitted:
+    `bioimp._fields.mjx_dtype`) or ``"mujoco"`` (the C engine, float64). With sampled plants
+    the metrics are their mean over the plants, ``loss`` the aggregate, and ``loss_per_plant``
+    (S, M) each plant's."""
     task = problem.task
     model = task.model()
     reference = task.reference()
@@ -501,7 +505,7 @@ def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
     robust = problem.robust
     plants = None
     if robust is not None:
-        dtype = np.float64 if backend == "mujoco" else jnp.float32
+        dtype = np.float64 if backend == "mujoco" else _fields.mjx_dtype()
         plants = jax.tree_util.tree_map(lambda a: xp.asarray(a, dtype), robust.plants)
     gains, plant = _with_plants(gains, plants, len(values), xp)
     m = sim.simulate(

@@ -2,7 +2,8 @@
 
     OUT/fit.json         spec, hash, versions, device, timings, gradient report, and the best
                          start's initial and fitted gains re-evaluated by the forward simulator on
-                         MJX (float32, as fitted) and on the C engine (float64)
+                         MJX (as fitted: float32, or float64 under JAX_ENABLE_X64) and on the C
+                         engine (float64)
     OUT/fitted.toml      the best start's gains as a [fixed] table (the same lines serve a task
                          file's [gains])
     OUT/history.parquet  one row per iteration and start: loss, metrics, values, gradients, and
@@ -145,7 +146,6 @@ def run(
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
-    fields.refuse_float64("a fit")
     _check_dir(out_dir, overwrite)
     problem = problem_of(spec)
     init = initial_values(spec)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from bioimp import adaptation, params, sim
+from bioimp import _fields, adaptation, params, sim
 from bioimp.errors import BioimpError
 from bioimp.sim import _devices
 from bioimp.sweep import evaluate
@@ -77,6 +77,7 @@ def evaluator(spec):
     axes = spec.sweep.axes
     names = [a.name for a in axes]
     param_list = [a.param for a in axes]
+    dtype = _fields.mjx_dtype()  # float32, or float64 under JAX_ENABLE_X64
     compiled = {}
 
     def program(plan):
@@ -91,12 +92,12 @@ def evaluator(spec):
                 base, plan.base_gains, param_list, by_name, plan.joint_names, xp=jnp
             )
             gains = adaptation.Gains(
-                **{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()}
+                **{k: jnp.asarray(v, dtype) for k, v in fields.items()}
             )
             kwargs = params.plant_inputs(param_list, by_name, plan.model, xp=jnp)
             plant = (
                 sim.plant_params(
-                    plan.model, (theta.shape[0],), **kwargs, xp=jnp, dtype=np.float32
+                    plan.model, (theta.shape[0],), **kwargs, xp=jnp, dtype=dtype
                 )
                 if kwargs
                 else None
@@ -148,7 +149,7 @@ def evaluator(spec):
         values = np.stack([plan.values[n][rows] for n in names], axis=1)
         jac = unit_jacobian(axes, values)
         theta, dtheta = _devices.shard(
-            (jnp.asarray(values, jnp.float32), jnp.asarray(jac, jnp.float32))
+            (jnp.asarray(values, dtype), jnp.asarray(jac, dtype))
         )
         key = id(plan)
         if key not in compiled:

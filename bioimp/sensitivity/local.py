@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bioimp import adaptation, params, robots, sim
+from bioimp import _fields, adaptation, params, robots, sim
 from bioimp.errors import BioimpError
 
 
@@ -71,8 +71,10 @@ def nominal_values(spec) -> dict:
     return out
 
 
-def metric_function(spec, dtype=jnp.float32, model=None):
-    """``theta (P,) -> {metric: value}`` at one configuration, differentiable (MJX)."""
+def metric_function(spec, dtype=None, model=None):
+    """``theta (P,) -> {metric: value}`` at one configuration, differentiable (MJX), in
+    ``dtype`` (default `bioimp._fields.mjx_dtype`: float32, or float64 under JAX_ENABLE_X64)."""
+    dtype = dtype or _fields.mjx_dtype()
     sweep = spec.sweep
     task = sweep.loaded_task
     model = model if model is not None else task.model()
@@ -127,9 +129,10 @@ def metric_function(spec, dtype=jnp.float32, model=None):
     return metrics_of, n_steps
 
 
-def elasticities(spec, dtype=jnp.float32, model=None) -> tuple[list, dict]:
+def elasticities(spec, dtype=None, model=None) -> tuple[list, dict]:
     """Rows ``{"metric", "parameter", "index": "elasticity", "value", "conf": None}`` and the
     nominal metric values."""
+    dtype = dtype or _fields.mjx_dtype()
     nominal = nominal_values(spec)
     theta = jnp.asarray([nominal[n] for n in spec.names], dtype)
     fn, _ = metric_function(spec, dtype, model)

@@ -246,8 +246,7 @@ def run(
     out_dir = os.path.abspath(os.fspath(out_dir))
     local = spec.method == "local"
     _check_dir(out_dir, overwrite, local)
-    if spec.method in ("local", "dgsm"):  # autodiff through MJX, in float32
-        fields.refuse_float64(f"a {spec.method} study")
+    if spec.method in ("local", "dgsm"):  # autodiff through MJX
         if backend not in (None, "mjx"):
             what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
             raise BioimpError(
