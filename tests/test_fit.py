@@ -11,7 +11,7 @@ import pytest
 from bioimp import _fields as fields
 from bioimp import cli, params
 from bioimp.errors import BioimpError
-from bioimp.fit import bounds, loss, make_optimizer
+from bioimp.fit import bounds, loss, make_optimizer, run
 from bioimp.fit import spec as fit_spec
 from bioimp.sweep import spec as sweep_spec
 
@@ -197,6 +197,80 @@ def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
     )
     with pytest.raises(BioimpError, match="optimizer.schedule.name"):
         make_optimizer("adam", {}, schedule={"name": "adam"})
+    # an optimiser whose update needs a line search's value function is refused when made,
+    # not on the fit's first step
+    for name in ("lbfgs", "polyak_sgd"):
+        with pytest.raises(
+            BioimpError, match=f"optax.{name} needs more than the gradient"
+        ):
+            make_optimizer(name, {})
+
+
+@pytest.mark.parametrize(
+    "parameters, message",
+    [
+        (
+            {"k_min": {"bounds": [250, 300]}},
+            r"parameters.k_min: the corner \(k_min = 300\)",
+        ),
+        (
+            {"k_max": {"bounds": [1, 300]}},
+            r"parameters.k_max: the corner \(k_max = 1\)",
+        ),
+        ({"k_min.scale": {"bounds": [0.5, 200]}}, "k_min must be <= gains.k_max"),
+        (
+            {"k_init.W2": {"bounds": [1, 100]}, "k_min.W2": {"bounds": [1, 50]}},
+            r"k_init.W2 = 1, k_min.W2 = 50\) gives k_init = 1 for joint W2",
+        ),
+        (
+            {"k_init.W2": {"bounds": [1, 250]}, "k_min.W2": {"bounds": [0.5, 1]}},
+            r"k_init.W2 = 250, k_min.W2 = 1\) gives k_init = 250",
+        ),
+    ],
+)
+def test_bounds_whose_corners_break_the_laws_cross_field_rules_are_refused(
+    parameters, message
+):
+    """K_min <= K_max and K_min <= k_init <= K_max must hold everywhere inside the bounds;
+    before the fit runs (the fitted gains were refused only after every iteration)."""
+    spec = fit_spec.from_dict(
+        {"task": "pouring", "duration": 0.005, "starts": 1, "parameters": parameters}
+    )
+    with pytest.raises(BioimpError, match=message):
+        run.problem_of(spec)
+    inside = {"k_min": {"bounds": [1, 100]}, "k_init.W2": {"bounds": [100, 200]}}
+    run.problem_of(fit_spec.from_dict({"task": "pouring", "parameters": inside}))
+
+
+def test_a_problem_built_in_python_takes_partial_weights_and_checks_its_starts():
+    """`fit.Problem` fills in the loss terms left out (as a spec's [loss] does), and `fit.fit`
+    refuses starts of the wrong shape, non-finite, or outside the bounds before it compiles."""
+    from bioimp import fit
+
+    spec = fit_spec.from_dict(
+        {
+            "task": "pouring",
+            "duration": 0.005,
+            "parameters": {"pi": {"bounds": [0.5, 3]}},
+        }
+    )
+    problem = fit.Problem(
+        spec.loaded_task, spec.parameters, {}, {"tracking": 1.0, "effort": 0.005}, 10
+    )
+    assert problem.weights == loss.weights({"tracking": 1.0, "effort": 0.005})
+    with pytest.raises(BioimpError, match="loss: unknown term"):
+        fit.Problem(spec.loaded_task, spec.parameters, {}, {"speed": 1.0}, 10)
+    for init, message in (
+        ([[1.2, 1.0]], r"init: must have shape \(starts, 1\)"),
+        ([1.2], r"init: must have shape \(starts, 1\)"),
+        ([[10.0]], r"init: start 0 has pi = 10, outside its bounds \[0.5, 3\]"),
+        ([[1.0], [np.nan]], "init: start 1 has pi = nan"),
+        ([["a"]], "init: must be an"),
+    ):
+        with pytest.raises(BioimpError, match=message):
+            fit.fit(problem, init, iterations=1)
+    with pytest.raises(BioimpError, match="iterations: must be a positive integer"):
+        fit.fit(problem, [[1.0]], iterations=np.int64(0))
 
 
 def test_a_tiny_fit_end_to_end(tmp_path, capsys):

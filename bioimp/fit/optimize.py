@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 import time
 
 import jax
@@ -56,6 +57,9 @@ class Problem:
             raise BioimpError(
                 f"gradient: {self.gradient!r} is not one of {', '.join(GRADIENTS)}"
             )
+        # the terms left out take `loss.weights`' defaults; each one checked
+        object.__setattr__(self, "weights", loss.weights(self.weights))
+        _check_corners(self)
 
     @property
     def names(self) -> list[str]:
@@ -65,6 +69,46 @@ class Problem:
     def step(self):
         """The compiled ``value_and_grad`` of the summed loss, built once per problem."""
         return jax.jit(_setup(self))
+
+
+def _check_corners(problem: Problem) -> None:
+    """Every point inside the bounds must give gains the law accepts. Each parameter's bounds
+    lie in its own range (`bioimp.fit.bounds.FitParam`); the rules across fields, K_min <=
+    K_max and K_min <= k_init <= K_max, are monotone in every parameter (values and positive
+    factors), so they hold everywhere iff they hold at two corners: K_min's parameters at their
+    upper bounds and K_max's at their lower ones, with k_init's at either end (the others at
+    their lower bounds in the first, upper in the second)."""
+    task = problem.task
+    model = task.model()
+    joints = robots.joint_names(model)
+    base = {**task.gains, **problem.fixed}
+    base_gains = adaptation.make(model.nu, **base, xp=np)
+    worst = {"k_min": 1, "k_max": 0}
+    values = {
+        p.name: np.array(
+            [
+                (p.lo, p.hi)[worst.get(p.param.target, 0)],
+                (p.lo, p.hi)[worst.get(p.param.target, 1)],
+            ]
+        )
+        for p in problem.fit_params
+    }
+    param_list = [p.param for p in problem.fit_params]
+    found = params.first_invalid(
+        params.gain_fields(base, base_gains, param_list, values, joints),
+        param_list,
+        values,
+        joints,
+    )
+    if found is not None:
+        message = re.sub(
+            r"configuration \d+ \(",
+            "the corner (",
+            found.replace("axes.", "parameters."),
+        )
+        raise BioimpError(
+            f"{message}; narrow the bounds so that every point inside obeys it"
+        )
 
 
 @dataclasses.dataclass
@@ -137,8 +181,8 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
     fn = getattr(optax, str(name), None)
     if not callable(fn) or str(name).startswith("_"):
         raise BioimpError(
-            f"optimizer.name: {name!r} is not an optax optimiser (e.g. adam, adamw, sgd, "
-            "lbfgs is not supported: it needs a line search)"
+            f"optimizer.name: {name!r} is not an optax optimiser (e.g. adam, adamw, sgd; "
+            "those that need a line search, such as lbfgs, are not supported)"
         )
     try:
         opt = fn(**args)
@@ -146,6 +190,14 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
         raise BioimpError(f"optimizer: {name}: {err}") from None
     if not isinstance(opt, optax.GradientTransformation):
         raise BioimpError(f"optimizer.name: optax.{name} is not an optimiser")
+    z = jnp.zeros(1)
+    try:  # the loop gives each update the gradient and the parameters, nothing else
+        opt.update(z, opt.init(z), z)
+    except TypeError as err:
+        raise BioimpError(
+            f"optimizer.name: optax.{name} needs more than the gradient and the parameters "
+            f"({err}); use a first-order optimiser such as adam, adamw or sgd"
+        ) from None
     return opt
 
 
@@ -258,6 +310,30 @@ def _setup(problem: Problem):
     return forward
 
 
+def _check_init(problem: Problem, init) -> None:
+    """``init`` is (S, P) finite values, each inside its parameter's bounds (the fit's map into
+    the bounds would otherwise move them there silently)."""
+    names = problem.names
+    try:
+        values = np.asarray(init, float)
+    except (TypeError, ValueError):
+        raise BioimpError("init: must be an (S, P) array of numbers") from None
+    if values.ndim != 2 or values.shape[1] != len(names) or values.shape[0] < 1:
+        raise BioimpError(
+            f"init: must have shape (starts, {len(names)}), one column per parameter "
+            f"({', '.join(names)}); got {values.shape}"
+        )
+    for j, p in enumerate(problem.fit_params):
+        column = values[:, j]
+        bad = ~(np.isfinite(column) & (column >= p.lo) & (column <= p.hi))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise BioimpError(
+                f"init: start {i} has {p.name} = {column[i]:g}, outside its bounds "
+                f"[{p.lo:g}, {p.hi:g}]"
+            )
+
+
 def fit(
     problem: Problem,
     init: np.ndarray,
@@ -290,8 +366,12 @@ def fit(
     Returns:
       A `FitResult`.
     """
-    if not isinstance(iterations, int) or iterations < 1:
+    if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer):
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
+    if iterations < 1:
+        raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
+    iterations = int(iterations)
+    _check_init(problem, init)
     optimizer = optimizer or optax.adam(0.1)
     z = jnp.asarray(
         bounds.to_z(problem.fit_params, np.asarray(init, float)), _fields.mjx_dtype()
