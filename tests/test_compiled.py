@@ -339,3 +339,42 @@ def test_runs_from_two_python_threads_take_turns(problem):
         want = run(g)
         for name in want:
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_a_run_that_blows_up_is_reported_diverged_not_reset(problem):
+    """MuJoCo resets a simulation whose state turns non-finite or huge to qpos0 and goes on;
+    neither engine may score that reset run. A wrench of 1e12 N at the hand, or a plant whose
+    links have almost no mass, is diverged with NaN metrics (as on MJX, which never resets),
+    the sound runs beside them are not, and the caller's model keeps its flags."""
+    model, gains, x_r, x_r_dot = problem
+    flags = model.opt.disableflags
+    force = np.zeros((STEPS, 2, 6))
+    force[:, 1, 2] = (
+        1e12  # the second profile, weighted in for the last configuration only
+    )
+    weights = np.zeros((B, 2))
+    weights[:, 0], weights[-1, 1] = 1.0, 1.0
+    scale = np.ones(B)
+    scale[0] = 1e-9
+    plant = sim.plant_params(model, (B,), mass_scale=scale, armature=0.0)
+    for engine in mujoco_backend.ENGINES:
+        for kwargs, bad in (
+            (dict(force=force, weights=weights), B - 1),
+            (dict(plant=plant), 0),
+        ):
+            m, _ = mujoco_backend.rollout(
+                model,
+                sim.SimOptions(n_steps=STEPS),
+                gains,
+                x_r,
+                x_r_dot,
+                kwargs.get("force"),
+                kwargs.get("weights"),
+                plant=kwargs.get("plant"),
+                engine=engine,
+            )
+            want = np.arange(B) == bad
+            np.testing.assert_array_equal(m["diverged"], want, err_msg=engine)
+            assert np.all(np.isnan(m["rmse"][want])), engine
+            assert np.all(np.isfinite(m["rmse"][~want])), engine
+    assert model.opt.disableflags == flags

@@ -214,7 +214,8 @@ class Plant:
         if model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
             raise BioimpError(
                 "model.opt.integrator: the MJX backend runs the Euler integrator; set "
-                'integrator="Euler" in the MJCF <option> (the C backend runs any)'
+                'integrator="Euler" in the MJCF <option> (the C backend also runs "implicit" '
+                'and "implicitfast")'
             )
         self.q_range = joint_range(model)
         model = physics_model(model, joint_limits)

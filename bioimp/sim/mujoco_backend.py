@@ -91,6 +91,12 @@ def rollout(
     )
     if engine not in ENGINES:
         raise BioimpError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
+    if model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+        raise BioimpError(
+            "model.opt.integrator: the C backend steps around the controller with mj_step1 and "
+            "mj_step2, which integrate Euler, implicit and implicitfast but run RK4 as Euler; "
+            'set integrator="Euler" (or "implicit", "implicitfast") in the MJCF <option>'
+        )
     q_range = joint_range(model)
     model = physics_model(model, opts.joint_limits)
     site = robots.end_effector_site(model)
@@ -189,21 +195,24 @@ def _numpy_loop(
                 mix @ force[i], site_xpos[:, site], xipos[:, body], np
             )
         sims.step(stage=VEL_STAGE)
-        acc, record = account(
-            acc,
-            cmd,
-            q=q,
-            q_dot=q_dot,
-            x_r=x_r[i],
-            x_r_dot=x_r_dot[i],
-            q_next=qpos,
-            q_dot_next=qvel,
-            limits=limits,
-            opts=opts,
-            q_range=q_range,
-            xp=np,
-            record=bool(every) and i % every == 0,
-        )
+        with np.errstate(
+            over="ignore", invalid="ignore"
+        ):  # a diverged run: flagged, NaN
+            acc, record = account(
+                acc,
+                cmd,
+                q=q,
+                q_dot=q_dot,
+                x_r=x_r[i],
+                x_r_dot=x_r_dot[i],
+                q_next=qpos,
+                q_dot_next=qvel,
+                limits=limits,
+                opts=opts,
+                q_range=q_range,
+                xp=np,
+                record=bool(every) and i % every == 0,
+            )
         if record is not None:
             for name, value in record.items():
                 records[name].append(np.array(value))
