@@ -17,7 +17,20 @@ from bioimp.errors import BioimpError
 
 __version__ = "0.1.0"
 # loaded on first use (PEP 562), so a command that computes nothing does not import JAX
-_SUBMODULES = ("adaptation", "demos", "dmp", "metrics", "robots", "sim")
+_SUBMODULES = (
+    "adaptation",
+    "demos",
+    "dmp",
+    "fit",
+    "metrics",
+    "params",
+    "reproduce",
+    "robots",
+    "sensitivity",
+    "sim",
+    "sweep",
+    "tasks",
+)
 _FROM_SIM = ("SimResult", "simulate")
 __all__ = [
     "BioimpError",
@@ -27,10 +40,16 @@ __all__ = [
     "demos",
     "dmp",
     "enable_compilation_cache",
+    "fit",
     "metrics",
+    "params",
+    "reproduce",
     "robots",
+    "sensitivity",
     "sim",
     "simulate",
+    "sweep",
+    "tasks",
 ]
 
 

@@ -273,6 +273,12 @@ def as_numbers(value, where: str) -> np.ndarray:
         raise BioimpError(
             f"{where}: must be a number or a list of numbers, got {value!r}"
         )
+    if isinstance(value, jax.core.Tracer):
+        raise BioimpError(
+            f"{where}: traced by JAX (jax.grad, jax.jit, jax.vmap); `make` checks concrete "
+            "values, so build the gains outside and set the traced field with "
+            f"dataclasses.replace(gains, {where.rsplit('.', 1)[-1]}=...)"
+        )
     try:
         return np.asarray(value, dtype=float)
     except (TypeError, ValueError):

@@ -202,6 +202,15 @@ def _positive(name, value):
     return arr
 
 
+def _per_joint(name, value, n_joints):
+    """A scalar or one value per joint, as (n_joints,) floats."""
+    if value.shape not in ((), (n_joints,)):
+        raise BioimpError(
+            f"{name}: a scalar or one value per joint ({n_joints}), got shape {value.shape}"
+        )
+    return np.broadcast_to(value, (n_joints,)).astype(float)
+
+
 def fit(
     demo,
     dt,
@@ -251,15 +260,13 @@ def fit(
         raise BioimpError(f"n_basis: must be an integer >= 2, got {n_basis!r}")
     if not 0.0 < overlap < 1.0:
         raise BioimpError(f"overlap: must lie in (0, 1), got {overlap!r}")
-    if regularization < 0:
-        raise BioimpError(f"regularization: must be >= 0, got {regularization!r}")
+    if not (np.isfinite(regularization) and regularization >= 0):
+        raise BioimpError(
+            f"regularization: must be a finite number >= 0, got {regularization!r}"
+        )
     n_samples, n_joints = demo.shape
-    k = np.broadcast_to(_positive("k", k), (n_joints,)).astype(float)
-    d = (
-        2.0 * np.sqrt(k)
-        if d is None
-        else np.broadcast_to(_positive("d", d), (n_joints,))
-    )
+    k = _per_joint("k", _positive("k", k), n_joints)
+    d = 2.0 * np.sqrt(k) if d is None else _per_joint("d", _positive("d", d), n_joints)
     alpha_s, tau = float(_positive("alpha_s", alpha_s)), float(_positive("tau", tau))
 
     # First step: the phase along the demonstration (Eq. 3, solved exactly).
@@ -346,14 +353,29 @@ def velocity(params: DMPParams, state: DMPState) -> Float[Array, " n_joints"]:
 
 
 def with_task(params: DMPParams, *, x0=None, goal=None, tau=None) -> DMPParams:
-    """The same movement with another start, goal and/or temporal constant (None keeps the fit's)."""
+    """The same movement with another start, goal and/or temporal constant (None keeps the
+    fit's). x0 and goal are a scalar or (n,); tau a scalar > 0. Concrete values are checked
+    (finite, tau > 0); traced ones (under jax.vmap or jax.grad) only by shape."""
     changes = {}
     dtype = params.x0.dtype
-    if x0 is not None:
-        changes["x0"] = jnp.broadcast_to(jnp.asarray(x0, dtype), params.x0.shape)
-    if goal is not None:
-        changes["goal"] = jnp.broadcast_to(jnp.asarray(goal, dtype), params.goal.shape)
+    for name, value, shape in (
+        ("x0", x0, params.x0.shape),
+        ("goal", goal, params.goal.shape),
+    ):
+        if value is None:
+            continue
+        if np.shape(value) not in ((), shape):
+            raise BioimpError(
+                f"{name}: expected a scalar or {shape}, got {np.shape(value)}"
+            )
+        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(value)):
+            raise BioimpError(f"{name}: must be finite")
+        changes[name] = jnp.broadcast_to(jnp.asarray(value, dtype), shape)
     if tau is not None:
+        if np.shape(tau) != ():
+            raise BioimpError(f"tau: expected a scalar, got shape {np.shape(tau)}")
+        if not isinstance(tau, jax.core.Tracer) and not (np.isfinite(tau) and tau > 0):
+            raise BioimpError(f"tau: must be a finite number > 0 s, got {tau!r}")
         changes["tau"] = jnp.asarray(tau, dtype)
     return dataclasses.replace(params, **changes)
 
@@ -382,10 +404,18 @@ def rollout(
       ``(x, x_dot)``: reference angles (rad) and velocities (rad/s), each (n_steps, n), sample i at
       time i * dt; sample 0 is the start at rest.
     """
-    if scheme not in SCHEMES:  # a Python-level check: scheme is static
+    if scheme not in SCHEMES:  # Python-level checks: scheme and n_steps are static
         raise BioimpError(
             f"scheme: {scheme!r} is not one of {', '.join(map(repr, SCHEMES))}"
         )
+    if (
+        isinstance(n_steps, bool)
+        or not isinstance(n_steps, int | np.integer)
+        or n_steps < 1
+    ):
+        raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
+    if not isinstance(dt, jax.core.Tracer) and not (np.isfinite(dt) and dt > 0):
+        raise BioimpError(f"dt: must be a positive sample period in s, got {dt!r}")
     params = with_task(params, x0=x0, goal=goal, tau=tau)
     state = initial_state(params)
 

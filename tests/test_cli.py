@@ -280,6 +280,30 @@ def test_commands_that_compute_nothing_do_not_load_the_simulator(argv):
     assert out.strip().endswith("loaded: []"), out
 
 
+def test_every_public_subpackage_is_reached_from_the_package():
+    """``import bioimp`` then ``bioimp.tasks.get(...)`` (as the docstrings write it), for each
+    public module, in a fresh interpreter; none of them is loaded before it is reached."""
+    import subprocess
+    import sys
+
+    import bioimp
+
+    code = (
+        "import sys, bioimp\n"
+        "early = [m for m in bioimp._SUBMODULES if 'bioimp.' + m in sys.modules]\n"
+        "print('early:', early)\n"
+        "for name in bioimp._SUBMODULES:\n"
+        "    assert getattr(bioimp, name).__name__ == 'bioimp.' + name, name\n"
+        "print(bioimp.tasks.get('pouring').name)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert "early: []" in out and out.strip().endswith("pouring"), out
+    assert {"tasks", "fit", "sweep", "sensitivity", "params"} <= set(bioimp._SUBMODULES)
+    assert set(bioimp._SUBMODULES) <= set(bioimp.__all__)
+
+
 def test_the_suite_removes_its_own_compilation_caches_when_the_process_ends(tmp_path):
     """`bench.suite` compiles into temporary caches of its own (never the user's); they are
     removed at exit, so repeated benchmarks do not fill the temporary folder."""

@@ -284,12 +284,41 @@ def test_bad_demo_is_rejected(demo, dt, message):
         ({"n_basis": 1}, "n_basis"),
         ({"overlap": 1.5}, "overlap"),
         ({"k": -1.0}, "k: must be positive"),
+        (
+            {"k": [1.0, 2.0, 3.0]},
+            r"k: a scalar or one value per joint \(7\), got shape \(3,\)",
+        ),
+        ({"d": [1.0, 2.0]}, "d: a scalar or one value per joint"),
+        (
+            {"regularization": float("nan")},
+            "regularization: must be a finite number >= 0",
+        ),
         ({"velocities": np.zeros((5, 7))}, "velocities: shape"),
     ],
 )
 def test_bad_option_is_rejected(smooth_demo, option, message):
     with pytest.raises(BioimpError, match=message):
         dmp.fit(smooth_demo[:100], DT, **option)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"n_steps": -1}, "n_steps: must be a positive integer, got -1"),
+        ({"n_steps": 2.7}, "n_steps: must be a positive integer, got 2.7"),
+        ({"n_steps": 10, "dt": -0.001}, "dt: must be a positive sample period"),
+        ({"n_steps": 10, "tau": 0.0}, "tau: must be a finite number > 0 s"),
+        (
+            {"n_steps": 10, "goal": np.zeros(3)},
+            r"goal: expected a scalar or \(7,\), got \(3,\)",
+        ),
+        ({"n_steps": 10, "x0": [np.nan] * 7}, "x0: must be finite"),
+    ],
+)
+def test_bad_rollout_arguments_are_named(smooth_demo, kwargs, message):
+    params = dmp.fit(smooth_demo[:100], DT)
+    with pytest.raises(BioimpError, match=message):
+        dmp.rollout(params, kwargs.pop("n_steps"), kwargs.pop("dt", DT), **kwargs)
 
 
 def test_sample_times_accepted(smooth_demo):

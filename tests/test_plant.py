@@ -192,6 +192,35 @@ def test_bad_plant_values_are_named(pouring, kwargs, message):
         sim.plant_params(model, (B,), **kwargs)
 
 
+def test_a_shape_that_is_both_the_batch_and_one_per_body_or_joint_is_refused(pouring):
+    """A batch of 10 configurations on the 10-body arm (or 7 on its 7 joints): a (10,) mass
+    scale could be either, so it is refused; batch + (1,) is one value per configuration."""
+    model, _, _ = pouring
+    with pytest.raises(
+        BioimpError, match=r"mass_scale: shape \(10,\) is both the batch"
+    ):
+        sim.plant_params(
+            model, (model.nbody,), mass_scale=np.linspace(1, 2, model.nbody)
+        )
+    with pytest.raises(
+        BioimpError, match=r"damping: shape \(7,\) is both.*give \(7, 1\)"
+    ):
+        sim.plant_params(model, (model.nv,), damping=np.linspace(0, 1, model.nv))
+    scales = np.linspace(1, 2, model.nbody)
+    plant = sim.plant_params(model, (model.nbody,), mass_scale=scales[:, None])
+    np.testing.assert_allclose(
+        plant.body_mass, scales[:, None] * np.asarray(model.body_mass)[None]
+    )
+    damping = np.linspace(0, 1, model.nv)
+    plant = sim.plant_params(model, (model.nv,), damping=damping[:, None])
+    np.testing.assert_allclose(
+        plant.dof_damping, np.repeat(damping[:, None], model.nv, 1)
+    )
+    # per body on another batch is unambiguous, as before
+    plant = sim.plant_params(model, (2,), mass_scale=scales)
+    np.testing.assert_allclose(plant.body_mass[1], scales * np.asarray(model.body_mass))
+
+
 def test_a_plant_of_another_batch_is_refused(pouring):
     model, ref, gains = pouring
     g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)

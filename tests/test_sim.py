@@ -130,14 +130,15 @@ def test_parity_gravity_compensation_and_original_law(baxter, reach_dmp):
 
 
 def test_parity_float64(baxter, reach_dmp):
+    model = (
+        baxter  # put on the device in float32 first: the float64 run gets its own plant
+    )
+    bioimp.simulate(model, reach_dmp, _random_gains(1), backend="mjx", n_steps=2)
     with jax.enable_x64(True):
         params = jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, jnp.float64), reach_dmp
         )
         gains = _random_gains(3, seed=3, dtype=jnp.float64)
-        model = bioimp.robots.load(
-            "baxter_left"
-        )  # a fresh model: a fresh float64 plant
         kwargs = dict(n_steps=ONE_SECOND, trace_every=100)
         c = bioimp.simulate(model, params, gains, backend="mujoco", **kwargs)
         x = bioimp.simulate(model, params, gains, backend="mjx", **kwargs)
@@ -345,6 +346,17 @@ def test_default_backend_follows_the_device(baxter):
         ({"compensation": "full"}, "compensation"),
         ({"n_steps": 500}, "n_steps: 500 is longer than the reference"),
         ({"gains": "pouring"}, "gains: must be a bioimp.adaptation.Gains"),
+        ({"reference": "pouring"}, "reference: a posture .* got str 'pouring'"),
+        (
+            {
+                "gains": dataclasses.replace(
+                    adaptation.paper("pouring"), beta=np.ones((3, 7))
+                )
+            },
+            r"gains.beta: has shape \(3, 7\), but the gains' batch shape .* makes it \(7,\)",
+        ),
+        ({"nthread": -1}, r"nthread: must be an integer >= 0 \(0: all CPUs\), got -1"),
+        ({"nthread": "a"}, "nthread: must be an integer >= 0"),
         (
             {
                 "gains": adaptation.make(
@@ -376,23 +388,55 @@ def test_dmp_reference_with_wrong_joints(baxter):
         bioimp.simulate(baxter, params, adaptation.paper("pouring"), n_steps=10)
 
 
-def test_model_with_non_euler_integrator_is_refused_by_mjx(tmp_path):
-    path = tmp_path / "rk4.xml"
-    path.write_text(
-        DIVERGENT_ARM.format(kappa=1.0).replace(
-            'gravity="0 0 0"', 'gravity="0 0 0" integrator="RK4"'
-        )
-    )
-    model = bioimp.robots.load(path)
+def test_an_integrator_a_backend_would_not_run_is_refused(tmp_path):
+    """MJX runs Euler; the C backend's split step (mj_step1, mj_step2) runs Euler and the implicit
+    integrators but would run RK4 as Euler, so RK4 is refused there rather than misreported."""
     gains = adaptation.make(
         1, pi=1.0, delta=0.01, alpha=1.0, beta=1.0, a=0.1, b=1.0, k_min=1, k_max=10
     )
-    with pytest.raises(BioimpError, match="integrator"):
-        bioimp.simulate(model, np.zeros(1), gains, n_steps=10, backend="mjx")
-    assert (
-        bioimp.simulate(model, np.zeros(1), gains, n_steps=10, backend="mujoco").backend
-        == "mujoco"
+
+    def arm(integrator):
+        path = tmp_path / f"{integrator}.xml"
+        path.write_text(
+            DIVERGENT_ARM.format(kappa=1.0).replace(
+                'gravity="0 0 0"', f'gravity="0 0 0" integrator="{integrator}"'
+            )
+        )
+        return bioimp.robots.load(path)
+
+    for backend in ("mjx", "mujoco"):
+        with pytest.raises(BioimpError, match="model.opt.integrator"):
+            bioimp.simulate(arm("RK4"), np.zeros(1), gains, n_steps=10, backend=backend)
+    with pytest.raises(BioimpError, match="model.opt.integrator: the MJX backend"):
+        bioimp.simulate(arm("implicit"), np.zeros(1), gains, n_steps=10, backend="mjx")
+    r = bioimp.simulate(
+        arm("implicit"), np.zeros(1), gains, n_steps=10, backend="mujoco"
     )
+    assert r.backend == "mujoco"
+
+
+def test_a_model_edited_in_place_is_simulated_as_edited_on_mjx(tmp_path):
+    """MJX puts a model on the device once and caches it; an edit to the same model object (the
+    joint's spring here) is seen by the next run, which agrees with the C backend's again."""
+    path = tmp_path / "arm.xml"
+    path.write_text(DIVERGENT_ARM.format(kappa=20.0))
+    model = bioimp.robots.load(path)
+    reference = demos.minimum_jerk([0.0], [0.1], 0.1, DT)
+    gains = adaptation.make(
+        1, pi=1.0, delta=0.01, alpha=5.0, beta=30.0, a=0.05, b=10.0, k_min=2, k_max=200
+    )
+
+    def both():
+        return [
+            float(bioimp.simulate(model, reference, gains, backend=b).metrics["rmse"])
+            for b in ("mjx", "mujoco")
+        ]
+
+    before = both()
+    model.jnt_stiffness[0] = -100.0  # a stronger divergent field
+    after = both()
+    np.testing.assert_allclose(after[0], after[1], rtol=PARITY_RTOL_F32)
+    assert abs(after[1] - before[1]) > 10 * PARITY_RTOL_F32 * before[1]
 
 
 def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
@@ -707,6 +751,55 @@ def test_n_steps_must_be_a_positive_integer(baxter, reach_dmp, n_steps):
             n_steps=n_steps,
             backend="mujoco",
         )
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+@pytest.mark.parametrize("reference", ["posture", "dmp"])
+def test_n_steps_beyond_the_step_cap_is_refused_before_anything_is_built(
+    baxter, reach_dmp, backend, reference
+):
+    """Task files and sweeps hold a run to the step cap; so does `simulate` (a posture
+    reference of 1e11 steps was a 5 TiB allocation, a DMP one an abort inside XLA)."""
+    with pytest.raises(
+        BioimpError, match="n_steps: 100,000,000,000 control steps, more"
+    ):
+        bioimp.simulate(
+            baxter,
+            NEUTRAL if reference == "posture" else reach_dmp,
+            adaptation.paper("pouring"),
+            n_steps=10**11,
+            backend=backend,
+        )
+
+
+def test_the_c_backend_under_a_jax_transformation_is_refused_by_name(baxter, reach_dmp):
+    """jax.grad (or jit) through the C backend, the CPU's default, names the backend that can
+    be differentiated rather than failing inside numpy on a tracer."""
+    base = adaptation.paper("pouring")
+
+    def rmse(pi, backend):
+        gains = dataclasses.replace(base, pi=pi)
+        r = bioimp.simulate(baxter, reach_dmp, gains, n_steps=5, backend=backend)
+        return r.metrics["rmse"]
+
+    with pytest.raises(
+        BioimpError, match=r"backend: JAX traces this call's gains.*backend=\"mjx\""
+    ):
+        jax.grad(rmse)(1.2, "mujoco")
+    with pytest.raises(
+        BioimpError, match=r"gains.pi: traced by JAX.*replace\(gains, pi=\.\.\.\)"
+    ):
+        jax.grad(
+            lambda pi: (
+                adaptation.make(7, **{**adaptation.PAPER_GAINS["pouring"], "pi": pi}).pi
+            )
+        )(1.2)
+    with pytest.raises(BioimpError, match="backend: JAX traces this call's reference"):
+        jax.jit(
+            lambda goal: bioimp.simulate(
+                baxter, reach_dmp, base, n_steps=5, goal=goal, backend="mujoco"
+            ).metrics["rmse"]
+        )(reach_dmp.goal)
 
 
 def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):

@@ -264,6 +264,16 @@ base = "sawing"
             "reference.posture: needs 7",
         ),
         (
+            "[demonstration]\nfile = 'demo.csv'\nrate = 100\n[dmp]\nn_basis = 'many'",
+            {},
+            "dmp.n_basis: must be an integer >= 2, got 'many'",
+        ),
+        (
+            "[demonstration]\nfile = 'demo.csv'\nrate = 100\n[dmp]\nk = 'stiff'",
+            {},
+            "dmp.k: must be a positive number, got 'stiff'",
+        ),
+        (
             "duration = 1\n[reference]\nposture = [0,0,0,0,0,0,0]\n[gains]\nbase = 'juggle'",
             {},
             "gains.base",
@@ -429,3 +439,20 @@ def test_a_ragged_csv_names_its_line(tmp_path):
     path.write_text("1,2,3\n4,x,6\n")
     with pytest.raises(BioimpError, match="line 2 has a non-numeric cell 'x'"):
         read_table(path, "force.file", (3, 6))
+
+
+def test_the_task_api_names_its_bad_arguments():
+    """`tasks.get` with something that is not a name or a path, and `Task.wrench` with a
+    negative payload (an upward weight) or a non-finite force scale, are named errors."""
+    with pytest.raises(BioimpError, match="task: a built-in task's name .* got None"):
+        tasks.get(None)
+    task = tasks.get("handover")
+    with pytest.raises(
+        BioimpError, match="payload_mass: must be a finite number >= 0 kg"
+    ):
+        task.wrench(payload_mass=-1.0)
+    with pytest.raises(
+        BioimpError, match="force_scale: must be a finite number, got nan"
+    ):
+        task.wrench(force_scale=float("nan"))
+    np.testing.assert_allclose(task.wrench(payload_mass=0.0), 0.0)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import weakref
 from typing import Literal
 
@@ -25,7 +26,7 @@ import jax
 import mujoco
 import numpy as np
 
-from bioimp import adaptation, dmp
+from bioimp import _fields, adaptation, dmp
 from bioimp.errors import BioimpError
 from bioimp.sim import _plant, mjx_backend, mujoco_backend
 from bioimp.sim._control import TRACE_FIELDS
@@ -108,14 +109,26 @@ def _dmp_rollout_batched(params, n_steps, dt, scheme):
 
 
 def _plant_and_cache(model, joint_limits):
-    """The MJX plant of a model and its cache of compiled runs, built once per model object."""
+    """The MJX plant of a model and its cache of compiled runs, built once per model object,
+    content and JAX precision: a model edited in place (its gravity, a mass, the time step) is
+    put on the device again, and one put there in float32 is not one of float64."""
+    buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(
+        model, None, buffer
+    )  # every field, as MuJoCo saves it (16 kB: 15 us)
+    content = hashlib.sha256(buffer).hexdigest()
     plants = _PLANTS.setdefault(model, {})
-    if joint_limits not in plants:
+    key = (joint_limits, _fields.mjx_precision(), content)
+    if key not in plants:
+        for old in [
+            k for k in plants if k[2] != content
+        ]:  # the model's earlier content
+            del plants[old]
         # concrete device arrays even when the first call is traced (simulate inside jax.jit or
         # jax.grad): the plant is cached, and a cached tracer would leak into later traces
         with jax.ensure_compile_time_eval():
-            plants[joint_limits] = (mjx_backend.Plant(model, joint_limits), {})
-    return plants[joint_limits]
+            plants[key] = (mjx_backend.Plant(model, joint_limits), {})
+    return plants[key]
 
 
 def _check_gains(gains, n_joints):
@@ -127,6 +140,15 @@ def _check_gains(gains, n_joints):
         raise BioimpError(
             f"gains: built for {gains.n_joints} joints but the model has {n_joints}"
         )
+    batch = gains.batch_shape  # a Gains built by hand: every field of one batch shape
+    for name in adaptation.SCALAR_FIELDS + adaptation.JOINT_FIELDS:
+        want = batch + ((n_joints,) if name in adaptation.JOINT_FIELDS else ())
+        got = tuple(np.shape(getattr(gains, name)))
+        if got != want:
+            raise BioimpError(
+                f"gains.{name}: has shape {got}, but the gains' batch shape (that of pi) "
+                f"makes it {want}; adaptation.make builds consistent gains"
+            )
 
 
 def simulate(
@@ -208,6 +230,16 @@ def simulate(
         or n_steps < 1
     ):
         raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
+    if n_steps is not None:  # before a reference of that length is built
+        _fields.check_steps(int(n_steps), "n_steps:")
+    if (
+        isinstance(nthread, bool)
+        or not isinstance(nthread, int | np.integer)
+        or nthread < 0
+    ):
+        raise BioimpError(
+            f"nthread: must be an integer >= 0 (0: all CPUs), got {nthread!r}"
+        )
     if isinstance(reference, dmp.DMPParams):
         check_dmp_reference(reference, n)
         if n_steps is None:
@@ -241,6 +273,25 @@ def simulate(
     if backend == "mjx":
         return _simulate_mjx(
             model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
+        )
+    traced = [
+        name
+        for name, value in (
+            ("gains", gains),
+            ("reference", ref),
+            ("force", wrench),
+            ("force_weights", weights),
+            ("plant", plant),
+        )
+        if any(
+            isinstance(leaf, jax.core.Tracer)
+            for leaf in jax.tree_util.tree_leaves(value)
+        )
+    ]
+    if traced:
+        raise BioimpError(
+            f"backend: JAX traces this call's {', '.join(traced)} (jax.grad, jax.jit or "
+            'jax.vmap), and the C backend ("mujoco") runs outside JAX; use backend="mjx"'
         )
     return _simulate_mujoco(
         model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread, plant

@@ -25,7 +25,14 @@ def explicit_reference(reference, n_joints: int, n_steps: int | None, dt: float)
                 f"reference: velocities shape {xd.shape} does not match angles {x.shape}"
             )
     else:
-        x = np.asarray(reference, float)
+        try:
+            x = np.asarray(reference, float)
+        except (TypeError, ValueError):
+            raise BioimpError(
+                "reference: a posture (n,), joint angles (T, n), a pair (angles, velocities) "
+                f"or a fitted DMP (bioimp.dmp.fit); got {type(reference).__name__} "
+                f"{reference!r:.60}"
+            ) from None
         xd = None
     if x.ndim == 1:
         x = x[None, :]

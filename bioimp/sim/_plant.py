@@ -105,10 +105,11 @@ def plant_params(
       model: the nominal robot.
       batch_shape: the configurations' batch shape.
       mass_scale: factor on every body's mass and inertia: a scalar, (nbody,), or either with
-        the batch axes in front.
+        the batch axes in front (batch or batch + (1,): one factor per configuration).
       damping, armature, friction: the plant's joint damping (N m s/rad), armature (kg m^2) and
-        smooth Coulomb friction (N m): (nv,) or batch + (nv,); None keeps the model's (no
-        friction).
+        smooth Coulomb friction (N m): a scalar, (nv,), batch, batch + (1,) or batch + (nv,);
+        None keeps the model's (no friction). A value whose shape is both the batch shape and
+        (nbody,) or (nv,) is refused as ambiguous: give batch + (1,) or batch + (nbody,).
       payload_mass: kg at the end effector body's centre of mass: a scalar or batch-shaped.
       com_offset: m, (3,) or batch + (3,): the end effector body's centre of mass (and the
         payload on it) moved by this in the body's frame.
@@ -130,12 +131,21 @@ def plant_params(
     def given(value, name, tail, lo_open=False, signed=False):
         v = xp.asarray(value, dtype)
         allowed = (
-            [(), tail, batch_shape, batch_shape + tail] if tail else [(), batch_shape]
+            [(), tail, batch_shape, batch_shape + (1,), batch_shape + tail]
+            if tail
+            else [(), batch_shape]
         )
         if tuple(v.shape) not in [tuple(a) for a in allowed]:
+            shapes = ", ".join(map(str, dict.fromkeys(map(tuple, allowed))))
             raise BioimpError(
-                f"{name}: expected a shape among {', '.join(map(str, dict.fromkeys(map(tuple, allowed))))}, "
-                f"got {tuple(v.shape)}"
+                f"{name}: expected a shape among {shapes}, got {tuple(v.shape)}"
+            )
+        if tail and batch_shape == tail and tuple(v.shape) == tail:
+            each = "body" if tail == per_body else "joint"
+            raise BioimpError(
+                f"{name}: shape {tail} is both the batch shape and one value per {each}; give "
+                f"{batch_shape + (1,)} for one value per configuration, or "
+                f"{batch_shape + tail} for one per {each} and configuration"
             )
         if xp is np or not isinstance(v, jax.core.Tracer):
             arr = np.asarray(v, float)

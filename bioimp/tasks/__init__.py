@@ -57,6 +57,11 @@ def describe(name: str) -> tuple[float, str]:
 
 def get(name_or_path):
     """A built-in task by name (a `Task`), or a user task from a TOML file path."""
+    if not isinstance(name_or_path, str | os.PathLike):
+        raise BioimpError(
+            f"task: a built-in task's name ({', '.join(CATALOG)}) or a task file's path, "
+            f"got {name_or_path!r}"
+        )
     key = os.fspath(name_or_path)
     if key in CATALOG:
         from bioimp.tasks._builtin import BUILTIN
