@@ -11,11 +11,12 @@ import os
 import signal
 import sys
 
-from bioimp import __version__
+from bioimp import __version__, errors
 from bioimp.errors import BioimpError
 
 # rad, added to the start pose to make the demo goal (a reach using every joint)
 DEMO_OFFSET = (0.4, 0.3, -0.3, 0.4, 0.5, -0.4, 0.6)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -609,16 +610,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM (a scheduler, kill) ends a run as Ctrl-C does
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run a command; exit status 0, 2 for bad input, 130 when interrupted."""
     args = build_parser().parse_args(argv)
-    try:
-        previous = signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:  # not the main thread: leave SIGTERM alone
+    errors.clear_stop()
+    try:  # SIGTERM (a scheduler, kill) ends a run as Ctrl-C does
+        previous = {s: signal.signal(s, errors.request_stop) for s in STOP_SIGNALS}
+    except ValueError:  # not the main thread: leave the signals alone
         previous = None
     try:
         return args.func(args)
@@ -633,8 +631,8 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 128 + signal.SIGPIPE
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for s, handler in (previous or {}).items():
+            signal.signal(s, handler)
 
 
 if __name__ == "__main__":

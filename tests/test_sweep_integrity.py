@@ -526,6 +526,29 @@ def test_interrupt_prints_one_line_exits_130_and_resumes(tmp_path):
     assert results.load(out)["config_id"].to_pylist() == list(range(40))
 
 
+def test_a_stop_whose_exception_python_dropped_still_stops_the_run(tiny, tmp_path):
+    """A Ctrl-C that lands in a callback whose exceptions Python ignores (JAX's garbage
+    collector callback prints "Exception ignored" and goes on) is remembered by the CLI's
+    handler: the run stops at the next chunk, as an interrupted one, and resumes."""
+    from bioimp import errors
+
+    try:
+        errors.request_stop()
+    except KeyboardInterrupt:
+        pass  # dropped, as such a callback drops it
+    s = spec.load(tiny)
+    out = tmp_path / "out"
+    try:
+        with pytest.raises(errors.Interrupted, match="run the same command again"):
+            execute.run(s, out, backend="mujoco", progress=False)
+    finally:
+        errors.clear_stop()
+    meta = results.metadata(out)
+    assert meta["status"] == "partial" and meta["events"][-1]["status"] == "interrupted"
+    assert meta["events"][-1]["chunks_computed"] == 0
+    assert execute.run(s, out, backend="mujoco", progress=False)["status"] == "complete"
+
+
 def test_a_closed_pipe_ends_quietly():
     proc = subprocess.Popen(
         [sys.executable, "-m", "bioimp.cli", "tasks"],

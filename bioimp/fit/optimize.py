@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bioimp import _fields, adaptation, params, robots, sim
+from bioimp import _fields, adaptation, errors, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 from bioimp.fit import robust as robust_mod
@@ -405,6 +405,7 @@ def fit(
     pending = launch(z, state, running_dev) if first < iterations else None
     it = first - 1
     for it in range(first, iterations):
+        errors.check_stop()  # a Ctrl-C whose exception was lost (`bioimp.errors`)
         (per_start, metrics, values, grad), z_next, state_next, running_dev = pending
         pending = (
             launch(z_next, state_next, running_dev) if it + 1 < iterations else None

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from bioimp import _fields as fields
-from bioimp import _xla, provenance
+from bioimp import _xla, errors, provenance
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
 from bioimp.sweep import store
@@ -191,6 +191,8 @@ def _run_locked(
             start = launch if overlap else (lambda p, c: lambda: evaluate(p, c))
             pending, t = None, time.perf_counter()
             for chunk in [*chunks, None]:
+                if chunk is not None:  # a Ctrl-C whose exception was lost (`errors`)
+                    errors.check_stop()
                 nxt = None if chunk is None else (chunk, start(plan, chunk))
                 if not overlap and nxt is not None:  # evaluated now, written now
                     pending, nxt = nxt, None
@@ -211,6 +213,7 @@ def _run_locked(
                 timings.append(wall)
                 computed.append(chunk)
                 bar.advance(chunk, wall)
+                errors.check_stop()
         status = None
     except KeyboardInterrupt:
         status = "interrupted"
