@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import os
 import re
 
@@ -45,9 +46,21 @@ def known_keys(raw: dict, allowed, where: str = "spec") -> None:
         )
 
 
+def is_number(value) -> bool:
+    """A real number (int, float or a numpy scalar), not a boolean."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+
+
+def is_integer(value) -> bool:
+    """An integer (int or a numpy integer), not a boolean."""
+    return isinstance(value, numbers.Integral) and not isinstance(
+        value, bool | np.bool_
+    )
+
+
 def number(value, where: str, integer: bool = False):
-    """A finite TOML number (not a string, not a boolean) as float or int."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    """A finite number (not a string, not a boolean) as float or int."""
+    if not is_number(value):
         raise BioimpError(f"{where}: must be a number, got {value!r}")
     if not math.isfinite(value):
         raise BioimpError(f"{where}: must be finite, got {value!r}")
@@ -95,20 +108,15 @@ def task(raw: dict, base_dir: str):
 def digests(task) -> dict:
     """Role -> {path, sha256} of every file the task reads (`bioimp.tasks.Task.input_files`),
     and of the compiled robot model, which covers what its MJCF includes (files, meshes)."""
-    import mujoco
-
     from bioimp import robots
 
     out = {
         role: {"path": path, "sha256": provenance.file_sha256(path)}
         for role, path in task.input_files().items()
     }
-    model = robots.load(task.robot)
-    blob = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
-    mujoco.mj_saveModel(model, None, blob)
     out["robot model"] = {
         "path": out["robot"]["path"],
-        "sha256": hashlib.sha256(blob.tobytes()).hexdigest(),
+        "sha256": robots.content_sha256(robots.load(task.robot)),
     }
     return out
 

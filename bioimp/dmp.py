@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from bioimp import _fields
 from bioimp.errors import BioimpError
 
 PAPER_TAU = 1.0  # s, Sec. 4.1
@@ -204,7 +205,7 @@ def _positive(name, value):
 
 def _per_joint(name, value, n_joints):
     """A scalar or one value per joint, as (n_joints,) floats."""
-    if value.shape not in ((), (n_joints,)):
+    if value.shape not in ((), (1,), (n_joints,)):
         raise BioimpError(
             f"{name}: a scalar or one value per joint ({n_joints}), got shape {value.shape}"
         )
@@ -364,19 +365,19 @@ def with_task(params: DMPParams, *, x0=None, goal=None, tau=None) -> DMPParams:
     ):
         if value is None:
             continue
-        if np.shape(value) not in ((), shape):
-            raise BioimpError(
-                f"{name}: expected a scalar or {shape}, got {np.shape(value)}"
-            )
-        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(value)):
+        v = jnp.asarray(value, dtype)  # a list of tracers becomes one traced array
+        if v.shape not in ((), shape):
+            raise BioimpError(f"{name}: expected a scalar or {shape}, got {v.shape}")
+        if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(v)):
             raise BioimpError(f"{name}: must be finite")
-        changes[name] = jnp.broadcast_to(jnp.asarray(value, dtype), shape)
+        changes[name] = jnp.broadcast_to(v, shape)
     if tau is not None:
-        if np.shape(tau) != ():
-            raise BioimpError(f"tau: expected a scalar, got shape {np.shape(tau)}")
-        if not isinstance(tau, jax.core.Tracer) and not (np.isfinite(tau) and tau > 0):
+        t = jnp.asarray(tau, dtype)
+        if t.shape != ():
+            raise BioimpError(f"tau: expected a scalar, got shape {t.shape}")
+        if not isinstance(t, jax.core.Tracer) and not (np.isfinite(t) and t > 0):
             raise BioimpError(f"tau: must be a finite number > 0 s, got {tau!r}")
-        changes["tau"] = jnp.asarray(tau, dtype)
+        changes["tau"] = t
     return dataclasses.replace(params, **changes)
 
 
@@ -408,11 +409,7 @@ def rollout(
         raise BioimpError(
             f"scheme: {scheme!r} is not one of {', '.join(map(repr, SCHEMES))}"
         )
-    if (
-        isinstance(n_steps, bool)
-        or not isinstance(n_steps, int | np.integer)
-        or n_steps < 1
-    ):
+    if not (_fields.is_integer(n_steps) and n_steps >= 1):
         raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
     if not isinstance(dt, jax.core.Tracer) and not (np.isfinite(dt) and dt > 0):
         raise BioimpError(f"dt: must be a positive sample period in s, got {dt!r}")

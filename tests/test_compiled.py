@@ -349,9 +349,8 @@ def test_a_run_that_blows_up_is_reported_diverged_not_reset(problem):
     model, gains, x_r, x_r_dot = problem
     flags = model.opt.disableflags
     force = np.zeros((STEPS, 2, 6))
-    force[:, 1, 2] = (
-        1e12  # the second profile, weighted in for the last configuration only
-    )
+    # the second profile, weighted in for the last configuration only
+    force[:, 1, 2] = 1e12
     weights = np.zeros((B, 2))
     weights[:, 0], weights[-1, 1] = 1.0, 1.0
     scale = np.ones(B)

@@ -331,3 +331,16 @@ def test_unknown_scheme_is_rejected(smooth_demo):
     params = dmp.fit(smooth_demo[:100], DT)
     with pytest.raises(BioimpError, match="scheme"):
         dmp.rollout(params, 10, DT, scheme="rk4")
+
+
+def test_a_goal_of_traced_joint_values_is_taken(smooth_demo):
+    """with_task builds its checks on the array the values make: a list of traced joint values
+    (one traced array) is differentiated through, and a one-element k broadcasts."""
+    params = dmp.fit(smooth_demo[:100], DT, k=[100.0])
+    goal = [float(v) for v in np.asarray(params.goal)]
+
+    def end(g0):
+        x, _ = dmp.rollout(params, 50, DT, goal=[g0, *goal[1:]])
+        return x[-1, 0]
+
+    assert float(jax.grad(end)(goal[0])) > 0

@@ -199,6 +199,10 @@ def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
         make_optimizer("adam", {}, schedule={"name": "adam"})
     # an optimiser whose update needs a line search's value function is refused when made,
     # not on the fit's first step
+    with pytest.raises(
+        BioimpError, match="optimizer: adam: "
+    ):  # not blamed on a line search
+        make_optimizer("adam", {"learning_rate": "0.1"})
     for name in ("lbfgs", "polyak_sgd"):
         with pytest.raises(
             BioimpError, match=f"optax.{name} needs more than the gradient"
@@ -232,7 +236,7 @@ def test_bounds_whose_corners_break_the_laws_cross_field_rules_are_refused(
     parameters, message
 ):
     """K_min <= K_max and K_min <= k_init <= K_max must hold everywhere inside the bounds;
-    before the fit runs (the fitted gains were refused only after every iteration)."""
+    before the fit runs, not in the gains it ends with."""
     spec = fit_spec.from_dict(
         {"task": "pouring", "duration": 0.005, "starts": 1, "parameters": parameters}
     )
@@ -260,6 +264,9 @@ def test_a_problem_built_in_python_takes_partial_weights_and_checks_its_starts()
     assert problem.weights == loss.weights({"tracking": 1.0, "effort": 0.005})
     with pytest.raises(BioimpError, match="loss: unknown term"):
         fit.Problem(spec.loaded_task, spec.parameters, {}, {"speed": 1.0}, 10)
+    numpy_weights = {"tracking": np.float32(1.0), "effort": np.int64(0)}
+    got = fit.Problem(spec.loaded_task, spec.parameters, {}, numpy_weights, 10).weights
+    assert got["tracking"] == 1.0 and type(got["tracking"]) is float
     for init, message in (
         ([[1.2, 1.0]], r"init: must have shape \(starts, 1\)"),
         ([1.2], r"init: must have shape \(starts, 1\)"),
@@ -371,6 +378,19 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
     )
     with pytest.raises(BioimpError, match="interrupted fit of another spec"):
         run._read_checkpoint(str(path), other, print)
+    # nor is one of the other precision: its values and optimiser state are float32
+    import jax
+
+    with (
+        jax.enable_x64(True),
+        pytest.raises(
+            BioimpError, match="interrupted fit in float32, and JAX runs in float64"
+        ),
+    ):
+        run._read_checkpoint(str(path), spec, print)
+    with jax.enable_x64(True):
+        x64_hash = spec.hash()
+    assert x64_hash != spec.hash()  # a float32 hash has no precision entry
     path.write_bytes(path.read_bytes()[:-40])
     assert run._read_checkpoint(str(path), spec, print) is None and not path.exists()
 

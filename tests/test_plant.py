@@ -216,9 +216,13 @@ def test_a_shape_that_is_both_the_batch_and_one_per_body_or_joint_is_refused(pou
     np.testing.assert_allclose(
         plant.dof_damping, np.repeat(damping[:, None], model.nv, 1)
     )
-    # per body on another batch is unambiguous, as before
+    # per body on another batch is unambiguous; so is an (x, y, z) offset on a batch of 3
     plant = sim.plant_params(model, (2,), mass_scale=scales)
     np.testing.assert_allclose(plant.body_mass[1], scales * np.asarray(model.body_mass))
+    plant = sim.plant_params(model, (3,), com_offset=[0.0, 0.0, 0.01])
+    assert plant.body_ipos.shape == (3, model.nbody, 3)
+    with pytest.raises(BioimpError, match="com_offset: expected a shape among"):
+        sim.plant_params(model, (3,), com_offset=np.zeros((3, 1)))
 
 
 def test_a_plant_of_another_batch_is_refused(pouring):

@@ -238,8 +238,8 @@ def test_a_replacing_study_stopped_midway_leaves_no_old_indices_beside_its_sampl
 
 
 def test_a_study_directory_has_one_writer(tmp_path):
-    """A second study into a directory another one is writing is refused by name, and the
-    running one's files are untouched."""
+    """A study into a directory another bioimp process is writing is refused, naming that
+    process (here a study, then a fit), and the running one's files are untouched."""
     from bioimp.sweep import store
 
     out = tmp_path / "out"
@@ -253,6 +253,11 @@ def test_a_study_directory_has_one_writer(tmp_path):
                 spec, out, backend="mujoco", progress=False, evaluator=_ishigami
             )
         assert sorted(p.name for p in out.iterdir()) == [".lock"]
+    with store.Lock(str(out), "fit"):
+        with pytest.raises(BioimpError, match="being written by another bioimp fit"):
+            sensitivity.run(
+                spec, out, backend="mujoco", progress=False, evaluator=_ishigami
+            )
 
 
 def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
@@ -389,19 +394,32 @@ def test_local_elasticities_match_central_differences(tmp_path):
 
 def test_a_local_study_replaces_a_sampled_ones_samples_only_with_overwrite(tmp_path):
     """A local study takes no samples: into a directory with a sampled study's samples (even an
-    unfinished one's) it needs --overwrite, and then those samples go with that study."""
+    unfinished one's) it needs --overwrite; and before it computes anything it is refused, the
+    old study left whole, if those samples are being written or hold files a sweep did not
+    write. (The replacement itself: `test_a_local_study_writes_its_indices`.)"""
+    from bioimp.sweep import store
+
     out = tmp_path / "out"
     sampled = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64")))
     sensitivity.run(sampled, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    local = sens_spec.load(_write(tmp_path, LOCAL, "l.toml"))
+    with pytest.raises(BioimpError, match="holds a finished study"):
+        sensitivity.run(local, out, progress=False)
+    before = sorted(p.name for p in out.iterdir())
+    with store.Lock(str(out / "samples")):
+        with pytest.raises(BioimpError, match="being written by another bioimp sweep"):
+            sensitivity.run(local, out, progress=False, overwrite=True)
+    (out / "samples" / "notes.txt").write_text("mine")
+    with pytest.raises(BioimpError, match=r"samples also holds notes.txt"):
+        sensitivity.run(local, out, progress=False, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == before
+    (out / "samples" / "notes.txt").unlink()
     (
         out / "sensitivity.json"
     ).unlink()  # as a study stopped before its indices leaves it
-    local = sens_spec.load(_write(tmp_path, LOCAL, "l.toml"))
     with pytest.raises(BioimpError, match="holds the samples of a sampled study"):
         sensitivity.run(local, out, progress=False)
     assert (out / "samples" / "sweep.json").exists()
-    sensitivity.run_module._remove_samples(str(out))
-    assert not (out / "samples").exists()
 
 
 @pytest.mark.slow  # the test command's time budget; run with -m slow

@@ -130,9 +130,8 @@ def test_parity_gravity_compensation_and_original_law(baxter, reach_dmp):
 
 
 def test_parity_float64(baxter, reach_dmp):
-    model = (
-        baxter  # put on the device in float32 first: the float64 run gets its own plant
-    )
+    # put on the device in float32 first: the float64 run gets its own plant
+    model = baxter
     bioimp.simulate(model, reach_dmp, _random_gains(1), backend="mjx", n_steps=2)
     with jax.enable_x64(True):
         params = jax.tree_util.tree_map(
@@ -759,7 +758,7 @@ def test_n_steps_beyond_the_step_cap_is_refused_before_anything_is_built(
     baxter, reach_dmp, backend, reference
 ):
     """Task files and sweeps hold a run to the step cap; so does `simulate` (a posture
-    reference of 1e11 steps was a 5 TiB allocation, a DMP one an abort inside XLA)."""
+    reference of 1e11 steps would be a 5 TiB allocation), before any reference is built."""
     with pytest.raises(
         BioimpError, match="n_steps: 100,000,000,000 control steps, more"
     ):
@@ -794,12 +793,34 @@ def test_the_c_backend_under_a_jax_transformation_is_refused_by_name(baxter, rea
                 adaptation.make(7, **{**adaptation.PAPER_GAINS["pouring"], "pi": pi}).pi
             )
         )(1.2)
-    with pytest.raises(BioimpError, match="backend: JAX traces this call's reference"):
+    with pytest.raises(BioimpError, match="backend: JAX traces this call's goal"):
         jax.jit(
             lambda goal: bioimp.simulate(
                 baxter, reach_dmp, base, n_steps=5, goal=goal, backend="mujoco"
             ).metrics["rmse"]
         )(reach_dmp.goal)
+    with pytest.raises(BioimpError, match="backend: JAX traces this call's force"):
+        jax.grad(
+            lambda f: bioimp.simulate(
+                baxter,
+                NEUTRAL,
+                base,
+                n_steps=5,
+                force=f * jnp.ones((5, 3)),
+                backend="mujoco",
+            ).metrics["rmse"]
+        )(1.0)
+    # an explicit reference is read as numpy on either backend: traced, it is named
+    for backend, message in (
+        ("mujoco", "backend: JAX traces this call's reference"),
+        ("mjx", "reference: a posture or trajectory is read as numpy values"),
+    ):
+        with pytest.raises(BioimpError, match=message):
+            jax.grad(
+                lambda q, b=backend: bioimp.simulate(
+                    baxter, q * NEUTRAL, base, n_steps=5, backend=b
+                ).metrics["rmse"]
+            )(1.0)
 
 
 def test_shape_messages_name_each_allowed_shape_once(baxter, reach_dmp):

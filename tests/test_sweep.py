@@ -255,7 +255,7 @@ def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identi
     """With JAX in double precision MJX's model is float64, so the sweep's inputs are too (the
     loop refuses a mix of float32 and float64); its results are not exchangeable with a float32
     run's, so the precision is part of the identity and a float32 resume is refused. A float32
-    run's identity has no precision entry, as before there was one, so its hash is unchanged."""
+    run's identity has no precision entry."""
     import jax
 
     s = _spec(

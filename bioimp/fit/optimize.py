@@ -194,10 +194,13 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
     try:  # the loop gives each update the gradient and the parameters, nothing else
         opt.update(z, opt.init(z), z)
     except TypeError as err:
-        raise BioimpError(
-            f"optimizer.name: optax.{name} needs more than the gradient and the parameters "
-            f"({err}); use a first-order optimiser such as adam, adamw or sgd"
-        ) from None
+        # a line search's value function, which the loop does not pass
+        if "required keyword-only argument" in str(err):
+            raise BioimpError(
+                f"optimizer.name: optax.{name} needs more than the gradient and the "
+                f"parameters ({err}); use a first-order optimiser such as adam, adamw or sgd"
+            ) from None
+        raise BioimpError(f"optimizer: {name}: {err}") from None
     return opt
 
 
@@ -366,9 +369,7 @@ def fit(
     Returns:
       A `FitResult`.
     """
-    if isinstance(iterations, bool) or not isinstance(iterations, int | np.integer):
-        raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
-    if iterations < 1:
+    if not (_fields.is_integer(iterations) and iterations >= 1):
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     iterations = int(iterations)
     _check_init(problem, init)

@@ -323,6 +323,7 @@ def _write_checkpoint(path: str, spec: FitSpec, state: dict) -> None:
     payload = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
     wrapped = {
         "spec_hash": spec.hash(),
+        "precision": fields.mjx_precision() or "float32",
         "sha256": hashlib.sha256(payload).hexdigest(),
         "payload": payload,
     }
@@ -346,6 +347,13 @@ def _read_checkpoint(path: str, spec: FitSpec, log) -> dict | None:
         ok = hashlib.sha256(payload).hexdigest() == wrapped["sha256"]
     except (OSError, pickle.UnpicklingError, KeyError, TypeError, EOFError, ValueError):
         wrapped, ok = {}, False
+    precision = fields.mjx_precision() or "float32"
+    if ok and wrapped.get("precision", "float32") != precision:
+        raise BioimpError(
+            f"out: {path} is an interrupted fit in {wrapped.get('precision', 'float32')}, and "
+            f"JAX runs in {precision} (JAX_ENABLE_X64); resume it as it was run, or use "
+            "another --out"
+        )
     if ok and wrapped.get("spec_hash") != spec.hash():
         raise BioimpError(
             f"out: {path} is an interrupted fit of another spec (hash "

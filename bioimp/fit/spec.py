@@ -129,9 +129,14 @@ class FitSpec:
         }
 
     def hash(self) -> str:
-        """SHA-256 (16 hex digits) of the resolved spec, the task's file digests and bioimp's
-        version."""
-        return fields.digest(fields.identity(self.to_json(), self.inputs))
+        """SHA-256 (16 hex digits) of the resolved spec, the task's file digests, bioimp's
+        version and, in float64 (``JAX_ENABLE_X64``), the precision: a checkpoint of one
+        precision is not resumed in the other. A float32 fit's hash has no precision entry."""
+        return fields.digest(
+            fields.identity(
+                self.to_json(), self.inputs, precision=fields.mjx_precision()
+            )
+        )
 
 
 def load(path) -> FitSpec:

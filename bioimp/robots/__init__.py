@@ -7,6 +7,7 @@ control directly. `load` checks this and says what is missing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from importlib import resources
 
@@ -120,6 +121,14 @@ def check_controllable(model: mujoco.MjModel, source: str = "model") -> None:
                 f"robot: {source} actuator {i} must be a plain <motor> with gear 1 "
                 "(its control is the joint torque in N m)"
             )
+
+
+def content_sha256(model: mujoco.MjModel) -> str:
+    """SHA-256 of every field of ``model``, as MuJoCo saves it (`mujoco.mj_saveModel`): two
+    models with the same digest simulate alike, and an edit in place changes it."""
+    blob = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, blob)
+    return hashlib.sha256(blob.tobytes()).hexdigest()
 
 
 def joint_names(model: mujoco.MjModel) -> list[str]:

@@ -26,6 +26,7 @@ reported beside the indices. NaN never reaches SALib. DGSM's derivatives follow 
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import time
@@ -91,16 +92,20 @@ def _remove_own_files(out_dir: str) -> None:
             os.unlink(path)
 
 
-def _remove_samples(out_dir: str) -> None:
-    """A local study takes no samples: those of the sampled study it replaces go with that
-    study's files (only what a sweep wrote, as `bioimp.sweep.store.clear` deletes)."""
+def _held_samples(out_dir: str, stack: contextlib.ExitStack) -> str | None:
+    """The samples directory a local study (it takes none) replaces, locked on ``stack`` for
+    the whole study, or None; refused now if it holds anything a sweep did not write."""
     path = os.path.join(out_dir, SAMPLES)
     if not os.path.isdir(path):
-        return
-    with store.Lock(path):
-        store.clear(path)
-    if not os.listdir(path):
-        os.rmdir(path)
+        return None
+    foreign = store.foreign_entries(path)
+    if foreign:
+        raise BioimpError(
+            f"out: {path} also holds {', '.join(foreign[:5])}, which a sweep does not write; "
+            "move those away or use another --out"
+        )
+    stack.enter_context(store.Lock(path, "sensitivity study"))
+    return path
 
 
 def prepared(values: np.ndarray, max_diverged: float):
@@ -257,9 +262,8 @@ def run(
     os.makedirs(out_dir, exist_ok=True)
     try:
         with store.Lock(out_dir, "sensitivity study"):
-            _check_dir(
-                out_dir, overwrite, local
-            )  # again: another study may have run here
+            # again, under the lock: another study may have run here
+            _check_dir(out_dir, overwrite, local)
             if local:
                 return _run_local(spec, out_dir, plots)
             return _run_sampled(
@@ -312,6 +316,19 @@ def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, 
 
 
 def _run_local(spec, out_dir, plots) -> dict:
+    with contextlib.ExitStack() as stack:
+        samples = _held_samples(out_dir, stack)
+        meta, rows = _local(spec)
+        _remove_own_files(out_dir)
+        if samples is not None:  # those of the sampled study this one replaces
+            store.clear(samples)
+    # its lock went with the stack
+    if samples is not None and not os.listdir(samples):
+        os.rmdir(samples)
+    return _write(spec, out_dir, rows, meta, plots)
+
+
+def _local(spec) -> tuple[dict, list]:
     from bioimp.sensitivity import local
 
     t0 = time.perf_counter()
@@ -333,9 +350,7 @@ def _run_local(spec, out_dir, plots) -> dict:
         "evaluation_wall_s": time.perf_counter() - t0,
         "environment": provenance.environment(),
     }
-    _remove_own_files(out_dir)
-    _remove_samples(out_dir)
-    return _write(spec, out_dir, rows, meta, plots)
+    return meta, rows
 
 
 def _write(spec, out_dir, rows, meta, plots) -> dict:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import weakref
 from typing import Literal
 
@@ -26,7 +25,7 @@ import jax
 import mujoco
 import numpy as np
 
-from bioimp import _fields, adaptation, dmp
+from bioimp import _fields, adaptation, dmp, robots
 from bioimp.errors import BioimpError
 from bioimp.sim import _plant, mjx_backend, mujoco_backend
 from bioimp.sim._control import TRACE_FIELDS
@@ -35,6 +34,7 @@ from bioimp.sim._inputs import (
     check_force_weights,
     explicit_reference,
     external_force,
+    traced,
 )
 from bioimp.sim._model import physics_model
 from bioimp.sim._options import (
@@ -112,17 +112,12 @@ def _plant_and_cache(model, joint_limits):
     """The MJX plant of a model and its cache of compiled runs, built once per model object,
     content and JAX precision: a model edited in place (its gravity, a mass, the time step) is
     put on the device again, and one put there in float32 is not one of float64."""
-    buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
-    mujoco.mj_saveModel(
-        model, None, buffer
-    )  # every field, as MuJoCo saves it (16 kB: 15 us)
-    content = hashlib.sha256(buffer).hexdigest()
+    content = robots.content_sha256(model)
     plants = _PLANTS.setdefault(model, {})
     key = (joint_limits, _fields.mjx_precision(), content)
     if key not in plants:
-        for old in [
-            k for k in plants if k[2] != content
-        ]:  # the model's earlier content
+        # the plants of the model's earlier content go
+        for old in [k for k in plants if k[2] != content]:
             del plants[old]
         # concrete device arrays even when the first call is traced (simulate inside jax.jit or
         # jax.grad): the plant is cached, and a cached tracer would leak into later traces
@@ -221,22 +216,30 @@ def simulate(
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
         raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "mujoco":
+        given = dict(
+            reference=reference,
+            gains=gains,
+            force=force,
+            force_weights=force_weights,
+            goal=goal,
+            tau=tau,
+            plant=plant,
+        )
+        names = [k for k, v in given.items() if traced(v)]
+        if names:
+            raise BioimpError(
+                f"backend: JAX traces this call's {', '.join(names)} (jax.grad, jax.jit or "
+                'jax.vmap), and the C backend ("mujoco") runs outside JAX; use backend="mjx"'
+            )
     n = model.nu
     _check_gains(gains, n)
     dt = float(model.opt.timestep)
-    if n_steps is not None and (
-        isinstance(n_steps, bool)
-        or not isinstance(n_steps, int | np.integer)
-        or n_steps < 1
-    ):
+    if n_steps is not None and not (_fields.is_integer(n_steps) and n_steps >= 1):
         raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
     if n_steps is not None:  # before a reference of that length is built
         _fields.check_steps(int(n_steps), "n_steps:")
-    if (
-        isinstance(nthread, bool)
-        or not isinstance(nthread, int | np.integer)
-        or nthread < 0
-    ):
+    if not (_fields.is_integer(nthread) and nthread >= 0):
         raise BioimpError(
             f"nthread: must be an integer >= 0 (0: all CPUs), got {nthread!r}"
         )
@@ -274,25 +277,6 @@ def simulate(
         return _simulate_mjx(
             model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
         )
-    traced = [
-        name
-        for name, value in (
-            ("gains", gains),
-            ("reference", ref),
-            ("force", wrench),
-            ("force_weights", weights),
-            ("plant", plant),
-        )
-        if any(
-            isinstance(leaf, jax.core.Tracer)
-            for leaf in jax.tree_util.tree_leaves(value)
-        )
-    ]
-    if traced:
-        raise BioimpError(
-            f"backend: JAX traces this call's {', '.join(traced)} (jax.grad, jax.jit or "
-            'jax.vmap), and the C backend ("mujoco") runs outside JAX; use backend="mjx"'
-        )
     return _simulate_mujoco(
         model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread, plant
     )
@@ -315,8 +299,7 @@ def _with_conditions(ref, goal, tau, batch_shape, n):
         raise BioimpError(
             f"tau: expected {_shapes((), tuple(batch_shape))}, got {t.shape}"
         )
-    traced = isinstance(g, jax.core.Tracer) or isinstance(t, jax.core.Tracer)
-    if not traced and not (
+    if not (traced(g) or traced(t)) and not (
         np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(t) > 0)
     ):
         raise BioimpError(

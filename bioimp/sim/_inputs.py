@@ -3,10 +3,19 @@ force profiles and their per-configuration weights."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from bioimp.dmp import DMPParams
 from bioimp.errors import BioimpError
+
+
+def traced(value) -> bool:
+    """Whether any leaf of ``value`` (an array, a tuple or list, a dataclass of arrays) is a
+    JAX tracer (inside jax.grad, jax.jit or jax.vmap)."""
+    return any(
+        isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(value)
+    )
 
 
 def explicit_reference(reference, n_joints: int, n_steps: int | None, dt: float):
@@ -15,6 +24,11 @@ def explicit_reference(reference, n_joints: int, n_steps: int | None, dt: float)
     ``reference`` is a (n,) fixed posture (zero velocity, as in the sawing task, Sec. 4.3), a (T, n)
     array of angles (velocities by central differences), or a pair (angles, velocities).
     """
+    if traced(reference):
+        raise BioimpError(
+            "reference: a posture or trajectory is read as numpy values, so JAX cannot trace "
+            "it; trace a DMP reference's goal or tau, or the gains, instead"
+        )
     if isinstance(reference, tuple):
         if len(reference) != 2:
             raise BioimpError("reference: a tuple must be (angles, velocities)")

@@ -128,20 +128,21 @@ def plant_params(
     fields = dict(vars(base))
     per_body, per_dof = (model.nbody,), (model.nv,)
 
-    def given(value, name, tail, lo_open=False, signed=False):
+    def given(value, name, tail, each=None, lo_open=False, signed=False):
+        """``value`` checked; ``each`` ("body", "joint") where ``tail`` is one value per body or
+        joint, which batch + (1,) (one per configuration) may stand for."""
         v = xp.asarray(value, dtype)
-        allowed = (
-            [(), tail, batch_shape, batch_shape + (1,), batch_shape + tail]
-            if tail
-            else [(), batch_shape]
-        )
+        allowed = [(), batch_shape]
+        if tail:
+            allowed = [(), tail, batch_shape, batch_shape + tail]
+        if each:
+            allowed.insert(3, batch_shape + (1,))
         if tuple(v.shape) not in [tuple(a) for a in allowed]:
             shapes = ", ".join(map(str, dict.fromkeys(map(tuple, allowed))))
             raise BioimpError(
                 f"{name}: expected a shape among {shapes}, got {tuple(v.shape)}"
             )
-        if tail and batch_shape == tail and tuple(v.shape) == tail:
-            each = "body" if tail == per_body else "joint"
+        if each and batch_shape == tail and tuple(v.shape) == tail:
             raise BioimpError(
                 f"{name}: shape {tail} is both the batch shape and one value per {each}; give "
                 f"{batch_shape + (1,)} for one value per configuration, or "
@@ -162,7 +163,7 @@ def plant_params(
         return v
 
     if mass_scale is not None:
-        s = given(mass_scale, "mass_scale", per_body, lo_open=True)
+        s = given(mass_scale, "mass_scale", per_body, "body", lo_open=True)
         fields["body_mass"] = fields["body_mass"] * s
         fields["body_inertia"] = fields["body_inertia"] * s[..., None]
     for name, value in (
@@ -172,7 +173,7 @@ def plant_params(
     ):
         if value is not None:
             key = {"damping": "dof_damping", "armature": "dof_armature"}.get(name, name)
-            v = given(value, name, per_dof)
+            v = given(value, name, per_dof, "joint")
             fields[key] = xp.broadcast_to(v, batch_shape + per_dof)
     for name, value in (("payload_mass", payload_mass), ("com_offset", com_offset)):
         if value is None:

@@ -195,9 +195,8 @@ def _numpy_loop(
                 mix @ force[i], site_xpos[:, site], xipos[:, body], np
             )
         sims.step(stage=VEL_STAGE)
-        with np.errstate(
-            over="ignore", invalid="ignore"
-        ):  # a diverged run: flagged, NaN
+        # a diverged run's overflow: it is flagged and its metrics are NaN
+        with np.errstate(over="ignore", invalid="ignore"):
             acc, record = account(
                 acc,
                 cmd,

@@ -240,8 +240,8 @@ def clear(out_dir: str) -> list[str]:
 class Lock:
     """An exclusive advisory lock (``flock``) on OUT/.lock, which records the owner's pid, host
     and start; the kernel drops the lock when its process dies, so a killed run never blocks the
-    next. ``with Lock(out_dir):`` raises `BioimpError` at once if another process holds it;
-    ``writer`` names what holds such a directory in that message (a sweep, a fit, a study)."""
+    next. ``with Lock(out_dir):`` raises `BioimpError` at once if another process holds it,
+    naming what that process is (its ``writer``: a sweep, a fit, a sensitivity study)."""
 
     def __init__(self, out_dir: str, writer: str = "sweep"):
         self.path = os.path.join(out_dir, LOCK)
@@ -254,11 +254,11 @@ class Lock:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                owner = _read_owner(fd)
+                writer, owner = _read_owner(fd)
                 os.close(fd)
                 raise BioimpError(
                     f"out: {os.path.dirname(self.path)} is being written by another bioimp "
-                    f"{self.writer} ({owner}); wait for it to finish or use another --out"
+                    f"{writer} ({owner}); wait for it to finish or use another --out"
                 ) from None
             try:  # the file may have been unlinked by a finishing owner before we locked it
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
@@ -268,6 +268,7 @@ class Lock:
                 break
             os.close(fd)
         owner = {
+            "writer": self.writer,
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "since": now(),
@@ -288,12 +289,16 @@ class Lock:
             self.fd = None
 
 
-def _read_owner(fd: int) -> str:
+def _read_owner(fd: int) -> tuple[str, str]:
+    """What holds the lock (``"sweep"``, ``"fit"``... or ``"process"``) and who."""
     try:
         owner = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
-        return f"pid {owner['pid']} on {owner['host']}, since {owner['since']}"
-    except (ValueError, KeyError, OSError):
-        return "owner unknown"
+        return (
+            owner.get("writer", "process"),
+            f"pid {owner['pid']} on {owner['host']}, since {owner['since']}",
+        )
+    except (ValueError, KeyError, OSError, AttributeError):
+        return "process", "owner unknown"
 
 
 def now() -> str:

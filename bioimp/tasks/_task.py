@@ -9,19 +9,15 @@ set. Data flow one way: a task makes a model, a reference and a wrench; `bioimp.
 from __future__ import annotations
 
 import dataclasses
-import numbers
 
 import numpy as np
 
+from bioimp import _fields as fields
 from bioimp import adaptation, dmp, robots
 from bioimp.errors import BioimpError
 
 GRAVITY = 9.81  # m/s^2
 DEFAULT_RATE_HZ = 2000.0  # Sec. 4: torque control at 2000 Hz in all experiments
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,11 +32,11 @@ class DMPSettings:
 
     def __post_init__(self):
         n = self.n_basis
-        if not (_is_number(n) and np.isfinite(n) and int(n) == n and n >= 2):
+        if not (fields.is_number(n) and np.isfinite(n) and int(n) == n and n >= 2):
             raise BioimpError(f"dmp.n_basis: must be an integer >= 2, got {n!r}")
         for name in ("k", "alpha_s", "tau"):
             value = getattr(self, name)
-            if not (_is_number(value) and np.isfinite(value) and value > 0):
+            if not (fields.is_number(value) and np.isfinite(value) and value > 0):
                 raise BioimpError(
                     f"dmp.{name}: must be a positive number, got {value!r}"
                 )
@@ -207,12 +203,14 @@ class Task:
     def wrench(self, force_scale: float = 1.0, payload_mass: float | None = None):
         """(n_steps, 6) external wrench: the task's force times ``force_scale`` plus the payload's
         weight (``payload_mass`` overrides its mass), or None when the task has neither."""
-        if not (_is_number(force_scale) and np.isfinite(force_scale)):
+        if not (fields.is_number(force_scale) and np.isfinite(force_scale)):
             raise BioimpError(
                 f"force_scale: must be a finite number, got {force_scale!r}"
             )
         if payload_mass is not None and not (
-            _is_number(payload_mass) and np.isfinite(payload_mass) and payload_mass >= 0
+            fields.is_number(payload_mass)
+            and np.isfinite(payload_mass)
+            and payload_mass >= 0
         ):
             raise BioimpError(
                 f"payload_mass: must be a finite number >= 0 kg, got {payload_mass!r}"
