@@ -694,3 +694,15 @@ def test_the_spec_copy_names_a_relative_task_file_absolutely(tmp_path):
     copy = tomllib.loads((out / "spec.toml").read_text())
     assert copy["task"] == str(tmp_path / "tasks" / "hold.toml")
     assert sens_spec.load(out / "spec.toml").sweep.task == spec.sweep.task
+
+
+def test_dgsm_refuses_a_force_weight_axis_and_names_the_methods_that_take_it(tmp_path):
+    text = DGSM_POURING.replace(
+        '"task.tau" = { range = [0.8, 1.25] }',
+        '"task.payload_mass" = { range = [0.1, 1.0] }',
+    )
+    with pytest.raises(
+        BioimpError,
+        match=r'axes.task.payload_mass: DGSM .* method = "morris" or "sobol"',
+    ):
+        sens_spec.load(_write(tmp_path, text))

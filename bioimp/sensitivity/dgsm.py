@@ -53,8 +53,9 @@ def check_params(axes) -> None:
         ):
             raise BioimpError(
                 f"axes.{axis.name}: DGSM takes derivatives with respect to gains, plant "
-                "(model.*) parameters, goal offsets and tau (task.goal_offset, task.tau) only; "
-                "the force profiles' weights are not held to central differences yet"
+                "(model.*) parameters, goal offsets and tau (task.goal_offset, task.tau) only, "
+                "not along the force profiles' weights (task.force_scale, task.payload_mass); "
+                'study those with method = "morris" or "sobol"'
             )
 
 
