@@ -140,6 +140,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         None if args.mismatch is None else reproduce.parse_mismatch(args.mismatch)
     )
     task = tasks.get(args.task)
+    reproduce.mismatch_plant(task.model(), mismatch)  # refused before anything is said
     print(
         f"task {task.name} ({task.source}): {task.duration:g} s at {task.control_rate:g} Hz, "
         f"{task.n_steps} steps"

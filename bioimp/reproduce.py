@@ -7,7 +7,8 @@ demonstration, timings); `write` puts three files in a directory:
   the layout of the paper's Figs. 3-5 (and the external force, where the task has one);
 - ``profile.csv``: the compliant profile Omega of Eq. 15 -- q, q_dot, K, u, tau (and the reference)
   per joint over time;
-- ``metrics.json``: the metrics, the task's settings, backend, device and package versions.
+- ``metrics.json``: the metrics, the task's settings, the SHA-256 of every file it reads and of
+  the robot model, backend, device and package versions.
 
 The files are written to a scratch directory beside the target and moved in only when all three are
 complete, so a failed run leaves nothing half-written.
@@ -23,7 +24,7 @@ import time
 
 import numpy as np
 
-from bioimp import dmp, figures, provenance, robots, sim
+from bioimp import _fields, dmp, figures, provenance, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.tasks import Task
 
@@ -76,6 +77,8 @@ def parse_mismatch(text: str) -> dict:
         if key in out:
             raise BioimpError(f"--mismatch: {key} is given twice")
         try:
+            if "_" in value:  # float() reads 1_0 as 10
+                raise ValueError
             out[key] = float(value)
         except ValueError:
             raise BioimpError(f"--mismatch: {key}: {value!r} is not a number") from None
@@ -84,6 +87,25 @@ def parse_mismatch(text: str) -> dict:
             "--mismatch: give at least one KEY=VALUE, e.g. mass_scale=1.2"
         )
     return out
+
+
+def mismatch_plant(model, mismatch: dict | None):
+    """The plant of a ``mismatch`` (`run`), or None for none.
+
+    Raises:
+      BioimpError: an unknown key, or a value `bioimp.sim.plant_params` refuses.
+    """
+    if not mismatch:
+        return None
+    unknown = sorted(set(mismatch) - set(MISMATCH_KEYS))
+    if unknown:
+        raise BioimpError(
+            f"mismatch: unknown {', '.join(unknown)}; allowed: {', '.join(MISMATCH_KEYS)}"
+        )
+    try:
+        return sim.plant_params(model, **mismatch)
+    except BioimpError as err:
+        raise BioimpError(f"mismatch: {err}") from None
 
 
 def run(
@@ -96,6 +118,7 @@ def run(
     """
     t0 = time.perf_counter()
     model = task.model()
+    plant = mismatch_plant(model, mismatch)  # checked before the reference is fitted
     reference = task.reference()
     fit_rmse = None
     if isinstance(reference, dmp.DMPParams):
@@ -104,7 +127,6 @@ def run(
         fit_rmse = float(np.sqrt(np.mean((np.asarray(x) - task.demonstration) ** 2)))
     wrench = task.wrench()
     every = trace_every(task.n_steps)
-    plant = None if not mismatch else sim.plant_params(model, **mismatch)
     result = sim.simulate(
         model,
         reference,
@@ -156,6 +178,7 @@ def summary(rep: Reproduction) -> dict:
     metrics = {k: np.asarray(v).tolist() for k, v in rep.result.metrics.items()}
     return {
         "task": rep.task.settings(),
+        "inputs": _fields.digests(rep.task),
         "metrics": metrics,
         "dmp_fit_rmse_rad": rep.dmp_fit_rmse,
         "plant_mismatch": rep.mismatch,

@@ -268,15 +268,25 @@ def test_reproduce_with_a_mismatch_writes_its_figure_and_records_it(tmp_path, ca
     nominal = json.loads((tmp_path / "n" / "metrics.json").read_text())
     assert meta["metrics"]["effort"] > 10 * nominal["metrics"]["effort"]
     assert nominal["plant_mismatch"] is None
+    # the task file and robot model the run read are recorded by SHA-256, as a sweep's are
+    assert set(meta["inputs"]) >= {"robot", "robot model"}
+    assert all(len(f["sha256"]) == 64 for f in meta["inputs"].values())
     capsys.readouterr()
     for bad, message in (
         ("mass=1.2", "is not KEY=VALUE with KEY one of"),
         ("mass_scale=heavy", "mass_scale: 'heavy' is not a number"),
-        ("mass_scale=0", "mass_scale: must be finite and > 0"),
+        ("mass_scale=1_0", "mass_scale: '1_0' is not a number"),
+        ("mass_scale=0", "mismatch: mass_scale: must be finite and > 0"),
+        ("payload_mass=nan", "mismatch: payload_mass: must be finite"),
     ):
         assert cli.main(argv[:3] + [str(tmp_path / "bad"), "--mismatch", bad]) == 2
-        assert message in capsys.readouterr().err
+        out_err = capsys.readouterr()
+        assert (
+            message in out_err.err and "differs from the compensated" not in out_err.out
+        )
     assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
+    with pytest.raises(BioimpError, match="mismatch: unknown foo; allowed: mass_scale"):
+        bioimp.reproduce.run(bioimp.tasks.get("pouring"), mismatch={"foo": 1.0})
 
 
 def _mjx_gravity(mx, d):

@@ -549,6 +549,28 @@ def test_a_stop_whose_exception_python_dropped_still_stops_the_run(tiny, tmp_pat
     assert execute.run(s, out, backend="mujoco", progress=False)["status"] == "complete"
 
 
+def test_results_of_two_specs_are_not_loaded_as_one_even_without_a_manifest(
+    finished, tmp_path
+):
+    """A directory whose sweep.json is gone holds chunks and nothing says whose: `results.load`
+    still refuses a chunk of another spec copied in, rather than ranking its rows with these."""
+    import shutil
+
+    other = tmp_path / "other"
+    assert (
+        _sweep(_write(tmp_path / "o.toml", TINY.replace("seed = 3", "seed = 4")), other)
+        == 0
+    )
+    (finished / "sweep.json").unlink()
+    assert results.load(finished).num_rows == 12
+    chunk = "chunk-000000004.parquet"
+    shutil.copy(other / "results" / chunk, finished / "results" / chunk)
+    with pytest.raises(BioimpError, match="belongs to another sweep spec"):
+        results.load(finished)
+    with pytest.raises(BioimpError, match="k: must be a positive integer, got -1"):
+        results.best(results.load(other), k=-1)
+
+
 def test_a_closed_pipe_ends_quietly():
     proc = subprocess.Popen(
         [sys.executable, "-m", "bioimp.cli", "tasks"],

@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pyarrow as pa
 
+from bioimp import _fields as fields
 from bioimp.errors import BioimpError
 from bioimp.sweep import store
 
@@ -15,8 +16,9 @@ def load(out_dir) -> pa.Table:
     """Every chunk's rows, in config-id order, each chunk verified against its checksum.
 
     Raises:
-      BioimpError: no results, a corrupt chunk (rerun the sweep to recompute it), or two chunks
-        holding the same configuration.
+      BioimpError: no results, a corrupt chunk (rerun the sweep to recompute it), chunks of
+        more than one sweep spec (with no sweep.json to say which is this directory's), or two
+        chunks holding the same configuration.
     """
     out_dir = os.fspath(out_dir)
     files = store.chunk_files(out_dir)
@@ -32,6 +34,11 @@ def load(out_dir) -> pa.Table:
             tables.append(store.read_chunk(path, spec_hash))
         except store.CorruptChunk as err:
             raise BioimpError(f"{err}; run the sweep again to recompute it") from None
+        if (
+            spec_hash is None
+        ):  # no manifest: every chunk must share the first one's spec
+            first = tables[0].schema.metadata or {}
+            spec_hash = first.get(store.HASH_KEY, b"").decode() or None
     table = pa.concat_tables([t.replace_schema_metadata(None) for t in tables]).sort_by(
         "config_id"
     )
@@ -63,6 +70,8 @@ def completeness(table: pa.Table, meta: dict) -> str | None:
 
 def best(table: pa.Table, k: int = 5) -> pa.Table:
     """The ``k`` configurations of lowest score, failed ones (score inf) left out."""
+    if not (fields.is_integer(k) and k >= 1):
+        raise BioimpError(f"k: must be a positive integer, got {k!r}")
     score = table["score"].to_numpy()
     order = np.argsort(score, kind="stable")
     order = order[np.isfinite(score[order])][:k]
