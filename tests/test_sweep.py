@@ -551,3 +551,22 @@ def test_pareto_front():
     x = np.array([1.0, 2.0, 3.0, 1.5, np.inf])
     y = np.array([5.0, 2.0, 1.0, 4.0, 0.0])
     assert results.pareto_front(x, y).tolist() == [0, 3, 1, 2]
+
+
+def test_a_sampled_designs_response_curve_has_a_point_per_value_or_per_bin():
+    """A values axis in a sampled design (three values among 16 samples) gets one mean per
+    value, at the value; a continuous axis gets one per non-empty bin; failed configurations
+    are left out of the means."""
+    from bioimp.sweep import plots
+
+    x = np.repeat([1.0, 1.2, 1.5], [5, 6, 5])
+    y = x**2
+    finite = np.ones(16, bool)
+    finite[0] = False
+    y[0] = np.inf
+    xs, ys = plots.response_curve(x, y, finite, log_x=False)
+    np.testing.assert_allclose(xs, [1.0, 1.2, 1.5])
+    np.testing.assert_allclose(ys, [1.0, 1.44, 2.25])
+    x = np.linspace(0.5, 2.0, 64)
+    xs, ys = plots.response_curve(x, x, np.ones(64, bool), log_x=True)
+    assert len(xs) == 8 and np.all(np.isfinite(ys)) and np.all(np.diff(xs) > 0)

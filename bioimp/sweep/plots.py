@@ -72,12 +72,14 @@ def pareto(table, meta, path) -> str:
 
 
 def responses(table, meta, path) -> str:
-    """Score, RMSE and effort against each axis: lines through a grid's means, or a scatter with a
-    binned mean for sampled designs."""
+    """Score, RMSE and effort against each axis: lines through a grid's means, or for sampled
+    designs a scatter with the mean per value or per bin (`response_curve`). Panels of a sweep
+    whose every configuration failed say so."""
     axes = results.axis_columns(meta)
     grid = meta["spec"]["design"] == "grid"
+    width = max(3.2 * len(axes) + 0.6, 7.0)  # room for the title with one axis
     fig, grid_axes = plt.subplots(
-        3, len(axes), figsize=(3.2 * len(axes) + 0.6, 7.5), squeeze=False, sharey="row"
+        3, len(axes), figsize=(width, 7.5), squeeze=False, sharey="row"
     )
     metrics = (
         ("rmse", "RMSE (rad)"),
@@ -104,30 +106,26 @@ def responses(table, meta, path) -> str:
                 ax.plot(levels, mean, "C0o-", ms=4)
             else:
                 ax.scatter(x[finite], y[finite], s=6, c="0.6")
-                if not finite.any():
-                    continue
-                edges = (
-                    np.geomspace(x.min(), x.max(), 9)
-                    if log_x
-                    else np.linspace(x.min(), x.max(), 9)
+                xs, ys = response_curve(x, y, finite, log_x)
+                ax.plot(xs, ys, "C3o-", lw=1.5, ms=3)
+            if not finite.any():
+                ax.text(
+                    0.5,
+                    0.5,
+                    "every configuration failed",
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                    color="C3",
                 )
-                idx = np.clip(np.digitize(x, edges) - 1, 0, 7)
-                centres = (
-                    np.sqrt(edges[:-1] * edges[1:])
-                    if log_x
-                    else (edges[:-1] + edges[1:]) / 2
-                )
-                mean = [
-                    np.mean(y[(idx == b) & finite])
-                    if np.any((idx == b) & finite)
-                    else np.nan
-                    for b in range(8)
-                ]
-                ax.plot(centres, mean, "C3-", lw=1.5)
             if log_x:
                 ax.set_xscale("log")
                 ax.xaxis.set_minor_formatter(ticker.NullFormatter())
                 ax.xaxis.set_major_formatter(ticker.FormatStrFormatter("%.3g"))
+                if (
+                    len(np.unique(x)) <= 8
+                ):  # a decade's ticks would name none of the values
+                    ax.set_xticks(np.unique(x))
             ax.grid(alpha=0.3)
             if c == 0:
                 ax.set_ylabel(label)
@@ -136,6 +134,28 @@ def responses(table, meta, path) -> str:
     fig.suptitle(_title(meta, table, "response to each axis (mean over the others)"))
     fig.tight_layout()
     return figures.save(fig, path)
+
+
+def response_curve(x, y, finite, log_x, bins: int = 8):
+    """A sampled design's mean of ``y`` along ``x`` (the sound configurations only): per
+    distinct value where there are at most ``bins`` of them (a values axis, a small design),
+    else per bin (in log x for a log axis), placed at each bin's mean x; empty bins left out."""
+    levels = np.unique(x)
+    if len(levels) <= bins:
+        groups = [x == v for v in levels]
+    else:
+        edges = (
+            np.geomspace(x.min(), x.max(), bins + 1)
+            if log_x
+            else np.linspace(x.min(), x.max(), bins + 1)
+        )
+        idx = np.clip(np.digitize(x, edges) - 1, 0, bins - 1)
+        groups = [idx == b for b in range(bins)]
+    groups = [g & finite for g in groups if np.any(g & finite)]
+    return (
+        np.array([np.mean(x[g]) for g in groups]),
+        np.array([np.mean(y[g]) for g in groups]),
+    )
 
 
 def heatmaps(table, meta, out_dir) -> list[str]:
