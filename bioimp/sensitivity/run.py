@@ -94,7 +94,7 @@ def _remove_own_files(out_dir: str) -> None:
 
 def _held_samples(out_dir: str, stack: contextlib.ExitStack) -> str | None:
     """The samples directory a local study (it takes none) replaces, locked on ``stack`` for
-    the whole study, or None; refused now if it holds anything a sweep did not write."""
+    the whole study, or None; refused at once if it holds anything a sweep did not write."""
     path = os.path.join(out_dir, SAMPLES)
     if not os.path.isdir(path):
         return None
