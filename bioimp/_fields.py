@@ -139,6 +139,11 @@ def mjx_precision() -> str | None:
     return "float64" if jax.config.jax_enable_x64 else None
 
 
+def jax_precision() -> str:
+    """``"float64"`` or ``"float32"``: JAX's precision as outputs record it."""
+    return mjx_precision() or "float32"
+
+
 def mjx_dtype():
     """The float dtype of MJX's programs (`mjx_precision`): float64 or float32."""
     import jax.numpy as jnp

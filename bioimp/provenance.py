@@ -42,10 +42,12 @@ def environment() -> dict:
     and `versions()`."""
     import jax
 
+    from bioimp import _fields
+
     dev = jax.devices()[0]
     return {
         "jax_backend": jax.default_backend(),
-        "jax_precision": "float64" if jax.config.jax_enable_x64 else "float32",
+        "jax_precision": _fields.jax_precision(),
         "device": getattr(dev, "device_kind", dev.platform),
         "n_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),

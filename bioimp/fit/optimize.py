@@ -78,28 +78,16 @@ def _check_corners(problem: Problem) -> None:
     factors), so they hold everywhere iff they hold at two corners: K_min's parameters at their
     upper bounds and K_max's at their lower ones, with k_init's at either end (the others at
     their lower bounds in the first, upper in the second)."""
-    task = problem.task
-    model = task.model()
-    joints = robots.joint_names(model)
-    base = {**task.gains, **problem.fixed}
-    base_gains = adaptation.make(model.nu, **base, xp=np)
     worst = {"k_min": 1, "k_max": 0}
-    values = {
-        p.name: np.array(
-            [
-                (p.lo, p.hi)[worst.get(p.param.target, 0)],
-                (p.lo, p.hi)[worst.get(p.param.target, 1)],
-            ]
-        )
-        for p in problem.fit_params
-    }
-    param_list = [p.param for p in problem.fit_params]
-    found = params.first_invalid(
-        params.gain_fields(base, base_gains, param_list, values, joints),
-        param_list,
-        values,
-        joints,
+    corners = np.array(
+        [
+            [(p.lo, p.hi)[worst.get(p.param.target, end)] for p in problem.fit_params]
+            for end in (0, 1)
+        ]
     )
+    fields, by_name, joints = _effective_fields(problem, corners)
+    param_list = [p.param for p in problem.fit_params]
+    found = params.first_invalid(fields, param_list, by_name, joints)
     if found is not None:
         message = re.sub(
             r"configuration \d+ \(",
@@ -547,24 +535,27 @@ def _on_devices(z):
 _HISTORY_METRICS = ("rmse", "effort", "max_abs_error", "saturation")
 
 
-def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
-    """`bioimp.adaptation.Gains` of (S, P) fitted values (the rest as the problem fixes them)."""
+def _effective_fields(problem: Problem, values: np.ndarray):
+    """``(fields, values by name, joint names)``: the effective gain fields of (S, P) fitted
+    values (`bioimp.params.gain_fields`, the rest as the problem fixes them), unchecked."""
     task = problem.task
     model = task.model()
+    joints = robots.joint_names(model)
     base = {**task.gains, **problem.fixed}
     base_gains = adaptation.make(model.nu, **base, xp=np)
     by_name = {n: np.asarray(values[:, i], float) for i, n in enumerate(problem.names)}
-    fields = params.gain_fields(
-        base,
-        base_gains,
-        [p.param for p in problem.fit_params],
-        by_name,
-        robots.joint_names(model),
-    )
+    param_list = [p.param for p in problem.fit_params]
+    fields = params.gain_fields(base, base_gains, param_list, by_name, joints)
+    return fields, by_name, joints
+
+
+def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
+    """`bioimp.adaptation.Gains` of (S, P) fitted values (the rest as the problem fixes them)."""
+    fields, _, joints = _effective_fields(problem, values)
     if xp is np:
-        return adaptation.make(model.nu, **fields, batch_shape=(len(values),), xp=np)
+        return adaptation.make(len(joints), **fields, batch_shape=(len(values),), xp=np)
     return adaptation.make(
-        model.nu,
+        len(joints),
         **fields,
         batch_shape=(len(values),),
         dtype=dtype or _fields.mjx_dtype(),

@@ -323,7 +323,7 @@ def _write_checkpoint(path: str, spec: FitSpec, state: dict) -> None:
     payload = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
     wrapped = {
         "spec_hash": spec.hash(),
-        "precision": fields.mjx_precision() or "float32",
+        "precision": fields.jax_precision(),
         "sha256": hashlib.sha256(payload).hexdigest(),
         "payload": payload,
     }
@@ -347,7 +347,7 @@ def _read_checkpoint(path: str, spec: FitSpec, log) -> dict | None:
         ok = hashlib.sha256(payload).hexdigest() == wrapped["sha256"]
     except (OSError, pickle.UnpicklingError, KeyError, TypeError, EOFError, ValueError):
         wrapped, ok = {}, False
-    precision = fields.mjx_precision() or "float32"
+    precision = fields.jax_precision()
     if ok and wrapped.get("precision", "float32") != precision:
         raise BioimpError(
             f"out: {path} is an interrupted fit in {wrapped.get('precision', 'float32')}, and "

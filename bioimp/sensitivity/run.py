@@ -290,7 +290,7 @@ def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, 
         progress=progress,
         evaluator=evaluator,
         log=log,
-        on_accepted=lambda state: _remove_own_files(out_dir),
+        on_accepted=lambda: _remove_own_files(out_dir),
     )
     evaluated_s = time.perf_counter() - t0
     table = results.load(os.path.join(out_dir, SAMPLES))

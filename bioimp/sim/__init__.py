@@ -235,9 +235,9 @@ def simulate(
     n = model.nu
     _check_gains(gains, n)
     dt = float(model.opt.timestep)
-    if n_steps is not None and not (_fields.is_integer(n_steps) and n_steps >= 1):
-        raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
-    if n_steps is not None:  # before a reference of that length is built
+    if n_steps is not None:  # checked before a reference of that length is built
+        if not (_fields.is_integer(n_steps) and n_steps >= 1):
+            raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
         _fields.check_steps(int(n_steps), "n_steps:")
     if not (_fields.is_integer(nthread) and nthread >= 0):
         raise BioimpError(

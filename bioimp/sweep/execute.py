@@ -61,8 +61,7 @@ def run(
         model function standing in for the simulator, which checks an analysis end to end.
       pipeline: on MJX, dispatch each chunk before the one before it is read and written
         (the default); False runs them one after the other (the same files, tested).
-      on_accepted: called with `store.inspect`'s answer (``"new"``, ``"resume"`` or
-        ``"overwrite"``) once the directory is accepted under its lock, before anything in it
+      on_accepted: called once the directory is accepted under its lock, before anything in it
         changes (a study removes its own files of an earlier study there).
 
     Returns:
@@ -135,7 +134,7 @@ def _run_locked(
     # again under the lock: another process may have written here since the first look
     state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
     if on_accepted is not None:
-        on_accepted(state)
+        on_accepted()
     manifest = store.read_manifest(out_dir) if state == "resume" else None
     if state == "overwrite":
         gone = store.clear(out_dir)
