@@ -42,12 +42,11 @@ def environment() -> dict:
     and `versions()`."""
     import jax
 
-    from bioimp import _fields
-
     dev = jax.devices()[0]
     return {
         "jax_backend": jax.default_backend(),
-        "jax_precision": _fields.jax_precision(),
+        # as `bioimp._fields.jax_precision` says it (_fields imports this module)
+        "jax_precision": "float64" if jax.config.jax_enable_x64 else "float32",
         "device": getattr(dev, "device_kind", dev.platform),
         "n_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),
