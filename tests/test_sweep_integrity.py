@@ -332,6 +332,10 @@ BAD_SPECS = [
     ("[axes]\n'beta.scale' = { values = [-1.0] }", "axes.beta.scale.values: -1"),
     ("[axes]\npi = { values = [nan] }", "axes.pi.values: must be finite"),
     ("[axes]\npi = { values = [inf] }", "axes.pi.values: must be finite"),
+    (
+        "[axes]\npi = { values = [1.0, 1.5, 1.0] }",
+        "axes.pi.values: 1 given more than once",
+    ),
     ("[axes]\n'task.tau' = { values = [0.0, 1.0] }", "axes.task.tau.values: 0"),
     (
         "[axes]\n'task.payload_mass' = { values = [-0.5] }",
@@ -780,3 +784,16 @@ def test_a_dangling_symbolic_link_as_out_is_named(tmp_path, tiny, capsys):
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
     assert _sweep(tiny, tmp_path / "dangling") == 2
     assert "symbolic link to nothing" in capsys.readouterr().err
+
+
+def test_values_from_code_may_be_a_tuple_or_a_1d_array_and_hash_as_the_list():
+    def spec_of(values):
+        return spec.from_dict({"task": "handover", "axes": {"pi": {"values": values}}})
+
+    listed = spec_of([1.0, 1.25])
+    for same in ((1.0, 1.25), np.array([1.0, 1.25])):
+        other = spec_of(same)
+        assert other.axes[0].values == (1.0, 1.25)
+        assert other.hash("mujoco") == listed.hash("mujoco")
+    with pytest.raises(BioimpError, match="axes.pi.values: must be a non-empty list"):
+        spec_of(np.ones((2, 1)))

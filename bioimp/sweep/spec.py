@@ -45,6 +45,8 @@ import dataclasses
 import math
 import os
 
+import numpy as np
+
 from bioimp import _fields as fields
 from bioimp import params
 from bioimp.errors import BioimpError
@@ -185,9 +187,18 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
             raise BioimpError(
                 f"{where}.num: a values axis takes its points from the list; drop num"
             )
-        if not isinstance(table["values"], list) or not table["values"]:
+        raw_values = table["values"]
+        if isinstance(raw_values, np.ndarray) and raw_values.ndim == 1:
+            raw_values = raw_values.tolist()  # a 1-D array from code reads as its list
+        if not isinstance(raw_values, list | tuple) or not raw_values:
             raise BioimpError(f"{where}.values: must be a non-empty list of numbers")
-        values = tuple(fields.number(v, f"{where}.values") for v in table["values"])
+        values = tuple(fields.number(v, f"{where}.values") for v in raw_values)
+        repeated = sorted({v for v in values if values.count(v) > 1})
+        if repeated:  # a repeated value would simulate the same configurations twice
+            raise BioimpError(
+                f"{where}.values: {', '.join(f'{v:g}' for v in repeated)} given more than "
+                "once; list each value once"
+            )
         if scale == "log" and min(values) <= 0:
             raise BioimpError(f"{where}.values: a log axis needs positive values")
     else:
@@ -340,8 +351,6 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
 def points_digest(points: dict) -> str:
     """SHA-256 of a "points" design's values (float64, axis by axis in order)."""
     import hashlib
-
-    import numpy as np
 
     h = hashlib.sha256()
     for name, values in points.items():
