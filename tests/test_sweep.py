@@ -570,3 +570,28 @@ def test_a_sampled_designs_response_curve_has_a_point_per_value_or_per_bin():
     x = np.linspace(0.5, 2.0, 64)
     xs, ys = plots.response_curve(x, x, np.ones(64, bool), log_x=True)
     assert len(xs) == 8 and np.all(np.isfinite(ys)) and np.all(np.diff(xs) > 0)
+
+
+def test_a_heatmap_cell_whose_every_configuration_failed_is_hatched_and_named(tmp_path):
+    """Two grid axes of 2 x 2 values, the others averaged: a cell with one sound configuration
+    of two shows that one's score; a cell with none is NaN, hatched, and in the legend."""
+    import pyarrow as pa
+
+    from bioimp.sweep import plots
+
+    a = np.repeat([1.0, 2.0], 4)
+    b = np.tile(np.repeat([10.0, 20.0], 2), 2)
+    score = np.array([1.0, 3.0, 5.0, np.inf, np.inf, np.inf, 2.0, 2.0])
+    table = pa.table({"a": a, "b": b, "score": score})
+    va, vb, grid, failed = plots.score_grid(table, "a", "b")
+    assert va.tolist() == [1.0, 2.0] and vb.tolist() == [10.0, 20.0]
+    np.testing.assert_array_equal(grid, [[2.0, np.nan], [5.0, 2.0]])
+    np.testing.assert_array_equal(failed, [[0, 2], [1, 0]])
+    meta = {
+        "spec": {"name": "t", "design": "grid", "axes": [{"name": "a"}, {"name": "b"}]},
+        "n_configs": 8,
+    }
+    figures = plots.plt.get_fignums()
+    paths = plots.heatmaps(table, meta, tmp_path)
+    assert [os.path.basename(p) for p in paths] == ["heatmap-a-b.png"]
+    assert plots.plt.get_fignums() == figures  # saved and closed

@@ -6,7 +6,7 @@ import itertools
 import os
 
 import numpy as np
-from matplotlib import ticker
+from matplotlib import patches, ticker
 
 from bioimp import figures
 from bioimp.sweep import results
@@ -158,31 +158,69 @@ def response_curve(x, y, finite, log_x, bins: int = 8):
     )
 
 
+def score_grid(table, a: str, b: str):
+    """The mean score of the sound configurations over the other axes, for each pair of
+    values of grid axes ``a`` (columns) and ``b`` (rows): ``(values_a, values_b, grid,
+    failed)``, where ``failed[j, i]`` counts the configurations of the cell that failed
+    (diverged or saturated) and a cell whose every configuration failed holds NaN."""
+    score = table["score"].to_numpy()
+    xa, xb = table[a].to_numpy(), table[b].to_numpy()
+    va, vb = np.unique(xa), np.unique(xb)
+    grid = np.full((len(vb), len(va)), np.nan)
+    failed = np.zeros((len(vb), len(va)), int)
+    for i, u in enumerate(va):
+        for j, w in enumerate(vb):
+            cell = (xa == u) & (xb == w)
+            sound = cell & np.isfinite(score)
+            failed[j, i] = int(cell.sum() - sound.sum())
+            if sound.any():
+                grid[j, i] = score[sound].mean()
+    return va, vb, grid, failed
+
+
 def heatmaps(table, meta, out_dir) -> list[str]:
-    """Mean score over the other axes for each pair of grid axes."""
+    """Mean score over the other axes for each pair of grid axes; a cell whose every
+    configuration failed is hatched grey and named in the legend."""
     if meta["spec"]["design"] != "grid":
         return []
     paths = []
-    score = table["score"].to_numpy()
     for a, b in itertools.combinations(results.axis_columns(meta), 2):
-        xa, xb = table[a].to_numpy(), table[b].to_numpy()
-        va, vb = np.unique(xa), np.unique(xb)
+        va, vb, grid, failed = score_grid(table, a, b)
         if len(va) < 2 or len(vb) < 2:
             continue
-        grid = np.full((len(vb), len(va)), np.nan)
-        for i, u in enumerate(va):
-            for j, w in enumerate(vb):
-                sel = (xa == u) & (xb == w) & np.isfinite(score)
-                if sel.any():
-                    grid[j, i] = score[sel].mean()
         fig, ax = plt.subplots(figsize=(5.5, 4.5))
         im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        dead = np.argwhere(np.isnan(grid))
+        for j, i in dead:
+            ax.add_patch(
+                patches.Rectangle(
+                    (i - 0.5, j - 0.5), 1, 1, fc="0.85", ec="0.45", hatch="xx", lw=0
+                )
+            )
+        if len(dead):
+            ax.legend(
+                handles=[
+                    patches.Patch(
+                        fc="0.85",
+                        ec="0.45",
+                        hatch="xx",
+                        label="every configuration failed",
+                    )
+                ],
+                loc="upper center",
+                bbox_to_anchor=(0.5, -0.2),
+                fontsize=8,
+                frameon=False,
+            )
         ax.set_xticks(range(len(va)), [f"{v:.3g}" for v in va], rotation=45, fontsize=7)
         ax.set_yticks(range(len(vb)), [f"{v:.3g}" for v in vb], fontsize=7)
         ax.set_xlabel(a)
         ax.set_ylabel(b)
-        fig.colorbar(im, ax=ax, label="mean score (lower is better)")
-        ax.set_title(_title(meta, table, f"score over {a} x {b}"), fontsize=10)
+        fig.colorbar(im, ax=ax, label="mean score of the sound ones (lower is better)")
+        what = f"score over {a} x {b}"
+        if failed.any():
+            what += f" ({int(failed.sum())} failed)"
+        ax.set_title(_title(meta, table, what), fontsize=10)
         fig.tight_layout()
         paths.append(figures.save(fig, os.path.join(out_dir, f"heatmap-{a}-{b}.png")))
     return paths
