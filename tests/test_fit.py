@@ -446,6 +446,33 @@ def test_a_start_that_goes_non_finite_is_frozen_and_never_updated(tmp_path):
     assert result.losses[1] == 0.5 and result.best == 0
 
 
+def test_a_stop_whose_exception_python_dropped_still_stops_the_fit(tmp_path):
+    """A Ctrl-C lost in a callback whose exceptions Python ignores (`bioimp.errors`) stops
+    the fit loop at the next iteration: the checkpoint holds the last finished one."""
+    from bioimp import errors
+    from bioimp.fit import optimize
+
+    problem = _frozen_problem(tmp_path, lambda it: [1.0 / (it + 1), 0.5])
+    init = np.array([[5.0, 0.3, 1.2], [6.0, 0.4, 1.0]])
+    states = []
+
+    def checkpoint(state):
+        states.append(state)
+        if state["iteration"] == 2:
+            try:
+                errors.request_stop()
+            except KeyboardInterrupt:
+                pass  # dropped, as such a callback drops it
+
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            optimize.fit(problem, init, iterations=5, checkpoint=checkpoint)
+    finally:
+        errors.clear_stop()
+    assert [s["iteration"] for s in states] == [1, 2]
+    assert optimize.fit(problem, init, iterations=2).iterations == 2  # cleared
+
+
 @pytest.fixture(scope="module")
 def tiny_gradients(tmp_path_factory):
     """The tiny problem (200 steps): its z, and the reverse-mode gradient and losses. It is the
