@@ -45,6 +45,8 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path, capsys):
     path = tmp_path / "bench.json"
     assert cli.main(["bench", "--backends", "gpu", "--json", str(path)]) == 2
     assert "--backends: unknown ['gpu']" in capsys.readouterr().err
+    assert cli.main(["bench", "--backends", "mujoco,mujoco"]) == 2
+    assert "--backends: mujoco given more than once" in capsys.readouterr().err
     assert not path.exists()
     assert cli.main(["demo", "--robot", "no_such_robot"]) == 2
     assert "neither a built-in robot" in capsys.readouterr().err
@@ -155,6 +157,7 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
         ),
         (["--parts", "forward,fast"], "--parts: unknown ['fast']"),
         (["--parts", ","], "--parts: unknown (none given)"),
+        (["--parts", "forward,forward"], "--parts: forward given more than once"),
         (["--batches", "4,x"], "--batches: invalid literal"),
         (["--parts", "profile", "--profile-steps", "0"], "--profile-steps: must be"),
     ],

@@ -79,7 +79,7 @@ def check_names(field: str, names: Sequence[str], allowed: Sequence[str]) -> tup
       ``tuple(names)``.
 
     Raises:
-      BioimpError: an unknown name, or none given.
+      BioimpError: an unknown name, a name given twice, or none given.
     """
     unknown = [n for n in names if n not in allowed]
     if unknown or not names:
@@ -87,6 +87,9 @@ def check_names(field: str, names: Sequence[str], allowed: Sequence[str]) -> tup
             f"{field}: unknown {unknown if unknown else '(none given)'}; "
             f"choose from {', '.join(allowed)}"
         )
+    repeated = sorted({n for n in names if list(names).count(n) > 1})
+    if repeated:  # the part or backend would run, and be reported, twice
+        raise BioimpError(f"{field}: {', '.join(repeated)} given more than once")
     return tuple(names)
 
 
