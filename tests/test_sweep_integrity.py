@@ -797,3 +797,21 @@ def test_values_from_code_may_be_a_tuple_or_a_1d_array_and_hash_as_the_list():
         assert other.hash("mujoco") == listed.hash("mujoco")
     with pytest.raises(BioimpError, match="axes.pi.values: must be a non-empty list"):
         spec_of(np.ones((2, 1)))
+
+
+def test_an_unreadable_manifest_is_named_and_only_a_writer_is_told_to_move(
+    finished, tiny, capsys
+):
+    """A damaged sweep.json: a sweep into the directory is refused and told to use another
+    --out (the directory untouched); `bioimp plot`, which writes nothing there but plots/, is
+    told what is wrong without that advice."""
+    manifest = finished / "sweep.json"
+    manifest.write_text(manifest.read_text()[:40])
+    before = _tree(finished)
+    assert _sweep(tiny, finished) == 2
+    err = capsys.readouterr().err
+    assert "is not a readable bioimp sweep manifest" in err and "another --out" in err
+    assert _tree(finished) == before
+    assert cli.main(["plot", str(finished)]) == 2
+    err = capsys.readouterr().err
+    assert "is not a readable bioimp sweep manifest" in err and "--out" not in err

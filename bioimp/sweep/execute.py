@@ -135,7 +135,7 @@ def _run_locked(
     state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
     if on_accepted is not None:
         on_accepted()
-    manifest = store.read_manifest(out_dir) if state == "resume" else None
+    manifest = store.read_manifest(out_dir, writing=True) if state == "resume" else None
     if state == "overwrite":
         gone = store.clear(out_dir)
         log(f"--overwrite: deleted {len(gone)} files of the earlier sweep in {out_dir}")

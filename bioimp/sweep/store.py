@@ -90,8 +90,10 @@ def foreign_entries(out_dir: str) -> list[str]:
     return out
 
 
-def read_manifest(out_dir: str) -> dict | None:
-    """The directory's sweep.json, None where there is none; refuses one that is not readable."""
+def read_manifest(out_dir: str, writing: bool = False) -> dict | None:
+    """The directory's sweep.json, None where there is none; refuses one that is not readable
+    (``writing``: for a sweep about to write there, whose message says to pick another
+    --out)."""
     path = os.path.join(out_dir, MANIFEST)
     if not os.path.exists(path):
         return None
@@ -101,9 +103,11 @@ def read_manifest(out_dir: str) -> dict | None:
         if not isinstance(manifest, dict) or "spec_hash" not in manifest:
             raise ValueError("no spec_hash")
     except (OSError, ValueError) as err:
+        advice = (
+            "; the directory is left as it is: use another --out" if writing else ""
+        )
         raise BioimpError(
-            f"out: {path} is not a readable bioimp sweep manifest ({err}); the directory is "
-            "left as it is: use another --out"
+            f"out: {path} is not a readable bioimp sweep manifest ({err}){advice}"
         ) from None
     return manifest
 
@@ -150,7 +154,7 @@ def inspect(
         return "new"
     if not os.path.isdir(out_dir):
         raise BioimpError(f"out: {out_dir} exists and is not a directory")
-    manifest = read_manifest(out_dir)
+    manifest = read_manifest(out_dir, writing=True)
     if manifest is None:
         entries = [e for e in os.listdir(out_dir) if e != LOCK]
         if not entries:
