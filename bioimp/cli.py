@@ -252,6 +252,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from bioimp import sweep
 
+    study = os.path.join(args.out, "sensitivity.json")
+    if os.path.isfile(study) and not os.path.isdir(os.path.join(args.out, "results")):
+        raise BioimpError(
+            f"out: {args.out} is a sensitivity study, whose figures `bioimp sensitivity` "
+            f"draws; `bioimp plot {os.path.join(args.out, 'samples')}` draws its samples "
+            "as a sweep"
+        )
     table = sweep.results.load(args.out)
     partial = sweep.results.completeness(table, sweep.results.metadata(args.out))
     if partial:
@@ -283,7 +290,7 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
     index = sensitivity.methods.MAIN_INDEX[spec.method]
     table = meta["indices"]
     for metric, report in meta["metrics"].items():
-        if report["status"] == "refused":
+        if report["status"] != "analysed":  # refused, or constant
             print(f"  {metric}: not analysed: {report['reason']}")
             continue
         names, values, confs = sensitivity.methods.select(table, metric, index)
@@ -295,9 +302,8 @@ def _cmd_sensitivity(args: argparse.Namespace) -> int:
         shown = ", ".join(
             f"{p} {v:.3g}" + ("" if c is None else f" +- {c:.2g}") for p, v, c in rows
         )
-        extra = (
-            f" ({report['diverged']} diverged, capped)" if report["diverged"] else ""
-        )
+        n = report["non_finite"]
+        extra = f" ({n} diverged or failed, capped)" if n else ""
         print(f"  {metric} {index}{extra}: {shown}")
     for name in meta["files"]:
         print(f"wrote {os.path.join(out, name)}")

@@ -23,6 +23,7 @@ PACKAGES = (
     "scipy",
     "optax",
     "pyarrow",
+    "SALib",
 )
 
 

@@ -78,7 +78,7 @@ def test_ishigami_through_the_study_path_gives_its_analytic_indices(tmp_path):
             value, conf = got[(name, index)]
             assert abs(value - want) <= conf, (name, index, value, want, conf)
     assert meta["metrics"]["rmse"] == {
-        "diverged": 0,
+        "non_finite": 0,
         "samples": 5120,
         "status": "analysed",
     }
@@ -139,6 +139,10 @@ def test_a_morris_study_end_to_end_on_the_simulator(tmp_path, capsys):
         assert (out / name).stat().st_size > 0, name
     meta = json.loads((out / "sensitivity.json").read_text())
     assert meta["samples"] == 4 * 4 and meta["parameters"] == ["pi", "beta.scale", "a"]
+    assert meta["environment"]["versions"]["SALib"] and meta["ended"]
+    # bioimp plot of the study points to its samples, which it draws as a sweep
+    assert cli.main(["plot", str(out)]) == 2
+    assert f"bioimp plot {out / 'samples'}" in capsys.readouterr().err
     assert meta["oat_points"] == 1 + 2 * 3
     # the one-at-a-time points follow the method's: the task's own gains, then each alone at
     # the ends of its range; the tornado rows are their differences from the nominal one
@@ -234,7 +238,8 @@ def test_a_replacing_study_stopped_midway_leaves_no_old_indices_beside_its_sampl
         new, out, backend="mujoco", progress=False, evaluator=stopped_after_one_chunk
     )
     assert meta["seed"] == 1 and 0 not in calls and len(calls) > 0
-    assert json.loads((out / "sensitivity.json").read_text())["spec_hash"] == new.hash()
+    written = json.loads((out / "sensitivity.json").read_text())["spec_hash"]
+    assert written == new.hash("mujoco") != new.hash("mjx")
 
 
 def test_a_study_directory_has_one_writer(tmp_path):
@@ -306,6 +311,14 @@ def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
         (
             ("pi = { range = [0.8, 1.6] }", "pi = { range = [0.0, 1.6] }"),
             "axes.pi.range: 0 is not allowed",
+        ),
+        (
+            ('metrics = ["rmse", "effort", "score"]', 'metrics = ["rmse", "rmse"]'),
+            "metrics: rmse given more than once",
+        ),
+        (
+            ("trajectories = 4", "trajectories = 4\nbootstrap = 1"),
+            "morris.bootstrap: must be >= 2, got 1",
         ),
     ],
 )
@@ -706,3 +719,119 @@ def test_dgsm_refuses_a_force_weight_axis_and_names_the_methods_that_take_it(tmp
         match=r'axes.task.payload_mass: DGSM .* method = "morris" or "sobol"',
     ):
         sens_spec.load(_write(tmp_path, text))
+
+
+def test_a_bad_backend_from_code_leaves_a_finished_study_whole(tmp_path):
+    """The backend is checked before the samples directory is accepted: a misspelt one with
+    overwrite neither deletes the finished study nor leaves a manifest naming it."""
+    spec = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64")))
+    out = tmp_path / "out"
+    sensitivity.run(spec, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(
+        BioimpError, match="backend: 'MuJoCo' is not one of mjx, mujoco"
+    ):
+        sensitivity.run(spec, out, backend="MuJoCo", overwrite=True, progress=False)
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    fresh = tmp_path / "fresh"
+    with pytest.raises(BioimpError, match="backend: 'bogus'"):
+        sensitivity.run(spec, fresh, backend="bogus", progress=False)
+    assert not fresh.exists()
+
+
+def test_indices_come_only_from_the_studys_own_complete_samples(tmp_path):
+    """`analyze` refuses the samples of another seed (same size, other values) and a table
+    missing rows, saying which."""
+    text = ISHIGAMI.replace("base_samples = 1024", "base_samples = 64")
+    spec = sens_spec.load(_write(tmp_path, text))
+    other = sens_spec.load(
+        _write(tmp_path, text.replace("seed = 0", "seed = 7"), "o.toml")
+    )
+    out = tmp_path / "out"
+    sensitivity.run(spec, out, backend="mujoco", progress=False, evaluator=_ishigami)
+    table = results.load(out / "samples")
+    rows, _ = sensitivity.analyze(spec, table)
+    assert rows
+    with pytest.raises(BioimpError, match="values of task.goal_offset.S0 are not this"):
+        sensitivity.analyze(other, table)
+    with pytest.raises(
+        BioimpError, match="holds 10 rows, and this study has 327 samples"
+    ):
+        sensitivity.analyze(spec, table.slice(0, 10))
+
+
+def test_failed_and_constant_metrics_are_named_as_such(tmp_path):
+    """Saturated (not diverged) samples make the score infinite: counted as non-finite, not as
+    diverged; a metric equal in every sample gets no indices (status constant), and a
+    one-at-a-time point that failed is counted in its row. The figures still draw."""
+    text = MORRIS.replace(
+        'metrics = ["rmse", "effort", "score"]',
+        'metrics = ["rmse", "max_abs_error", "score"]',
+    ).replace('method = "morris"', 'method = "morris"\nmax_diverged = 0.5')
+    spec = sens_spec.load(_write(tmp_path, text))
+    n = len(spec.unit)
+
+    def saturating(plan, chunk):
+        m = _zero_metrics(plan, chunk)
+        m["rmse"] = plan.values["pi"][chunk.ids] ** 2
+        m["saturation"] = np.where(
+            (chunk.ids < n) & (chunk.ids % 4 == 0), 1.0, 0.0
+        )  # fails the score
+        m["saturation"][chunk.ids == n + 2] = 1.0  # pi at its high end
+        return evaluate.rows(plan, chunk, m)
+
+    meta = sensitivity.run(
+        spec, tmp_path / "out", backend="mujoco", progress=False, evaluator=saturating
+    )
+    report = meta["metrics"]
+    assert (
+        report["score"]["status"] == "analysed" and report["score"]["non_finite"] == 4
+    )
+    assert report["rmse"] == {"non_finite": 0, "samples": n, "status": "analysed"}
+    assert report["max_abs_error"]["status"] == "constant"
+    assert "the same value (0) in every sample" in report["max_abs_error"]["reason"]
+    rows = meta["indices"].to_pylist()
+    assert not [
+        r for r in rows if r["metric"] == "max_abs_error" and r["index"] == "mu_star"
+    ]
+    high = [r for r in rows if r["metric"] == "score" and r["index"] == "oat_high"]
+    assert [r["non_finite"] for r in high] == [1, 0, 0]
+    for name in ("morris.png", "heatmap.png", "tornado.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0, name
+
+
+def test_the_study_hash_holds_the_backend_and_the_precision(tmp_path):
+    import jax
+
+    spec = sens_spec.load(_write(tmp_path, MORRIS))
+    with jax.enable_x64(True):
+        x64 = spec.hash("mjx")
+    assert len({spec.hash("mjx"), spec.hash("mujoco"), x64}) == 3
+    assert spec.hash("mujoco") == spec.hash("mujoco")
+
+
+def test_a_local_studys_ranges_must_hold_the_nominal_point(tmp_path):
+    with pytest.raises(
+        BioimpError,
+        match=r"axes.pi.range: \[5, 6\] does not hold the nominal value 1.2",
+    ):
+        sens_spec.load(
+            _write(
+                tmp_path,
+                LOCAL.replace(
+                    "pi = { range = [0.8, 1.6] }", "pi = { range = [5.0, 6.0] }"
+                ),
+            )
+        )
+    with pytest.raises(
+        BioimpError, match="axes.task.tau: local elasticities are taken"
+    ):
+        sens_spec.load(
+            _write(
+                tmp_path,
+                LOCAL.replace("[fixed]", "[fixed]").replace(
+                    '"model.mass_scale" = { range = [0.8, 1.25] }',
+                    '"task.tau" = { range = [0.8, 1.25] }',
+                ),
+            )
+        )

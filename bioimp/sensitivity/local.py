@@ -26,7 +26,26 @@ from bioimp.errors import BioimpError
 def nominal_values(spec) -> dict:
     """Each axis's value at the nominal point (a gain's base value, a factor's 1, a plant
     parameter's nominal value)."""
-    sweep = spec.sweep
+    return _nominal(spec.sweep)
+
+
+def check_nominal(sweep) -> None:
+    """Refuse, by name, an axis a local study cannot take an elasticity along, and a range
+    that does not hold the nominal value (the range is not sampled: it only states where the
+    parameter may lie, and the elasticity is taken at the nominal point)."""
+    nominal = _nominal(sweep)
+    for axis in sweep.axes:
+        lo, hi = axis.range
+        value = nominal[axis.name]
+        if not lo <= value <= hi:
+            raise BioimpError(
+                f"axes.{axis.name}.range: [{lo:g}, {hi:g}] does not hold the nominal value "
+                f"{value:g} (the task's, with [fixed] applied), where a local study takes "
+                "its elasticities; widen the range to hold it"
+            )
+
+
+def _nominal(sweep) -> dict:
     task = sweep.loaded_task
     model = task.model()
     joints = robots.joint_names(model)

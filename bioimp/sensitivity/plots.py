@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+from matplotlib import patches
 
 from bioimp import figures
 from bioimp.sensitivity.methods import MAIN_INDEX, select
@@ -121,6 +122,21 @@ def tornado(spec, indices, path) -> str:
         y = np.arange(len(order))
         ax.barh(y, low[order], color="C0", label="parameter at its low end")
         ax.barh(y, high[order], color="C3", alpha=0.8, label="at its high end")
+        if np.isnan(low).any() or np.isnan(high).any():  # room for the labels either side
+            reach = max(np.abs(ax.get_xlim()))
+            ax.set_xlim(-reach, reach)
+        for row, i in enumerate(order):  # a run that failed there has no change to draw
+            for v, side, ha in ((low[i], "low", "right"), (high[i], "high", "left")):
+                if np.isnan(v):
+                    ax.text(
+                        0,
+                        row,
+                        f" failed at the {side} end ",
+                        ha=ha,
+                        va="center",
+                        fontsize=7,
+                        color="C3",
+                    )
         ax.set_yticks(y, [names[i] for i in order], fontsize=8)
         ax.axvline(0, c="0.3", lw=0.8)
         ax.set_xlabel(f"change of {metric}")
@@ -132,7 +148,10 @@ def tornado(spec, indices, path) -> str:
     return figures.save(fig, path)
 
 
-def heatmap(spec, indices, path) -> str:
+def heatmap(spec, indices, path, report=None) -> str:
+    """Parameters x metrics of the method's main index; a metric without indices (refused, or
+    constant: ``report``, sensitivity.json's per-metric entries) is a hatched column that says
+    which."""
     metrics = _metrics(indices)
     index = MAIN_INDEX[spec.method]
     names = spec.names
@@ -155,6 +174,24 @@ def heatmap(spec, indices, path) -> str:
         im = ax.imshow(grid, cmap="viridis", aspect="auto", vmin=0)
     ax.set_xticks(range(len(metrics)), metrics)
     ax.set_yticks(range(len(names)), names, fontsize=8)
+    for j, metric in enumerate(metrics):
+        if np.isnan(grid[:, j]).all():
+            status = (report or {}).get(metric, {}).get("status", "no indices")
+            ax.add_patch(
+                patches.Rectangle(
+                    (j - 0.5, -0.5), 1, len(names), fc="0.9", ec="0.5", hatch="//", lw=0
+                )
+            )
+            ax.text(
+                j,
+                (len(names) - 1) / 2,
+                f"not analysed\n({status})",
+                ha="center",
+                va="center",
+                fontsize=7,
+                rotation=90 if len(names) > 3 else 0,
+                bbox={"fc": "w", "ec": "none", "alpha": 0.8},
+            )
     for i in range(len(names)):
         for j in range(len(metrics)):
             if np.isfinite(grid[i, j]):
@@ -179,12 +216,14 @@ def heatmap(spec, indices, path) -> str:
     return figures.save(fig, path)
 
 
-def draw(spec, indices, out_dir) -> list[str]:
+def draw(spec, indices, out_dir, report=None) -> list[str]:
+    """Every figure of the study; ``report`` (sensitivity.json's per-metric entries) names
+    why a metric has no indices."""
     if spec.method == "local":
-        return [heatmap(spec, indices, os.path.join(out_dir, "heatmap.png"))]
+        return [heatmap(spec, indices, os.path.join(out_dir, "heatmap.png"), report)]
     main = {"morris": morris, "sobol": sobol, "dgsm": dgsm}[spec.method]
     return [
         main(spec, indices, os.path.join(out_dir, f"{spec.method}.png")),
-        heatmap(spec, indices, os.path.join(out_dir, "heatmap.png")),
+        heatmap(spec, indices, os.path.join(out_dir, "heatmap.png"), report),
         tornado(spec, indices, os.path.join(out_dir, "tornado.png")),
     ]

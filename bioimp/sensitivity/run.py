@@ -5,7 +5,8 @@
     OUT/indices.parquet    one row per metric, parameter and index: value and 95 % half-width
     OUT/indices.csv        the same as text
     OUT/sensitivity.json   spec, hash, method and settings, samples, per metric what was analysed
-                           or refused and how many samples diverged, versions, device, timings
+                           or refused and how many samples' values were not finite, versions,
+                           device, timings
     OUT/<method>.png       Morris mu*-sigma per metric, Sobol S1/ST or DGSM bars with their
                            intervals
     OUT/heatmap.png        parameters x metrics (Morris mu* normalised per metric, Sobol ST,
@@ -14,14 +15,16 @@
                            high end of its range, the rest nominal (``oat_low``, ``oat_high``)
     OUT/spec.toml          the spec as given (a relative task path made absolute)
 
-Diverged samples: SALib's estimators need every sample's output. Per metric, the samples whose
-value is not finite (a diverged run's metrics are NaN; a failed run's score is inf) are counted;
-above ``max_diverged`` (a fraction of the samples, default 0) the metric is not analysed and the
-study says so (``status = "refused"``); at or below it, those values are set to the largest finite
-value of the metric (a diverged configuration ranks as the worst one seen) and the count is
-reported beside the indices. NaN never reaches SALib. DGSM's derivatives follow their own rule
-(`bioimp.sensitivity.dgsm`). The one-at-a-time points of the tornado are reported as they came
-(a diverged one as NaN).
+Diverged and failed samples: SALib's estimators need every sample's output. Per metric, the
+samples whose value is not finite (a diverged run's metrics are NaN; a failed run's score, one
+that diverged or saturated, is inf) are counted (``non_finite``); above ``max_diverged`` (a
+fraction of the samples, default 0) the metric is not analysed and the study says so
+(``status = "refused"``); at or below it, those values are set to the largest finite value of
+the metric (such a configuration ranks as the worst one seen) and the count is reported beside
+the indices. NaN never reaches SALib. A metric with the same value in every sample has no
+variance to apportion (``status = "constant"``, no indices). DGSM's derivatives follow their
+own rule (`bioimp.sensitivity.dgsm`). The one-at-a-time points of the tornado are reported as
+they came (a non-finite one as it is, its row's ``non_finite`` 1).
 """
 
 from __future__ import annotations
@@ -130,15 +133,14 @@ def prepared(values: np.ndarray, max_diverged: float):
 
 def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
     """Indices rows and a per-metric report from the samples' rows (config-id order): the
-    method's samples first, then the one-at-a-time points (`bioimp.sensitivity.spec`)."""
-    ids = table["config_id"].to_numpy()
+    method's samples first, then the one-at-a-time points (`bioimp.sensitivity.spec`).
+
+    Raises:
+      BioimpError: ``table`` is not every sample of this study (a study stopped midway, or
+        the samples of another spec or seed: each axis's values must be this study's).
+    """
+    _check_samples(spec, table)
     n_method = len(spec.unit)
-    total = n_method + len(spec.oat_unit)
-    if len(ids) != total or np.any(ids != np.arange(total)):
-        raise BioimpError(
-            f"samples: {len(ids)} of {total} samples are there; run the study again "
-            "to compute the rest"
-        )
     rows, report = [], {}
     for metric in spec.metrics:
         values = table[metric].to_numpy().astype(float)
@@ -148,25 +150,63 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
         else:
             y, count, refused = prepared(y, spec.max_diverged)
             if not refused:
-                got = methods.analyze(
-                    spec.method,
-                    spec.names,
-                    spec.settings,
-                    spec.unit,
-                    y,
-                    spec.sweep.seed,
+                refused = _constant(y)
+                got = (
+                    None
+                    if refused
+                    else methods.analyze(
+                        spec.method,
+                        spec.names,
+                        spec.settings,
+                        spec.unit,
+                        y,
+                        spec.sweep.seed,
+                    )
                 )
-        report[metric] = {"diverged": count, "samples": n_method}
+        report[metric] = {"non_finite": count, "samples": n_method}
         if refused:
-            report[metric].update(status="refused", reason=refused)
+            status = "constant" if refused.startswith(CONSTANT) else "refused"
+            report[metric].update(status=status, reason=refused)
         else:
-            rows += [{"metric": metric, **r, "diverged": count} for r in got]
+            rows += [{"metric": metric, **r, "non_finite": count} for r in got]
             report[metric]["status"] = "analysed"
         rows += [
-            {"metric": metric, **r, "diverged": 0}
+            {"metric": metric, **r}
             for r in _one_at_a_time(spec.names, values[n_method:])
         ]
     return rows, report
+
+
+CONSTANT = "the same value"
+
+
+def _constant(y) -> str | None:
+    """Why a metric with one value in every sample gets no indices, else None."""
+    if np.all(y == y[0]):
+        return (
+            f"{CONSTANT} ({y[0]:.6g}) in every sample: no parameter changes it, so there is "
+            "no variance to apportion"
+        )
+    return None
+
+
+def _check_samples(spec: SensitivitySpec, table: pa.Table) -> None:
+    ids = table["config_id"].to_numpy()
+    total = len(spec.unit) + len(spec.oat_unit)
+    if len(ids) != total or np.any(ids != np.arange(total)):
+        raise BioimpError(
+            f"samples: the table holds {len(ids)} rows, and this study has {total} samples "
+            f"(config ids 0 to {total - 1}); pass the samples of this study, all of them (a "
+            "study stopped midway computes the rest when run again)"
+        )
+    for name, want in spec.sweep.points.items():
+        if name not in table.column_names or not np.array_equal(
+            table[name].to_numpy().astype(float), np.asarray(want, float)
+        ):
+            raise BioimpError(
+                f"samples: the values of {name} are not this study's samples (those of "
+                "another spec or seed?); pass the samples this study drew"
+            )
 
 
 def _dgsm(spec, table, metric, y):
@@ -194,6 +234,9 @@ def _dgsm(spec, table, metric, y):
             f"max_diverged = {spec.max_diverged:g} of them"
         )
         return None, count, reason
+    constant = _constant(y[good])
+    if constant:
+        return None, count, constant
     got = dgsm.estimate(
         spec.names,
         y[good],
@@ -214,19 +257,23 @@ def _one_at_a_time(names, values) -> list:
             "index": "oat_nominal",
             "value": float(nominal),
             "conf": None,
+            "non_finite": int(not np.isfinite(nominal)),
         }
     ]
+    with np.errstate(invalid="ignore"):  # a failed point's inf - a failed nominal's inf
+        changes = np.asarray(values[1:], float) - nominal
     for i, name in enumerate(names):
         for index, v in (
-            ("oat_low", values[1 + 2 * i]),
-            ("oat_high", values[2 + 2 * i]),
+            ("oat_low", changes[2 * i]),
+            ("oat_high", changes[1 + 2 * i]),
         ):
             out.append(
                 {
                     "parameter": name,
                     "index": index,
-                    "value": float(v - nominal),
+                    "value": float(v),
                     "conf": None,
+                    "non_finite": int(not np.isfinite(v)),
                 }
             )
     return out
@@ -296,7 +343,7 @@ def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, 
     table = results.load(os.path.join(out_dir, SAMPLES))
     rows, report = analyze(spec, table)
     meta = {
-        "spec_hash": spec.hash(),
+        "spec_hash": spec.hash(manifest["backend"]),
         "spec": spec.to_json(),
         "inputs": spec.sweep.inputs,
         "seed": spec.sweep.seed,
@@ -333,10 +380,10 @@ def _local(spec) -> tuple[dict, list]:
 
     t0 = time.perf_counter()
     rows, nominal = local.elasticities(spec)
-    rows = [{**r, "diverged": 0} for r in rows]
+    rows = [{**r, "non_finite": 0} for r in rows]
     _, n_steps = local.metric_function(spec)
     meta = {
-        "spec_hash": spec.hash(),
+        "spec_hash": spec.hash("mjx"),
         "spec": spec.to_json(),
         "inputs": spec.sweep.inputs,
         "method": "local",
@@ -346,7 +393,7 @@ def _local(spec) -> tuple[dict, list]:
         "samples": 0,
         "backend": "mjx",
         "n_steps": n_steps,
-        "metrics": {m: {"status": "analysed", "diverged": 0} for m in spec.metrics},
+        "metrics": {m: {"status": "analysed", "non_finite": 0} for m in spec.metrics},
         "evaluation_wall_s": time.perf_counter() - t0,
         "environment": provenance.environment(),
     }
@@ -354,7 +401,7 @@ def _local(spec) -> tuple[dict, list]:
 
 
 def _write(spec, out_dir, rows, meta, plots) -> dict:
-    keys = ("metric", "parameter", "index", "value", "conf", "diverged")
+    keys = ("metric", "parameter", "index", "value", "conf", "non_finite")
     columns = {k: [r[k] for r in rows] for k in keys}
     indices = pa.table(
         {
@@ -363,7 +410,7 @@ def _write(spec, out_dir, rows, meta, plots) -> dict:
             "index": pa.array(columns["index"], pa.string()),
             "value": pa.array(columns["value"], pa.float64()),
             "conf": pa.array(columns["conf"], pa.float64()),
-            "diverged": pa.array(columns["diverged"], pa.int64()),
+            "non_finite": pa.array(columns["non_finite"], pa.int64()),
         }
     )
     buffer = io.BytesIO()
@@ -380,8 +427,12 @@ def _write(spec, out_dir, rows, meta, plots) -> dict:
     if plots and rows:
         from bioimp.sensitivity import plots as drawing
 
-        written += [os.path.basename(p) for p in drawing.draw(spec, indices, out_dir)]
+        written += [
+            os.path.basename(p)
+            for p in drawing.draw(spec, indices, out_dir, meta["metrics"])
+        ]
     meta["files"] = [*written, "sensitivity.json"]
+    meta["ended"] = store.now()
     provenance.write_json(os.path.join(out_dir, "sensitivity.json"), meta)
     meta["indices"] = indices
     return meta

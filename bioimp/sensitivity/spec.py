@@ -87,10 +87,17 @@ class SensitivitySpec:
             "sweep": self.sweep.to_json(),
         }
 
-    def hash(self) -> str:
-        backend = self.sweep.backend or "default"
+    def hash(self, backend: str | None = None) -> str:
+        """SHA-256 (16 hex digits) of the study's identity: the resolved spec, its inputs, the
+        backend that evaluates it (``backend``, else the spec's, else ``"default"``) and, for an
+        MJX study in float64 (``JAX_ENABLE_X64``), the precision: two studies whose results may
+        differ never share it."""
+        backend = backend or self.sweep.backend or "default"
+        precision = fields.mjx_precision() if backend == "mjx" else None
         return fields.digest(
-            fields.identity(self.to_json(), self.sweep.inputs, backend=backend)
+            fields.identity(
+                self.to_json(), self.sweep.inputs, backend=backend, precision=precision
+            )
         )
 
 
@@ -132,6 +139,11 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
     if unknown:
         raise BioimpError(
             f"metrics: unknown {', '.join(unknown)}; one of {', '.join(METRICS)}"
+        )
+    repeated = sorted({m for m in wanted if wanted.count(m) > 1})
+    if repeated:
+        raise BioimpError(
+            f"metrics: {', '.join(repeated)} given more than once; list each metric once"
         )
     max_diverged = fields.number(raw.get("max_diverged", 0.0), "max_diverged")
     if not 0 <= max_diverged < 1:
@@ -180,6 +192,9 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         )
     names = [a.name for a in sweep.axes]
     if method == "local":  # no samples: one forward-mode run at the nominal point
+        from bioimp.sensitivity import local
+
+        local.check_nominal(sweep)
         return SensitivitySpec(
             method=method,
             settings=settings,
@@ -298,6 +313,6 @@ def _settings(method: str, given: dict) -> dict:
             raise BioimpError(
                 f"{method}.base_samples: must be a power of 2 (Sobol' sequences), got {b}"
             )
-    if out["bootstrap"] < 1:
-        raise BioimpError(f"{method}.bootstrap: must be >= 1")
+    if out["bootstrap"] < 2:  # an interval needs the spread of at least two resamples
+        raise BioimpError(f"{method}.bootstrap: must be >= 2, got {out['bootstrap']}")
     return out
