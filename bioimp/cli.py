@@ -325,11 +325,18 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
     )
     ev = meta["evaluation"]
+    here, total = meta["iterations_this_run"], meta["iterations"]
+    resumed = f" ({total - here} resumed from the checkpoint)" if here < total else ""
+    rate = meta["config_steps_per_s"]
     print(
-        f"{spec.name}: {spec.starts} starts x {meta['iterations']} iterations x "
-        f"{meta['n_steps']} steps on {meta['environment']['device']} in {meta['wall_s']:.1f} s "
-        f"(compile {meta['compile_s']:.1f} s), "
-        f"{meta['config_steps_per_s'] or 0:,.0f} configuration-steps of gradient/s"
+        f"{spec.name}: {spec.starts} starts x {total} iterations{resumed} x "
+        f"{meta['n_steps']} steps on {meta['environment']['device']}"
+        + (
+            f" in {meta['wall_s']:.1f} s (compile {meta['compile_s']:.1f} s), "
+            f"{rate:,.0f} configuration-steps of gradient/s"
+            if rate
+            else ""
+        )
     )
     precision = meta["environment"]["jax_precision"]
     for label in ("initial", "fitted"):

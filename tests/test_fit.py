@@ -123,7 +123,7 @@ def test_bad_fit_specs_are_refused_by_name(tmp_path, change, message):
         fit_spec.load(_write(tmp_path, TINY.replace(*change)))
 
 
-def _tiny_sweep(tmp_path, name, body, stop_after=None):
+def _tiny_sweep(tmp_path, name, body, stop_after=None, overwrite=False):
     """A few configurations of 0.01 s on the C engine (no compile): a sweep to start from."""
     from bioimp.sweep import execute
 
@@ -136,6 +136,7 @@ def _tiny_sweep(tmp_path, name, body, stop_after=None):
         progress=False,
         stop_after=stop_after,
         chunk_size=2,
+        overwrite=overwrite,
     )
     return out
 
@@ -148,8 +149,28 @@ def test_a_fit_starts_from_a_finished_sweep_of_its_task_or_says_why_not(tmp_path
 
     pouring = 'task = "pouring"\n[axes]\npi = { values = [0.6, 0.9, 1.5, 2.5] }\n'
     done = _tiny_sweep(tmp_path, "done", pouring)
-    fit = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{done}"')
+    with_init = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{done}"')
+    # pi's own init and the sweep's rows would both set it: refused
+    with pytest.raises(BioimpError, match="parameters.pi.init: the init sweep in"):
+        fit_spec.load(_write(tmp_path, with_init))
+    fit = with_init.replace(
+        "pi = { bounds = [0.5, 3.0], init = 1.2,", "pi = { bounds = [0.5, 3.0],"
+    )
     spec = fit_spec.load(_write(tmp_path, fit))
+    # an unswept parameter's init still sets the first start
+    assert fit_spec.initial_values(spec)[0, 0] == 5.0
+    assert fit_spec.clamped_starts(spec) == {}
+    narrow = fit_spec.load(
+        _write(
+            tmp_path,
+            fit.replace("bounds = [0.5, 3.0]", "bounds = [0.5, 0.55]"),
+            "n.toml",
+        )
+    )
+    assert fit_spec.clamped_starts(narrow) == {
+        "pi": 2
+    }  # the fit says so before it runs
+    assert np.all(fit_spec.initial_values(narrow)[:, 2] < 0.55)
     assert fit_spec.seeded_starts(spec) == {
         "sweep": str(done),
         "parameters": ["pi"],
@@ -166,6 +187,12 @@ def test_a_fit_starts_from_a_finished_sweep_of_its_task_or_says_why_not(tmp_path
     copy = fields.spec_copy(relative, {"task": spec.task, "init": spec.init})
     moved = fit_spec.load(_write(tmp_path / "elsewhere", copy, "spec.toml"))
     assert moved.init == spec.init == str(done) and moved.hash() == spec.hash()
+    # the sweep replaced by another (another seed of its design, say) is another fit: its
+    # checkpoint is not resumed from
+    _tiny_sweep(
+        tmp_path, "done", pouring.replace("0.6, 0.9", "0.7, 0.9"), overwrite=True
+    )
+    assert fit_spec.load(_write(tmp_path, relative)).hash() != spec.hash()
 
     partial = _tiny_sweep(tmp_path, "partial", pouring, stop_after=1)
     saw = _tiny_sweep(
@@ -197,6 +224,17 @@ def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
     )
     with pytest.raises(BioimpError, match="optimizer.schedule.name"):
         make_optimizer("adam", {}, schedule={"name": "adam"})
+    # a schedule that ascends, one optax refuses, one not a table, one beside a rate
+    ascending = {"name": "constant_schedule", "value": -0.5}
+    with pytest.raises(BioimpError, match="learning rate is -0.5 at step 0"):
+        make_optimizer("adam", {}, schedule=ascending)
+    no_steps = {"name": "cosine_decay_schedule", "init_value": 0.1, "decay_steps": 0}
+    with pytest.raises(BioimpError, match="optimizer.schedule: .*positive decay_steps"):
+        make_optimizer("adam", {}, schedule=no_steps)
+    with pytest.raises(BioimpError, match="optimizer.schedule: must be a table"):
+        make_optimizer("adam", {}, schedule="cosine_decay_schedule")
+    with pytest.raises(BioimpError, match="learning_rate or schedule, not both"):
+        make_optimizer("adam", {"learning_rate": 0.1}, schedule=ascending)
     # an optimiser whose update needs a line search's value function is refused when made,
     # not on the fit's first step
     with pytest.raises(
@@ -313,6 +351,14 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     assert meta["no_gradient"] == ["beta.S0"]  # S0's K stays at K_min over 0.1 s
     history = pq.read_table(out / "history.parquet")
     assert history.num_rows == 2 * meta["iterations"]
+    # the two losses reported are the fit's own: the best start's at iteration 0, its best
+    first = [
+        r["loss"]
+        for r in history.to_pylist()
+        if r["iteration"] == 0 and r["start"] == meta["best_start"]
+    ]
+    assert meta["loss"]["initial"] == first[0]
+    assert meta["iterations_this_run"] == meta["iterations"]
     assert {"loss", "alpha.S0", "grad.alpha.S0", "grad_norm", "rmse"} <= set(
         history.column_names
     )
@@ -581,6 +627,11 @@ def test_the_robust_aggregates():
     np.testing.assert_allclose(robust.reduce(per, "worst", 0.25, np), [4.0, 0.7])
     np.testing.assert_allclose(robust.reduce(per, "cvar", 0.5, np), [3.5, 0.6])
     np.testing.assert_allclose(robust.reduce(per, "cvar", 0.1, np), [4.0, 0.7])
+    # ceil(alpha M) of alpha as written: 0.28 of 25 plants is 7 (0.28 * 25 is 7.000000000000001)
+    losses = np.arange(25.0)[None]
+    np.testing.assert_allclose(robust.reduce(losses, "cvar", 0.28, np), [21.0])
+    assert robust.worst_count(0.07, 100) == 7 and robust.worst_count(0.5, 3) == 2
+    assert robust.worst_count(0.001, 8) == 1
 
 
 @pytest.mark.parametrize(
@@ -600,7 +651,11 @@ def test_the_robust_aggregates():
         ),
         (
             "pi = { range = [1, 2] }",
-            r"robust.pi: only plant parameters \(model.\*\) are sampled",
+            r"robust.pi: unknown key; the table takes aggregate, cvar_alpha, plants",
+        ),
+        (
+            'plant = 8\n"model.mass_scale" = { range = [0.8, 1.2] }',
+            r"robust.plant: unknown key; the table takes .* plant parameters \(model.\*",
         ),
         ("plants = 2", "robust: name at least one plant parameter"),
         (
@@ -702,3 +757,77 @@ def test_a_fit_under_jax_enable_x64_runs_mjx_in_float64(tmp_path):
     for label in ("initial", "fitted"):
         ev = meta["evaluation"][label]
         np.testing.assert_allclose(ev["mjx"]["loss"], ev["mujoco"]["loss"], rtol=1e-6)
+
+
+def test_fitted_toml_carries_the_specs_own_fixed_gains(tmp_path):
+    """The fit evaluates the task's gains with its [fixed] table and the fitted values on top:
+    fitted.toml holds both, so a sweep's [fixed] (or a task's [gains]) built from it alone
+    gives those gains."""
+    from bioimp.fit import run
+
+    text = TINY.replace("[parameters]", "[fixed]\nb = 5.0\nk_min = 3.0\n[parameters]")
+    spec = fit_spec.load(_write(tmp_path, text))
+    problem = run.problem_of(spec)
+    values = fit_spec.initial_values(spec)[0]
+    fitted = run.fitted_fields(problem, values)
+    meta = {"spec_hash": spec.hash(), "loss": {"initial": 1.0, "fitted": 0.5}}
+    table = tomllib.loads(run.fitted_toml(spec, meta, fitted))["fixed"]
+    assert table["b"] == 5.0 and table["k_min"] == 3.0
+    assert table["pi"] == pytest.approx(values[2]) and len(table["alpha"]) == 7
+    from bioimp.fit import optimize
+
+    want = optimize.gains_for(problem, values[None, :])
+    from bioimp import adaptation
+
+    got = adaptation.make(7, **{**spec.loaded_task.gains, **table}, xp=np)
+    for name in ("b", "k_min", "pi", "alpha", "beta"):
+        np.testing.assert_allclose(
+            np.ravel(getattr(got, name)), np.ravel(getattr(want, name)[0]), rtol=1e-9
+        )
+
+
+def test_the_python_api_refuses_bad_problems_and_loop_settings_by_name():
+    from bioimp import params, robots, tasks
+    from bioimp.fit import optimize
+
+    task = tasks.get("pouring")
+    joints = robots.joint_names(task.model())
+    pi = bounds.FitParam(params.parse("pi", joints), 0.5, 3.0, "linear")
+    for kwargs, message in (
+        ({"fixed": {"alhpa": 3.0}}, "fixed: unknown gain.s. alhpa"),
+        ({"fit_params": ("pi",)}, "fit_params: must be a non-empty sequence"),
+        ({"fit_params": ()}, "fit_params: must be a non-empty sequence"),
+        ({"fit_params": (pi, pi)}, "fit_params.pi: sets pi, which fit_params.pi"),
+        ({"n_steps": task.n_steps + 1}, r"n_steps: must be an integer in \[1, 10000\]"),
+    ):
+        args = {"fit_params": (pi,), "fixed": {}, "n_steps": 20, **kwargs}
+        with pytest.raises(BioimpError, match=message):
+            optimize.Problem(
+                task, args["fit_params"], args["fixed"], {}, args["n_steps"]
+            )
+    problem = optimize.Problem(task, (pi,), {}, {}, 20)
+    for kwargs, message in (
+        ({"clip": -1.0}, "clip: must be a number > 0"),
+        ({"clip": 0.0}, "clip: must be a number > 0"),
+        ({"patience": 0}, "patience: must be an integer >= 1"),
+        ({"min_delta": -1.0}, "min_delta: must be a number >= 0"),
+    ):
+        with pytest.raises(BioimpError, match=message):
+            optimize.fit(problem, [[1.0]], iterations=1, **kwargs)
+    with pytest.raises(BioimpError, match=r"values: must have shape \(starts, 1\)"):
+        optimize.evaluate(problem, np.array([5.0]), "mujoco")
+
+
+def test_starts_are_reported_where_the_fit_starts_them():
+    """A start within EDGE of a bound (in the unit interval) is where the map into the bounds
+    puts it, in what the fit reports too; one inside is left as it is."""
+    from bioimp import params, robots, tasks
+
+    joints = robots.joint_names(tasks.get("pouring").model())
+    k = bounds.FitParam(params.parse("k_min.W2", joints), 0.0, 1e7, "linear")
+    got = bounds.inside((k,), np.array([[2.0], [5e6], [1e7]]))
+    np.testing.assert_allclose(got[:, 0], [10.0, 5e6, 1e7 - 10.0])
+    z = bounds.to_z((k,), got)
+    np.testing.assert_allclose(
+        np.asarray(bounds.to_values((k,), z))[:, 0], got[:, 0], rtol=1e-5
+    )

@@ -84,6 +84,25 @@ def to_z(fit_params, values: np.ndarray) -> np.ndarray:
     return np.log(u) - np.log1p(-u)
 
 
+def inside(fit_params, values: np.ndarray) -> np.ndarray:
+    """(S, P) values as the fit starts from them (numpy, float64): each clipped into its bounds
+    and then to ``EDGE`` inside them in the unit interval, as `to_z` clips; a value already
+    there is returned as it is."""
+    out = np.array(values, float)
+    for i, p in enumerate(fit_params):
+        u = _unit(p, np.clip(out[:, i], p.lo, p.hi))
+        moved = (u < EDGE) | (u > 1 - EDGE)
+        if moved.any():
+            u = np.clip(u, EDGE, 1 - EDGE)
+            back = (
+                np.exp(np.log(p.lo) + u * (np.log(p.hi) - np.log(p.lo)))
+                if p.scale == "log"
+                else p.lo + u * (p.hi - p.lo)
+            )
+            out[:, i] = np.where(moved, back, out[:, i])
+    return out
+
+
 def to_values(fit_params, z):
     """(S, P) z -> (S, P) values (jax.numpy; differentiable)."""
     u = jax.nn.sigmoid(z)

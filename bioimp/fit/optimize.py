@@ -57,6 +57,29 @@ class Problem:
             raise BioimpError(
                 f"gradient: {self.gradient!r} is not one of {', '.join(GRADIENTS)}"
             )
+        fit_params = tuple(self.fit_params)
+        if not fit_params or not all(
+            isinstance(p, bounds.FitParam) for p in fit_params
+        ):
+            raise BioimpError(
+                "fit_params: must be a non-empty sequence of bioimp.fit.FitParam, e.g. "
+                'FitParam(params.parse("alpha.S0", joint_names), 1.0, 20.0, "log")'
+            )
+        object.__setattr__(self, "fit_params", fit_params)
+        params.refuse_overlaps(
+            ((f"fit_params.{p.name}", p.param) for p in fit_params), self.fixed
+        )
+        unknown = sorted(set(self.fixed) - set(params.GAINS))
+        if unknown:
+            raise BioimpError(
+                f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
+            )
+        n_task = self.task.n_steps
+        if not (_fields.is_integer(self.n_steps) and 1 <= self.n_steps <= n_task):
+            raise BioimpError(
+                f"n_steps: must be an integer in [1, {n_task}] (the task's length), got "
+                f"{self.n_steps!r}"
+            )
         # the terms left out take `loss.weights`' defaults; each one checked
         object.__setattr__(self, "weights", loss.weights(self.weights))
         _check_corners(self)
@@ -115,6 +138,7 @@ class FitResult:
       stopped them.
     compile_s, wall_s: the first step's time (with the compile), the loop's, in this call.
     config_steps: configuration-steps of gradient computed in this call.
+    iterations_here: the iterations computed in this call (not resumed).
     """
 
     values: np.ndarray
@@ -129,6 +153,7 @@ class FitResult:
     compile_s: float
     wall_s: float
     config_steps: int
+    iterations_here: int = 0
 
     def columns(self) -> dict:
         """The whole history as columns, iteration by iteration."""
@@ -154,6 +179,16 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
     """
     args = dict(args or {})
     if schedule is not None:
+        if not isinstance(schedule, dict):
+            raise BioimpError(
+                "optimizer.schedule: must be a table such as { name = "
+                f'"cosine_decay_schedule", init_value = 0.1, decay_steps = 100 }}, got {schedule!r}'
+            )
+        if "learning_rate" in args:  # the schedule would replace it unsaid
+            raise BioimpError(
+                "optimizer: give learning_rate or schedule, not both (the schedule sets the "
+                "rate at every step)"
+            )
         schedule = dict(schedule)
         kind = schedule.pop("name", None)
         fn = getattr(optax, str(kind), None) if kind else None
@@ -163,9 +198,17 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
                 "cosine_decay_schedule, linear_schedule, warmup_cosine_decay_schedule)"
             )
         try:
-            args["learning_rate"] = fn(**schedule)
-        except TypeError as err:
+            rate = fn(**schedule)
+            rates = [(step, float(rate(step))) for step in (0, 1, 10, 100, 1000, 10000)]
+        except (TypeError, ValueError) as err:
             raise BioimpError(f"optimizer.schedule: {err}") from None
+        bad = [(step, r) for step, r in rates if not r >= 0]
+        if bad:
+            raise BioimpError(
+                f"optimizer.schedule: its learning rate is {bad[0][1]:g} at step "
+                f"{bad[0][0]}; it must be >= 0 (a negative one ascends)"
+            )
+        args["learning_rate"] = rate
     fn = getattr(optax, str(name), None)
     if not callable(fn) or str(name).startswith("_"):
         raise BioimpError(
@@ -174,7 +217,7 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
         )
     try:
         opt = fn(**args)
-    except TypeError as err:
+    except (TypeError, ValueError) as err:
         raise BioimpError(f"optimizer: {name}: {err}") from None
     if not isinstance(opt, optax.GradientTransformation):
         raise BioimpError(f"optimizer.name: optax.{name} is not an optimiser")
@@ -301,17 +344,17 @@ def _setup(problem: Problem):
     return forward
 
 
-def _check_init(problem: Problem, init) -> None:
+def _check_init(problem: Problem, init, what: str = "init") -> None:
     """``init`` is (S, P) finite values, each inside its parameter's bounds (the fit's map into
     the bounds would otherwise move them there silently)."""
     names = problem.names
     try:
         values = np.asarray(init, float)
     except (TypeError, ValueError):
-        raise BioimpError("init: must be an (S, P) array of numbers") from None
+        raise BioimpError(f"{what}: must be an (S, P) array of numbers") from None
     if values.ndim != 2 or values.shape[1] != len(names) or values.shape[0] < 1:
         raise BioimpError(
-            f"init: must have shape (starts, {len(names)}), one column per parameter "
+            f"{what}: must have shape (starts, {len(names)}), one column per parameter "
             f"({', '.join(names)}); got {values.shape}"
         )
     for j, p in enumerate(problem.fit_params):
@@ -320,7 +363,7 @@ def _check_init(problem: Problem, init) -> None:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise BioimpError(
-                f"init: start {i} has {p.name} = {column[i]:g}, outside its bounds "
+                f"{what}: start {i} has {p.name} = {column[i]:g}, outside its bounds "
                 f"[{p.lo:g}, {p.hi:g}]"
             )
 
@@ -360,6 +403,14 @@ def fit(
     if not (_fields.is_integer(iterations) and iterations >= 1):
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     iterations = int(iterations)
+    if clip is not None and not (_fields.is_number(clip) and clip > 0):
+        raise BioimpError(f"clip: must be a number > 0 or None, got {clip!r}")
+    if patience is not None and not (_fields.is_integer(patience) and patience >= 1):
+        raise BioimpError(
+            f"patience: must be an integer >= 1 or None, got {patience!r}"
+        )
+    if not (_fields.is_number(min_delta) and min_delta >= 0):
+        raise BioimpError(f"min_delta: must be a number >= 0, got {min_delta!r}")
     _check_init(problem, init)
     optimizer = optimizer or optax.adam(0.1)
     z = jnp.asarray(
@@ -489,6 +540,7 @@ def fit(
         compile_s=compile_s,
         wall_s=wall,
         config_steps=n_starts * problem.n_steps * done_here,
+        iterations_here=done_here,
     )
 
 
@@ -567,6 +619,7 @@ def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
     `bioimp._fields.mjx_dtype`) or ``"mujoco"`` (the C engine, float64). With sampled plants
     the metrics are their mean over the plants, ``loss`` the aggregate, and ``loss_per_plant``
     (S, M) each plant's."""
+    _check_init(problem, values, "values")  # (S, P), finite, inside the bounds
     task = problem.task
     model = task.model()
     reference = task.reference()

@@ -19,6 +19,7 @@ take a subgradient: the gradient of the plants that are the worst ones at that p
 from __future__ import annotations
 
 import dataclasses
+import fractions
 import math
 
 import numpy as np
@@ -68,14 +69,20 @@ class Robust:
 
 def reduce(per_plant, how: str, alpha: float, xp):
     """(S, M) losses -> (S,): their mean, CVaR_alpha (the mean of the worst ceil(alpha M)) or
-    maximum."""
+    maximum. ceil(alpha M) is taken of alpha as written (its shortest decimal), so that 0.28 of
+    25 plants is 7, not the 8 that 0.28 * 25 = 7.000000000000001 would give."""
     if how == "mean":
         return xp.mean(per_plant, axis=1)
     if how == "worst":
         return xp.max(per_plant, axis=1)
-    k = max(1, math.ceil(alpha * per_plant.shape[1]))
+    k = worst_count(alpha, per_plant.shape[1])
     worst = -xp.sort(-per_plant, axis=1)[:, :k]
     return xp.mean(worst, axis=1)
+
+
+def worst_count(alpha: float, n_plants: int) -> int:
+    """ceil(alpha M), at least 1, of alpha's shortest decimal (`reduce`)."""
+    return max(1, math.ceil(fractions.Fraction(repr(float(alpha))) * n_plants))
 
 
 def from_table(table: dict, model, seed: int) -> Robust:
@@ -106,6 +113,13 @@ def from_table(table: dict, model, seed: int) -> Robust:
         if name in KEYS:
             continue
         where = f"robust.{name}"
+        if not name.startswith(
+            "model."
+        ):  # a misspelt key, or a gain: say what belongs here
+            raise BioimpError(
+                f"{where}: unknown key; the table takes {', '.join(sorted(KEYS))} and plant "
+                'parameters (model.*, e.g. "model.mass_scale" = { range = [0.8, 1.25] })'
+            )
         param = params.parse(name, joint_names, where, body_names)
         if param.kind != "model":
             raise BioimpError(

@@ -4,8 +4,8 @@
                          start's initial and fitted gains re-evaluated by the forward simulator on
                          MJX (as fitted: float32, or float64 under JAX_ENABLE_X64) and on the C
                          engine (float64)
-    OUT/fitted.toml      the best start's gains as a [fixed] table (the same lines serve a task
-                         file's [gains])
+    OUT/fitted.toml      the best start's gains, with the spec's own [fixed] ones, as a [fixed]
+                         table (the same lines serve a task file's [gains])
     OUT/history.parquet  one row per iteration and start: loss, metrics, values, gradients, and
                          the seconds since the fit began (its compile included)
     OUT/loss.png         loss against iteration, every start
@@ -39,7 +39,13 @@ from bioimp import _fields as fields
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import optimize
-from bioimp.fit.spec import FitSpec, initial_values, optimizer_of, seeded_starts
+from bioimp.fit.spec import (
+    FitSpec,
+    clamped_starts,
+    initial_values,
+    optimizer_of,
+    seeded_starts,
+)
 from bioimp.sweep import store
 
 CHECKPOINT = (
@@ -119,6 +125,18 @@ def fitted_fields(problem: optimize.Problem, values: np.ndarray) -> dict:
     return out
 
 
+def fitted_toml(spec: FitSpec, meta: dict, fitted: dict) -> str:
+    """OUT/fitted.toml: the fitted gain fields over the spec's own [fixed] ones, so that the
+    table alone gives the gains the fit evaluated."""
+    return (
+        f"# bioimp fit {spec.name} (spec hash {meta['spec_hash']}): best of {spec.starts} "
+        f"starts, loss {meta['loss']['initial']:.6g} -> {meta['loss']['fitted']:.6g}\n"
+        "# a sweep spec's [fixed] table (the fit's own [fixed] gains included); the same "
+        "lines serve a task file's [gains]\n"
+        "[fixed]\n" + _toml_lines({**spec.fixed, **fitted})
+    )
+
+
 def _toml_lines(fields: dict) -> str:
     def fmt(v):
         return (
@@ -158,6 +176,11 @@ def run(
             + (f"; {', '.join(rest)} drawn at random" if rest else "")
             + ("; the other starts at random" if seeded["starts"] < spec.starts else "")
         )
+        for name, n in clamped_starts(spec).items():
+            log(
+                f"{n} of those rows lie outside the bounds of {name}: those starts begin at "
+                "the bound, where the fit barely moves them; widen the bounds to let them in"
+            )
     optimizer = optimizer_of(spec)
     created = not os.path.exists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -206,10 +229,12 @@ def _run_locked(
                 os.unlink(os.path.join(out_dir, name))
     resume = _read_checkpoint(path, spec, log)
     done = [0 if resume is None else resume["iteration"]]
+    if resume is not None:  # when the fit itself began, not this run of it
+        started = resume.get("started", started)
 
     def save(state):
         if state["iteration"] % spec.checkpoint_every == 0:
-            _write_checkpoint(path, spec, state)
+            _write_checkpoint(path, spec, {**state, "started": started})
             done[0] = state["iteration"]
 
     try:
@@ -225,6 +250,11 @@ def _run_locked(
             checkpoint=save,
         )
     except KeyboardInterrupt:
+        if done[0] == 0:
+            raise Interrupted(
+                f"stopped before the first checkpoint (every {spec.checkpoint_every} "
+                "iterations): nothing is saved; run the same command again to start over"
+            ) from None
         raise Interrupted(
             f"{done[0]} of {spec.iterations} iterations are saved in {path}; run the same "
             "command again to go on"
@@ -243,6 +273,9 @@ def _run_locked(
             for backend in ("mjx", "mujoco")
         }
     fitted = fitted_fields(problem, result.values[best])
+    history = result.columns()
+    first = (history["iteration"] == 0) & (history["start"] == best)
+    here = result.iterations_here
     meta = {
         "status": "complete",
         "spec_hash": spec.hash(),
@@ -262,8 +295,10 @@ def _run_locked(
             zip(problem.names, map(float, result.values[best]), strict=True)
         ),
         "fitted_gains": fitted,
+        # both as the fit's own program computed them (the evaluation below re-runs both
+        # with the forward simulator, on MJX and on the C engine)
         "loss": {
-            "initial": float(evaluation["initial"]["mjx"]["loss"]),
+            "initial": float(history["loss"][first][0]),
             "fitted": float(result.losses[best]),
         },
         "evaluation": evaluation,
@@ -274,14 +309,12 @@ def _run_locked(
         "wall_s": result.wall_s,
         "config_steps": result.config_steps,
         "config_steps_per_s": result.config_steps / result.wall_s
-        if result.wall_s
+        if result.wall_s and result.config_steps
         else None,
+        "iterations_this_run": here,  # the others were resumed from the checkpoint
         "config_steps_per_s_after_compile": (
-            result.config_steps
-            * (result.iterations - 1)
-            / result.iterations
-            / (result.wall_s - result.compile_s)
-            if result.iterations > 1 and result.wall_s > result.compile_s
+            result.config_steps * (here - 1) / here / (result.wall_s - result.compile_s)
+            if here > 1 and result.wall_s > result.compile_s
             else None
         ),
         "environment": provenance.environment(),
@@ -294,11 +327,7 @@ def _run_locked(
     pq.write_table(table, buffer)
     provenance.write_bytes(os.path.join(out_dir, "history.parquet"), buffer.getvalue())
     provenance.write_text(
-        os.path.join(out_dir, "fitted.toml"),
-        f"# bioimp fit {spec.name} (spec hash {meta['spec_hash']}): best of {spec.starts} "
-        f"starts, loss {meta['loss']['initial']:.6g} -> {meta['loss']['fitted']:.6g}\n"
-        "# a sweep spec's [fixed] table; the same lines serve a task file's [gains]\n"
-        "[fixed]\n" + _toml_lines(fitted),
+        os.path.join(out_dir, "fitted.toml"), fitted_toml(spec, meta, fitted)
     )
     if plots:
         _loss_plot(table, spec, os.path.join(out_dir, "loss.png"))

@@ -36,7 +36,9 @@
 
 Starts: the first takes every parameter's ``init`` (where given; the others random), the rest
 are drawn uniformly in each parameter's scale within its bounds, seeded; with ``init = DIR`` the
-starts are that sweep's best rows (by score) for the parameters it swept, in order.
+starts are that sweep's best rows (by score) for the parameters it swept, in order (a swept
+parameter's own ``init`` is refused; an unswept one's still sets the first start). A row outside
+a parameter's bounds starts at the bound, and the fit says how many did.
 """
 
 from __future__ import annotations
@@ -101,6 +103,9 @@ class FitSpec:
     text: str = ""
     inputs: dict = dataclasses.field(default_factory=dict)
     loaded_task: object = dataclasses.field(default=None, compare=False, repr=False)
+    # the init sweep's spec hash (its sweep.json): which rows the starts take is part of the
+    # fit's identity, so a fit resumed after that sweep was replaced is refused
+    init_spec_hash: str | None = None
 
     def to_json(self) -> dict:
         return {
@@ -111,6 +116,7 @@ class FitSpec:
             "starts": self.starts,
             "iterations": self.iterations,
             "init": self.init,
+            **({"init_spec_hash": self.init_spec_hash} if self.init else {}),
             "fixed": self.fixed,
             "parameters": [
                 {
@@ -197,8 +203,9 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         ((f"parameters.{p.name}", p.param) for p in fit_params), fixed
     )
 
+    init_spec_hash = None
     if init is not None:
-        _check_init(init, task_name, inputs, fit_params)
+        init_spec_hash = _check_init(init, task_name, inputs, fit_params)
     weights = loss.weights(fields.table(raw, "loss", "tracking = 1.0"))
     optimizer = dict(fields.table(raw, "optimizer", 'name = "adam"'))
     optimizer.setdefault("name", "adam")
@@ -242,6 +249,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         source=os.path.abspath(source) if source else "",
         inputs=inputs,
         loaded_task=task,
+        init_spec_hash=init_spec_hash,
     )
 
 
@@ -280,10 +288,11 @@ def _parameter(name: str, table, joint_names) -> bounds.FitParam:
     return bounds.FitParam(param, lo, hi, scale, init)
 
 
-def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
+def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> str:
     """Refuse a sweep to start from that cannot seed this fit: one not finished, one of another
-    task (or of a task file, demonstration or robot whose content changed since), or one that
-    swept none of the fitted parameters (every start would be random)."""
+    task (or of a task file, demonstration or robot whose content changed since), one that
+    swept none of the fitted parameters (every start would be random), or one that sweeps a
+    parameter whose ``init`` is also given. Returns the sweep's spec hash."""
     from bioimp.sweep import results, store
 
     try:
@@ -321,12 +330,19 @@ def _check_init(init: str, task_name: str, inputs: dict, fit_params) -> None:
             f"init: the sweep in {init} swept {', '.join(swept)}, none of the parameters "
             f"fitted ({', '.join(p.name for p in fit_params)}), so no start would come from it"
         )
+    for p in fit_params:
+        if p.init is not None and p.name in swept:
+            raise BioimpError(
+                f"parameters.{p.name}.init: the init sweep in {init} gives {p.name}'s starts; "
+                "drop one of the two"
+            )
     score = results.load(init)["score"].to_numpy()
     if not np.isfinite(score).any():
         raise BioimpError(
             f"init: every configuration of the sweep in {init} failed (diverged or saturated), "
             "so no start would come from it"
         )
+    return meta["spec_hash"]
 
 
 def seeded_starts(spec: FitSpec) -> dict | None:
@@ -347,8 +363,11 @@ def seeded_starts(spec: FitSpec) -> dict | None:
 
 
 def initial_values(spec: FitSpec) -> np.ndarray:
-    """(starts, P) starting values (see the module docstring)."""
+    """(starts, P) starting values (see the module docstring), as the fit starts from them:
+    `bioimp.fit.bounds.inside` (a value within ``EDGE`` of a bound, or a sweep's row beyond
+    one, is where the map into the bounds puts it; `clamped_starts` counts the rows moved)."""
     values = bounds.random_values(spec.parameters, spec.starts, spec.seed)
+    seeded = set()
     if spec.init is not None:
         from bioimp.sweep import results
 
@@ -357,9 +376,27 @@ def initial_values(spec: FitSpec) -> np.ndarray:
         for i, p in enumerate(spec.parameters):
             if p.name in best.column_names:
                 column = np.asarray(best[p.name].to_numpy(), float)
-                values[: len(column), i] = np.clip(column, p.lo, p.hi)
-        return values
-    for i, p in enumerate(spec.parameters):
-        if p.init is not None:
+                values[: len(column), i] = column
+                seeded.add(p.name)
+    for i, p in enumerate(spec.parameters):  # a swept parameter's own init is refused
+        if p.init is not None and p.name not in seeded:
             values[0, i] = p.init
-    return values
+    return bounds.inside(spec.parameters, values)
+
+
+def clamped_starts(spec: FitSpec) -> dict:
+    """Parameter -> how many of the init sweep's best rows lie outside its bounds: those
+    starts begin at the bound, where the map's gradient all but vanishes."""
+    if spec.init is None:
+        return {}
+    from bioimp.sweep import results
+
+    best = results.best(results.load(spec.init), spec.starts)
+    out = {}
+    for p in spec.parameters:
+        if p.name in best.column_names:
+            column = np.asarray(best[p.name].to_numpy(), float)
+            n = int(np.sum((column < p.lo) | (column > p.hi)))
+            if n:
+                out[p.name] = n
+    return out

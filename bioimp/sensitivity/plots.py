@@ -122,7 +122,9 @@ def tornado(spec, indices, path) -> str:
         y = np.arange(len(order))
         ax.barh(y, low[order], color="C0", label="parameter at its low end")
         ax.barh(y, high[order], color="C3", alpha=0.8, label="at its high end")
-        if np.isnan(low).any() or np.isnan(high).any():  # room for the labels either side
+        if (
+            np.isnan(low).any() or np.isnan(high).any()
+        ):  # room for the labels either side
             reach = max(np.abs(ax.get_xlim()))
             ax.set_xlim(-reach, reach)
         for row, i in enumerate(order):  # a run that failed there has no change to draw
