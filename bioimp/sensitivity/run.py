@@ -146,15 +146,16 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
         values = table[metric].to_numpy().astype(float)
         y = values[:n_method]
         if spec.method == "dgsm":
-            got, count, refused = _dgsm(spec, table, metric, y)
+            got, count, status, reason = _dgsm(spec, table, metric, y)
         else:
-            y, count, refused = prepared(y, spec.max_diverged)
-            if not refused:
-                refused = _constant(y)
-                got = (
-                    None
-                    if refused
-                    else methods.analyze(
+            y, count, reason = prepared(y, spec.max_diverged)
+            status, got = ("refused", None) if reason else ("analysed", None)
+            if status == "analysed":
+                reason = _constant(y)
+                if reason:
+                    status = "constant"
+                else:
+                    got = methods.analyze(
                         spec.method,
                         spec.names,
                         spec.settings,
@@ -162,14 +163,11 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
                         y,
                         spec.sweep.seed,
                     )
-                )
-        report[metric] = {"non_finite": count, "samples": n_method}
-        if refused:
-            status = "constant" if refused.startswith(CONSTANT) else "refused"
-            report[metric].update(status=status, reason=refused)
-        else:
+        report[metric] = {"non_finite": count, "samples": n_method, "status": status}
+        if reason:
+            report[metric]["reason"] = reason
+        if status == "analysed":
             rows += [{"metric": metric, **r, "non_finite": count} for r in got]
-            report[metric]["status"] = "analysed"
         rows += [
             {"metric": metric, **r}
             for r in _one_at_a_time(spec.names, values[n_method:])
@@ -177,15 +175,12 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
     return rows, report
 
 
-CONSTANT = "the same value"
-
-
 def _constant(y) -> str | None:
     """Why a metric with one value in every sample gets no indices, else None."""
     if np.all(y == y[0]):
         return (
-            f"{CONSTANT} ({y[0]:.6g}) in every sample: no parameter changes it, so there is "
-            "no variance to apportion"
+            f"the same value ({y[0]:.6g}) in every sample: no parameter changes it, so there "
+            "is no variance to apportion"
         )
     return None
 
@@ -233,10 +228,10 @@ def _dgsm(spec, table, metric, y):
             f"{count} of {n} samples diverged or failed (non-finite), more than "
             f"max_diverged = {spec.max_diverged:g} of them"
         )
-        return None, count, reason
+        return None, count, "refused", reason
     constant = _constant(y[good])
     if constant:
-        return None, count, constant
+        return None, count, "constant", constant
     got = dgsm.estimate(
         spec.names,
         y[good],
@@ -244,7 +239,7 @@ def _dgsm(spec, table, metric, y):
         spec.settings["bootstrap"],
         spec.sweep.seed,
     )
-    return got, count, None
+    return got, count, "analysed", None
 
 
 def _one_at_a_time(names, values) -> list:
