@@ -158,6 +158,7 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
         (["--parts", "forward,fast"], "--parts: unknown ['fast']"),
         (["--parts", ","], "--parts: unknown (none given)"),
         (["--parts", "forward,forward"], "--parts: forward given more than once"),
+        (["--parts", "fit", "--steps", "20000"], "steps: the fit rows run the pouring"),
         (["--batches", "4,x"], "--batches: invalid literal"),
         (["--parts", "profile", "--profile-steps", "0"], "--profile-steps: must be"),
     ],

@@ -441,14 +441,14 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
     assert run._read_checkpoint(str(path), spec, print) is None and not path.exists()
 
 
-def _frozen_problem(tmp_path, losses_of):
-    """The tiny problem with its compiled step replaced by ``losses_of(iteration) -> (S,)``: the
-    fit loop's bookkeeping without a simulation."""
+def _frozen_problem(tmp_path, losses_of, text=TINY):
+    """The tiny problem (or ``text``'s) with its compiled step replaced by ``losses_of(iteration)
+    -> (S,)``: the fit loop's bookkeeping without a simulation."""
     import jax.numpy as jnp
 
     from bioimp.fit import run
 
-    problem = run.problem_of(fit_spec.load(_write(tmp_path, TINY)))
+    problem = run.problem_of(fit_spec.load(_write(tmp_path, text)))
     calls = []
 
     def step(z):
@@ -831,3 +831,28 @@ def test_starts_are_reported_where_the_fit_starts_them():
     np.testing.assert_allclose(
         np.asarray(bounds.to_values((k,), z))[:, 0], got[:, 0], rtol=1e-5
     )
+
+
+def test_values_driven_onto_a_bound_are_reported_inside_it(tmp_path):
+    """A start pushed onto its lower bounds ends where float32 puts them, which may lie just
+    beyond them in float64: the values reported are clipped into the bounds, so that their
+    re-evaluation accepts them."""
+    from bioimp.fit import optimize
+
+    text = TINY.replace(
+        "bounds = [0.5, 3.0]", "bounds = [0.7, 3.0]"
+    )  # float32(0.7) < 0.7
+    problem = _frozen_problem(
+        tmp_path, lambda it: [1.0 / (it + 1), 2.0 / (it + 1)], text
+    )
+    init = np.array([[5.0, 0.3, 1.2], [6.0, 0.4, 1.0]])
+    down = optimize.fit(
+        problem,
+        init,
+        iterations=40,
+        optimizer=make_optimizer("sgd", {"learning_rate": 1.0}),
+    )
+    for j, p in enumerate(problem.fit_params):
+        assert np.all((down.values[:, j] >= p.lo) & (down.values[:, j] <= p.hi))
+    optimize._check_init(problem, down.values, "values")  # evaluate's check
+    np.testing.assert_allclose(down.values[0], [1.0, 0.05, 0.7], rtol=1e-5)

@@ -93,6 +93,11 @@ def test_the_diverged_policy():
     values, count, refused = sensitivity.run_module.prepared(y, 0.5)
     assert refused is None and count == 2
     np.testing.assert_array_equal(values, [1.0, 3.0, 3.0, 3.0])
+    # one value in every sound sample, some failed: the failures are named in the reason
+    assert "and 2 that did (not finite)" in sensitivity.run_module._constant(
+        np.zeros(4), 2
+    )
+    assert sensitivity.run_module._constant(np.arange(3.0)) is None
 
 
 MORRIS = """
@@ -829,7 +834,7 @@ def test_a_local_studys_ranges_must_hold_the_nominal_point(tmp_path):
         sens_spec.load(
             _write(
                 tmp_path,
-                LOCAL.replace("[fixed]", "[fixed]").replace(
+                LOCAL.replace(
                     '"model.mass_scale" = { range = [0.8, 1.25] }',
                     '"task.tau" = { range = [0.8, 1.25] }',
                 ),

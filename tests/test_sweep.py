@@ -591,7 +591,26 @@ def test_a_heatmap_cell_whose_every_configuration_failed_is_hatched_and_named(tm
         "spec": {"name": "t", "design": "grid", "axes": [{"name": "a"}, {"name": "b"}]},
         "n_configs": 8,
     }
-    figures = plots.plt.get_fignums()
-    paths = plots.heatmaps(table, meta, tmp_path)
+    drawn = []
+    save = plots.figures.save
+
+    def keep(fig, path, **kwargs):
+        ax = fig.axes[0]
+        drawn.append(
+            (
+                [p.get_hatch() for p in ax.patches],
+                [t.get_text() for t in ax.get_legend().get_texts()],
+                ax.get_title(),
+            )
+        )
+        return save(fig, path, **kwargs)
+
+    plots.figures.save = keep
+    try:
+        paths = plots.heatmaps(table, meta, tmp_path)
+    finally:
+        plots.figures.save = save
     assert [os.path.basename(p) for p in paths] == ["heatmap-a-b.png"]
-    assert plots.plt.get_fignums() == figures  # saved and closed
+    hatches, legend, title = drawn[0]
+    assert hatches == ["xx"]  # the one dead cell
+    assert legend == ["every configuration failed"] and "(3 failed)" in title

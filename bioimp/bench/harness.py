@@ -896,6 +896,15 @@ def suite(
     """
     parts = check_names("parts", parts, SUITE_PARTS)
     variants = check_variants(variants, steps)
+    if "fit" in parts:  # its problem runs the fit task, no longer than the task
+        from bioimp import tasks
+
+        longest = tasks.get(FIT_TASK).n_steps
+        if steps > longest:
+            raise BioimpError(
+                f"steps: the fit rows run the {FIT_TASK} task, {longest} steps long; give "
+                f"at most {longest}"
+            )
     # the suite compiles into a cache of its own (never the user's), removed when the process ends
     bioimp.enable_compilation_cache(_temporary_dir("bioimp-suite-cache-"))
     if "compile" in parts:

@@ -84,14 +84,31 @@ def to_z(fit_params, values: np.ndarray) -> np.ndarray:
     return np.log(u) - np.log1p(-u)
 
 
+def at_a_bound(fit_params, values: np.ndarray) -> np.ndarray:
+    """(S, P) bool: the values `inside` moves, those on or beyond a bound or within ``EDGE``
+    of one in the unit interval (where the map's gradient all but vanishes)."""
+    values = np.asarray(values, float)
+    return np.stack(
+        [
+            (u < EDGE) | (u > 1 - EDGE)
+            for u in (
+                _unit(p, np.clip(values[:, i], p.lo, p.hi))
+                for i, p in enumerate(fit_params)
+            )
+        ],
+        axis=1,
+    )
+
+
 def inside(fit_params, values: np.ndarray) -> np.ndarray:
     """(S, P) values as the fit starts from them (numpy, float64): each clipped into its bounds
     and then to ``EDGE`` inside them in the unit interval, as `to_z` clips; a value already
     there is returned as it is."""
     out = np.array(values, float)
+    edge = at_a_bound(fit_params, out)
     for i, p in enumerate(fit_params):
         u = _unit(p, np.clip(out[:, i], p.lo, p.hi))
-        moved = (u < EDGE) | (u > 1 - EDGE)
+        moved = edge[:, i]
         if moved.any():
             u = np.clip(u, EDGE, 1 - EDGE)
             back = (

@@ -421,6 +421,8 @@ def fit(
     names = problem.names
     best_loss = np.full(n_starts, np.inf)
     best_values = np.asarray(init, float).copy()
+    lo_bounds = np.array([p.lo for p in problem.fit_params])
+    hi_bounds = np.array([p.hi for p in problem.fit_params])
     frozen: dict[int, int] = {}
     zero_iters = {n: 0 for n in names}
     history = []
@@ -471,7 +473,9 @@ def fit(
             break
         improved = running & (per_start < best_loss)
         best_loss[improved] = per_start[improved]
-        best_values[improved] = values[improved]
+        # float32's nearest value to a bound may lie just beyond it in float64: clipped, so
+        # that the values reported (and evaluated) are inside the bounds
+        best_values[improved] = np.clip(values[improved], lo_bounds, hi_bounds)
         for i, n in enumerate(names):
             if np.all(grad[running, i] == 0):
                 zero_iters[n] += 1

@@ -121,11 +121,6 @@ def from_table(table: dict, model, seed: int) -> Robust:
                 'parameters (model.*, e.g. "model.mass_scale" = { range = [0.8, 1.25] })'
             )
         param = params.parse(name, joint_names, where, body_names)
-        if param.kind != "model":
-            raise BioimpError(
-                f"{where}: only plant parameters (model.*) are sampled; known keys: "
-                f"{', '.join(sorted(KEYS))}"
-            )
         if not isinstance(spec, dict) or set(spec) - RANGE_KEYS or "range" not in spec:
             raise BioimpError(
                 f'{where}: must be {{ range = [lo, hi] }}, scale = "log" optional'

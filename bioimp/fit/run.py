@@ -178,8 +178,8 @@ def run(
         )
         for name, n in clamped_starts(spec).items():
             log(
-                f"{n} of those rows lie outside the bounds of {name}: those starts begin at "
-                "the bound, where the fit barely moves them; widen the bounds to let them in"
+                f"{n} of those rows lie on or beyond a bound of {name}: those starts begin "
+                "at the bound, where the fit barely moves them; widen the bounds to let them in"
             )
     optimizer = optimizer_of(spec)
     created = not os.path.exists(out_dir)

@@ -385,8 +385,9 @@ def initial_values(spec: FitSpec) -> np.ndarray:
 
 
 def clamped_starts(spec: FitSpec) -> dict:
-    """Parameter -> how many of the init sweep's best rows lie outside its bounds: those
-    starts begin at the bound, where the map's gradient all but vanishes."""
+    """Parameter -> how many of the init sweep's best rows lie on or beyond its bounds
+    (`bioimp.fit.bounds.at_a_bound`): those starts begin at the bound, where the map's
+    gradient all but vanishes."""
     if spec.init is None:
         return {}
     from bioimp.sweep import results
@@ -395,8 +396,8 @@ def clamped_starts(spec: FitSpec) -> dict:
     out = {}
     for p in spec.parameters:
         if p.name in best.column_names:
-            column = np.asarray(best[p.name].to_numpy(), float)
-            n = int(np.sum((column < p.lo) | (column > p.hi)))
+            column = np.asarray(best[p.name].to_numpy(), float)[:, None]
+            n = int(bounds.at_a_bound((p,), column).sum())
             if n:
                 out[p.name] = n
     return out

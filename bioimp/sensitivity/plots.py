@@ -179,6 +179,8 @@ def heatmap(spec, indices, path, report=None) -> str:
     for j, metric in enumerate(metrics):
         if np.isnan(grid[:, j]).all():
             status = (report or {}).get(metric, {}).get("status", "no indices")
+            if status == "analysed":  # every index NaN (a local study at a nominal 0)
+                status = "no finite index"
             ax.add_patch(
                 patches.Rectangle(
                     (j - 0.5, -0.5), 1, len(names), fc="0.9", ec="0.5", hatch="//", lw=0

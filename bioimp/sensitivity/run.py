@@ -151,7 +151,7 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
             y, count, reason = prepared(y, spec.max_diverged)
             status, got = ("refused", None) if reason else ("analysed", None)
             if status == "analysed":
-                reason = _constant(y)
+                reason = _constant(y, count)
                 if reason:
                     status = "constant"
                 else:
@@ -175,14 +175,22 @@ def analyze(spec: SensitivitySpec, table: pa.Table) -> tuple[list, dict]:
     return rows, report
 
 
-def _constant(y) -> str | None:
-    """Why a metric with one value in every sample gets no indices, else None."""
-    if np.all(y == y[0]):
+def _constant(y, non_finite: int = 0) -> str | None:
+    """Why a metric with one value in every sample gets no indices, else None; ``non_finite``
+    samples (set to that value, or left out) are named, since the parameters did change
+    which runs failed."""
+    if not np.all(y == y[0]):
+        return None
+    if non_finite:
         return (
-            f"the same value ({y[0]:.6g}) in every sample: no parameter changes it, so there "
-            "is no variance to apportion"
+            f"the same value ({y[0]:.6g}) in every sample that did not fail, and "
+            f"{non_finite} that did (not finite): no variance to apportion among the sound "
+            "ones; non_finite counts the others"
         )
-    return None
+    return (
+        f"the same value ({y[0]:.6g}) in every sample: no parameter changes it, so there "
+        "is no variance to apportion"
+    )
 
 
 def _check_samples(spec: SensitivitySpec, table: pa.Table) -> None:
@@ -229,7 +237,7 @@ def _dgsm(spec, table, metric, y):
             f"max_diverged = {spec.max_diverged:g} of them"
         )
         return None, count, "refused", reason
-    constant = _constant(y[good])
+    constant = _constant(y[good], count)
     if constant:
         return None, count, "constant", constant
     got = dgsm.estimate(
