@@ -856,3 +856,54 @@ def test_values_driven_onto_a_bound_are_reported_inside_it(tmp_path):
         assert np.all((down.values[:, j] >= p.lo) & (down.values[:, j] <= p.hi))
     optimize._check_init(problem, down.values, "values")  # evaluate's check
     np.testing.assert_allclose(down.values[0], [1.0, 0.05, 0.7], rtol=1e-5)
+
+
+def test_an_interrupted_fit_says_what_is_saved_and_keeps_when_it_began(
+    tmp_path, monkeypatch
+):
+    """The loop (`optimize.fit`) replaced by one that saves a state and is then stopped: the
+    checkpoint holds when the fit began, a resume keeps that start, and a stop before the first
+    checkpoint says nothing is saved and leaves no empty directory."""
+    from bioimp.errors import Interrupted
+    from bioimp.fit import optimize, run
+
+    spec = fit_spec.load(_write(tmp_path, TINY))
+    out = tmp_path / "out"
+    seen = []
+
+    def stopped(problem, init, *, checkpoint=None, resume=None, **kwargs):
+        seen.append(resume)
+        checkpoint({"iteration": len(seen)})
+        raise KeyboardInterrupt
+
+    clock = iter(f"2026-01-01T00:00:0{i}+00:00" for i in range(10))
+    monkeypatch.setattr(run.store, "now", lambda: next(clock))
+    monkeypatch.setattr(optimize, "fit", stopped)
+    path = str(out / "checkpoint.pkl")
+    with pytest.raises(Interrupted, match="1 of 3 iterations are saved in"):
+        run.run(spec, out, progress=False, plots=False, log=lambda m: None)
+    began = run._read_checkpoint(path, spec, print)["started"]
+    with pytest.raises(Interrupted, match="2 of 3 iterations are saved in"):
+        run.run(spec, out, progress=False, plots=False, log=lambda m: None)
+    again = run._read_checkpoint(path, spec, print)
+    assert (
+        again["iteration"] == 2 and again["started"] == began
+    )  # the fit's first start
+    fresh = tmp_path / "fresh"
+    spec_later = fit_spec.load(
+        _write(
+            tmp_path,
+            TINY.replace("iterations = 3", "iterations = 3\ncheckpoint_every = 2"),
+        )
+    )
+
+    def stopped_at_once(problem, init, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(optimize, "fit", stopped_at_once)
+    with pytest.raises(
+        Interrupted,
+        match="before the first checkpoint .every 2 iterations.: nothing is saved",
+    ):
+        run.run(spec_later, fresh, progress=False, plots=False, log=lambda m: None)
+    assert not fresh.exists()  # it made the directory, and leaves none behind

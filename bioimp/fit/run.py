@@ -198,7 +198,10 @@ def run(
                 plots,
                 log,
             )
-    except BioimpError:
+    except (
+        BioimpError,
+        KeyboardInterrupt,
+    ):  # refused, or stopped before anything was kept
         if created and not os.listdir(out_dir):
             os.rmdir(out_dir)
         raise
