@@ -204,15 +204,20 @@ def duration(raw: dict, task) -> float | None:
     return value
 
 
+def check_gain_names(fixed, where: str = "fixed") -> None:
+    """Refuse, by name, keys of a fixed-gains table that are not gains."""
+    unknown = sorted(set(fixed) - set(params.GAINS))
+    if unknown:
+        raise BioimpError(
+            f"{where}: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
+        )
+
+
 def fixed_gains(raw: dict, task, joint_names):
     """``(fixed, base_gains)``: the [fixed] table as plain floats, and the task's gains with it
     built (and so checked) as numpy `bioimp.adaptation.Gains`."""
     fixed = table(raw, "fixed", "a = 0.05")
-    unknown = sorted(set(fixed) - set(params.GAINS))
-    if unknown:
-        raise BioimpError(
-            f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
-        )
+    check_gain_names(fixed)
     fixed = {k: _fixed_value(k, v, len(joint_names)) for k, v in fixed.items()}
     try:
         base = adaptation.make(len(joint_names), **{**task.gains, **fixed}, xp=np)

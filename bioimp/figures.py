@@ -33,6 +33,24 @@ def close(fig) -> None:
     plt.close(fig)
 
 
+# how a heatmap marks a cell with nothing to show (every run there failed, or no index)
+MISSING = {"fc": "0.85", "ec": "0.45", "hatch": "xx"}
+
+
+def mark_missing(ax, x: float, y: float, width: float, height: float) -> None:
+    """Hatch the data rectangle from (x, y) in the `MISSING` style."""
+    from matplotlib import patches
+
+    ax.add_patch(patches.Rectangle((x, y), width, height, lw=0, **MISSING))
+
+
+def missing_handle(label: str):
+    """A legend entry in the `MISSING` style."""
+    from matplotlib import patches
+
+    return patches.Patch(label=label, **MISSING)
+
+
 def reproduction(rep):
     """The layout of the paper's Figs. 3-5: one row per joint; columns angle (reference solid,
     measured dashed), stiffness K and feedforward torque u over time. Tasks with an external

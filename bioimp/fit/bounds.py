@@ -71,6 +71,13 @@ class FitParam:
             )
 
 
+def _from_unit(p: FitParam, u):
+    """The value at ``u`` in [0, 1] of the parameter's scale (numpy)."""
+    if p.scale == "log":
+        return np.exp(np.log(p.lo) + u * (np.log(p.hi) - np.log(p.lo)))
+    return p.lo + u * (p.hi - p.lo)
+
+
 def _unit(p: FitParam, value):
     if p.scale == "log":
         return (np.log(value) - np.log(p.lo)) / (np.log(p.hi) - np.log(p.lo))
@@ -110,12 +117,7 @@ def inside(fit_params, values: np.ndarray) -> np.ndarray:
         u = _unit(p, np.clip(out[:, i], p.lo, p.hi))
         moved = edge[:, i]
         if moved.any():
-            u = np.clip(u, EDGE, 1 - EDGE)
-            back = (
-                np.exp(np.log(p.lo) + u * (np.log(p.hi) - np.log(p.lo)))
-                if p.scale == "log"
-                else p.lo + u * (p.hi - p.lo)
-            )
+            back = _from_unit(p, np.clip(u, EDGE, 1 - EDGE))
             out[:, i] = np.where(moved, back, out[:, i])
     return out
 
@@ -139,10 +141,4 @@ def to_values(fit_params, z):
 def random_values(fit_params, n: int, seed: int) -> np.ndarray:
     """(n, P) values drawn uniformly in each parameter's scale, seeded."""
     u = np.random.default_rng(seed).random((n, len(fit_params)))
-    cols = []
-    for i, p in enumerate(fit_params):
-        if p.scale == "log":
-            cols.append(np.exp(np.log(p.lo) + u[:, i] * (np.log(p.hi) - np.log(p.lo))))
-        else:
-            cols.append(p.lo + u[:, i] * (p.hi - p.lo))
-    return np.stack(cols, axis=1)
+    return np.stack([_from_unit(p, u[:, i]) for i, p in enumerate(fit_params)], axis=1)

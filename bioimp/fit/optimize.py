@@ -69,11 +69,7 @@ class Problem:
         params.refuse_overlaps(
             ((f"fit_params.{p.name}", p.param) for p in fit_params), self.fixed
         )
-        unknown = sorted(set(self.fixed) - set(params.GAINS))
-        if unknown:
-            raise BioimpError(
-                f"fixed: unknown gain(s) {', '.join(unknown)}; one of {', '.join(params.GAINS)}"
-            )
+        _fields.check_gain_names(self.fixed)
         n_task = self.task.n_steps
         if not (_fields.is_integer(self.n_steps) and 1 <= self.n_steps <= n_task):
             raise BioimpError(

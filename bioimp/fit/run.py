@@ -325,7 +325,7 @@ def _run_locked(
     if spec.text:
         copy = fields.spec_copy(spec.text, {"task": spec.task, "init": spec.init})
         provenance.write_text(os.path.join(out_dir, "spec.toml"), copy)
-    table = pa.table(result.columns())
+    table = pa.table(history)
     buffer = io.BytesIO()
     pq.write_table(table, buffer)
     provenance.write_bytes(os.path.join(out_dir, "history.parquet"), buffer.getvalue())

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from matplotlib import patches
 
 from bioimp import figures
 from bioimp.sensitivity.methods import MAIN_INDEX, select
@@ -181,11 +180,7 @@ def heatmap(spec, indices, path, report=None) -> str:
             status = (report or {}).get(metric, {}).get("status", "no indices")
             if status == "analysed":  # every index NaN (a local study at a nominal 0)
                 status = "no finite index"
-            ax.add_patch(
-                patches.Rectangle(
-                    (j - 0.5, -0.5), 1, len(names), fc="0.9", ec="0.5", hatch="//", lw=0
-                )
-            )
+            figures.mark_missing(ax, j - 0.5, -0.5, 1, len(names))
             ax.text(
                 j,
                 (len(names) - 1) / 2,

@@ -56,6 +56,7 @@ __all__ = [
     "TRACE_FIELDS",
     "SimOptions",
     "SimResult",
+    "check_backend",
     "default_backend",
     "device_name",
     "physics_model",
@@ -89,6 +90,13 @@ class SimResult:
 def device_name() -> str:
     """Where MJX runs, e.g. ``"gpu:NVIDIA H100 80GB HBM3"`` or ``"cpu:cpu"``."""
     return mjx_backend.device_name()
+
+
+def check_backend(backend) -> str:
+    """``backend`` if it is one of `BACKENDS`, else a named error."""
+    if backend not in BACKENDS:
+        raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    return backend
 
 
 def default_backend() -> str:
@@ -213,9 +221,7 @@ def simulate(
     Raises:
       BioimpError: a reference, gains or force that do not fit the model, or a bad option.
     """
-    backend = default_backend() if backend is None else backend
-    if backend not in BACKENDS:
-        raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    backend = check_backend(default_backend() if backend is None else backend)
     if backend == "mujoco":
         given = dict(
             reference=reference,

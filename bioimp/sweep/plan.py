@@ -113,11 +113,8 @@ def default_chunk_size(backend: str, n_configs: int) -> int:
 def make(
     spec: SweepSpec, backend: str | None = None, chunk_size: int | None = None
 ) -> Plan:
-    backend = backend or spec.backend or sim.default_backend()
-    if backend not in sim.BACKENDS:  # before a directory is accepted or cleared for it
-        raise BioimpError(
-            f"backend: {backend!r} is not one of {', '.join(sim.BACKENDS)}"
-        )
+    # checked here, before a directory is accepted or cleared for it
+    backend = sim.check_backend(backend or spec.backend or sim.default_backend())
     task = spec.loaded_task
     if task is None:  # a spec built without loading its task: read it now
         task = tasks.get(spec.task)

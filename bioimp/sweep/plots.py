@@ -6,7 +6,7 @@ import itertools
 import os
 
 import numpy as np
-from matplotlib import patches, ticker
+from matplotlib import ticker
 
 from bioimp import figures
 from bioimp.sweep import results
@@ -192,21 +192,10 @@ def heatmaps(table, meta, out_dir) -> list[str]:
         im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
         dead = np.argwhere(np.isnan(grid))
         for j, i in dead:
-            ax.add_patch(
-                patches.Rectangle(
-                    (i - 0.5, j - 0.5), 1, 1, fc="0.85", ec="0.45", hatch="xx", lw=0
-                )
-            )
+            figures.mark_missing(ax, i - 0.5, j - 0.5, 1, 1)
         if len(dead):
             ax.legend(
-                handles=[
-                    patches.Patch(
-                        fc="0.85",
-                        ec="0.45",
-                        hatch="xx",
-                        label="every configuration failed",
-                    )
-                ],
+                handles=[figures.missing_handle("every configuration failed")],
                 loc="upper center",
                 bbox_to_anchor=(0.5, -0.2),
                 fontsize=8,

@@ -41,6 +41,7 @@ fields (K_min <= K_max, a factor times its base) is checked per configuration by
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import os
@@ -193,7 +194,7 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
         if not isinstance(raw_values, list | tuple) or not raw_values:
             raise BioimpError(f"{where}.values: must be a non-empty list of numbers")
         values = tuple(fields.number(v, f"{where}.values") for v in raw_values)
-        repeated = sorted({v for v in values if values.count(v) > 1})
+        repeated = sorted(v for v, n in collections.Counter(values).items() if n > 1)
         if repeated:  # a repeated value would simulate the same configurations twice
             raise BioimpError(
                 f"{where}.values: {', '.join(f'{v:g}' for v in repeated)} given more than "
