@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark runs of BENCHMARKS.md, on a GPU machine with jax and CUDA:
-#   carry .whl (mujoco 4.0.1, mujoco-core, mujoco-mjx 3.17.0, trimesh, etils, glfw, pyopengl wheels)
+#   carry .whl (mujoco 4.0.1, mujoco-core, mujoco-mjx 3.17.0, trimesh, etils, glfw, pyopengl,
+#   flatbuffers wheels)
 #   bash scripts/device_bench.sh "$OUT" suite      # compile cold/warm, forward 1k..256k, gradients,
 #                                                  # memory; then the C backend on the host's CPUs
 #   bash scripts/device_bench.sh "$OUT" variants   # the optimisation variants (unroll, checkpoints)
@@ -24,8 +25,9 @@
 #                                                  # plants (MJX 32,768, C 1,024); the three
 #                                                  # pouring sensitivity studies' wall times
 #   bash scripts/device_bench.sh "$OUT" sweep-e2e  # bioimp sweep of 65,536 x 10,000 steps, cold
-#                                                  # and warm compile cache, beside simulate at
-#                                                  # the chunk size; quickstart cold and warm
+#                                                  # and warm caches, and warm with its kept
+#                                                  # program removed, beside simulate at the
+#                                                  # chunk size; quickstart cold and warm
 #   BASE=DIR bash scripts/device_bench.sh "$OUT" forward-ab  # forward at 32,768: the bioimp/
 #                                                  # copied to DIR against this tree's, in turns
 #   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
@@ -122,11 +124,19 @@ case "$what" in
     ;;
   sweep-e2e)
     export BIOIMP_CACHE_DIR=/tmp/bioimp-cache  # empty on a fresh machine: the first run is cold
-    for run in cold warm; do
+    # cold: both caches empty; warm: both full; traced: the compiled program cached, the kept
+    # (traced) program removed, so the process traces it again
+    for run in cold warm traced; do
+      [ "$run" = traced ] && rm -rf "$BIOIMP_CACHE_DIR/bioimp-programs"
       timed "$out/sweep65k_$run.s" python3 -m bioimp.cli sweep sweeps/pouring_65k.toml \
         --out "/tmp/sweep65k_$run" --no-progress
       cp "/tmp/sweep65k_$run/sweep.json" "$out/sweep65k_$run.json"
     done
+    # the three runs' rows, chunk by chunk (the same program: identical digests)
+    python3 -c "import sys; from bioimp.sweep import store
+runs = [[store.rows_digest(store.read_chunk(f)) for f in store.chunk_files(d)] for d in sys.argv[1:]]
+print('rows identical across runs:', all(r == runs[0] for r in runs), [len(r) for r in runs])" \
+      /tmp/sweep65k_cold /tmp/sweep65k_warm /tmp/sweep65k_traced | tee "$out/sweep65k_rows.txt"
     bench --suite --parts forward --batches 32768 --steps 10000 \
       --json "$out/simulate_32768x10000.json" --markdown "$out/simulate_32768x10000.md"
     for run in cold warm; do
