@@ -70,7 +70,10 @@ def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache, so a second run does not recompile.
 
     The directory is ``path``, else ``$BIOIMP_CACHE_DIR``, else ``~/.cache/bioimp/jax``. Programs
-    that compile in under a second are not stored. Returns the directory used.
+    that compile in under a second are not stored. While a cache is set, `bioimp.simulate` also
+    keeps its traced MJX programs in the cache's ``bioimp-programs`` folder
+    (`bioimp.sim._programs`), so a later process skips tracing them too. Returns the directory
+    used.
     """
     import jax
 

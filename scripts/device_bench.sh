@@ -33,6 +33,8 @@
 #   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
 #                                                  # plants: the bioimp/ copied to DIR against
 #                                                  # this tree's, in turns
+#   bash scripts/device_bench.sh "$OUT" compile-ab # forward at 32,768 with and without XLA's GPU
+#                                                  # autotuning, in turns (compile time, rate)
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -120,6 +122,16 @@ case "$what" in
     for study in pouring_morris pouring_sobol pouring_dgsm; do
       timed "$out/$study.s" python3 -m bioimp.cli sensitivity "studies/$study.toml" \
         --out "$out/$study" --no-progress --no-plots
+    done
+    ;;
+  compile-ab)
+    # where a cold compile goes: the forward at 32,768 x 2000 with XLA's GPU autotuning (the
+    # default) and without it, in turns; each row's compile_s and rate
+    for turn in 1 2; do
+      bench --suite --parts forward --batches 32768 --steps 2000 \
+        --json "$out/compile_autotune_$turn.json"
+      XLA_FLAGS=--xla_gpu_autotune_level=0 bench --suite --parts forward --batches 32768 \
+        --steps 2000 --json "$out/compile_no_autotune_$turn.json"
     done
     ;;
   sweep-e2e)
