@@ -2,7 +2,11 @@
 of tracing it, and runs it to the same values, bit for bit."""
 
 import dataclasses
+import json
+import subprocess
+import sys
 import warnings
+import weakref
 
 import chex
 import jax
@@ -11,7 +15,7 @@ import numpy as np
 import pytest
 
 import bioimp
-from bioimp import adaptation, demos, dmp
+from bioimp import adaptation, demos, dmp, sim
 from bioimp.sim import _programs, mjx_backend
 from bioimp.sweep import execute, store
 from bioimp.sweep import spec as sweep_spec
@@ -95,7 +99,8 @@ def folder(tmp_path, monkeypatch):
     table of programs read in this process; yields the cache's programs folder."""
     before = jax.config.jax_compilation_cache_dir
     bioimp.enable_compilation_cache(str(tmp_path / "cache"))
-    monkeypatch.setattr(_programs, "_LOADED", {})
+    monkeypatch.setattr(sim, "_PLANTS", weakref.WeakKeyDictionary())
+    monkeypatch.setattr(_programs, "_WARNED", set())
     try:
         yield tmp_path / "cache" / _programs.FOLDER
     finally:
@@ -103,8 +108,9 @@ def folder(tmp_path, monkeypatch):
 
 
 def _new_process(monkeypatch):
-    """This process as a new one sees it: no program read yet, and a trace of the loop fails."""
-    monkeypatch.setattr(_programs, "_LOADED", {})
+    """This process as a new one sees it: no model put on the device and no program read yet,
+    and a trace of the loop fails."""
+    monkeypatch.setattr(sim, "_PLANTS", weakref.WeakKeyDictionary())
 
     def no_trace(*args, **kwargs):
         raise AssertionError("the loop was traced")
@@ -153,7 +159,7 @@ def test_a_damaged_program_file_is_exported_again(
     ):
         kept.write_bytes(damaged)
         assert _programs._read(str(kept)) is None, damaged[:40]
-    monkeypatch.setattr(_programs, "_LOADED", {})
+    monkeypatch.setattr(sim, "_PLANTS", weakref.WeakKeyDictionary())
     chex.clear_trace_counter()
     monkeypatch.setattr(
         mjx_backend, "rollout", chex.assert_max_traces(mjx_backend.rollout, n=1)
@@ -163,19 +169,20 @@ def test_a_damaged_program_file_is_exported_again(
 
 
 def test_the_key_follows_what_the_program_depends_on(tmp_path, reference, folder):
-    _run(_arm(tmp_path), reference)
+    biomimetic = _run(_arm(tmp_path), reference)
     _run(_arm(tmp_path), reference, _gains(seed=2))  # values: the same program
+    _run(_arm(tmp_path), reference, dataclasses.replace(_gains(), pi=jnp.ones(3)))
     assert len(list(folder.iterdir())) == 1
-    _run(_arm(tmp_path), reference, n_steps=N_STEPS - 20)  # an option
+    # an option that changes no shape: a program of its own, which runs that option
+    original = _run(_arm(tmp_path), reference, law="original")
     assert len(list(folder.iterdir())) == 2
+    jax.config.update("jax_compilation_cache_dir", None)
+    _assert_identical(original, _run(_arm(tmp_path), reference, law="original"))
+    jax.config.update("jax_compilation_cache_dir", str(folder.parent))
+    assert not np.array_equal(original["rmse"], biomimetic["rmse"])
     heavier = _run(_arm(tmp_path, mass=2.0), reference)  # the model's content
     assert len(list(folder.iterdir())) == 3
-    lighter = _run(_arm(tmp_path), reference)
-    assert not np.array_equal(heavier["rmse"], lighter["rmse"])
-    _run(
-        _arm(tmp_path), reference, dataclasses.replace(_gains(), pi=jnp.ones(3))
-    )  # still 3 configs
-    assert len(list(folder.iterdir())) == 3
+    assert not np.array_equal(heavier["rmse"], biomimetic["rmse"])
 
 
 def test_traced_calls_keep_tracing_and_stay_differentiable(tmp_path, reference, folder):
@@ -212,11 +219,72 @@ def test_a_program_jax_cannot_export_is_traced_with_one_warning(
     assert not folder.exists()
 
 
-def test_without_a_compilation_cache_nothing_is_kept(tmp_path, reference, folder):
+def test_without_a_compilation_cache_or_off_its_device_nothing_is_kept(
+    tmp_path, reference, folder
+):
+    with jax.default_device(jax.devices()[0]):  # placed by the caller: traced as before
+        placed = _run(_arm(tmp_path), reference)
+    assert not folder.exists()
     jax.config.update("jax_compilation_cache_dir", None)
     assert _programs.directory() is None
-    _run(_arm(tmp_path), reference)
+    _assert_identical(_run(_arm(tmp_path), reference), placed)
     assert not folder.exists()
+
+
+def test_a_folder_that_cannot_be_written_costs_the_keeping_not_the_run(
+    tmp_path, reference, folder
+):
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    folder.write_text("a file where the folder would be")
+    with pytest.warns(UserWarning, match="could not be written"):
+        first = _run(_arm(tmp_path), reference)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = _run(_arm(tmp_path), reference)  # traced again, and no second warning
+    _assert_identical(first, again)
+    assert folder.read_text() == "a file where the folder would be"
+
+
+# a process of its own: its first run exports the program, a second process must run it untraced
+CHILD = """
+import json, sys
+import numpy as np
+import bioimp
+from bioimp import adaptation, demos, dmp
+from bioimp.sim import mjx_backend
+
+if sys.argv[2] == "read":
+    def no_trace(*args, **kwargs):
+        raise AssertionError("the loop was traced")
+    mjx_backend.rollout = no_trace
+bioimp.enable_compilation_cache(sys.argv[1])
+model = bioimp.robots.load(sys.argv[3])
+reference = dmp.fit(demos.minimum_jerk([0.0, 0.3], [0.4, -0.2], 0.1, 0.0005), 0.0005)
+gains = adaptation.make(2, pi=[1.0, 1.3], delta=0.01, alpha=5.0, beta=2.0, a=0.2, b=10.0,
+                        k_min=5.0, k_max=200.0)
+out = bioimp.simulate(model, reference, gains, n_steps=40, backend="mjx")
+print(json.dumps({k: np.asarray(v).tolist() for k, v in out.metrics.items()}))
+"""
+
+
+def test_a_second_process_reads_the_program_back_untraced(tmp_path):
+    arm = tmp_path / "arm.xml"
+    arm.write_text(ARM.format(mass=1.2))
+    cache = tmp_path / "cache"
+
+    def child(mode):
+        out = subprocess.run(
+            [sys.executable, "-c", CHILD, str(cache), mode, str(arm)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    exported = child("export")
+    assert len(list((cache / _programs.FOLDER).iterdir())) == 1
+    assert child("read") == exported
 
 
 SWEEP = """

@@ -117,10 +117,11 @@ def _dmp_rollout_batched(params, n_steps, dt, scheme):
 
 
 def _plant_and_cache(model, joint_limits):
-    """The MJX plant of a model, its cache of compiled runs and the key they are cached under
-    (joint limits, precision, content), built once per model object, content and JAX
-    precision: a model edited in place (its gravity, a mass, the time step) is put on the
-    device again, and one put there in float32 is not one of float64."""
+    """The MJX plant of a model, its caches of compiled runs and of programs read back from
+    disk (`_programs`), and the key they are cached under (joint limits, precision, content),
+    built once per model object, content and JAX precision: a model edited in place (its
+    gravity, a mass, the time step) is put on the device again, and one put there in float32
+    is not one of float64."""
     content = robots.content_sha256(model)
     plants = _PLANTS.setdefault(model, {})
     key = (joint_limits, _fields.mjx_precision(), content)
@@ -131,7 +132,7 @@ def _plant_and_cache(model, joint_limits):
         # concrete device arrays even when the first call is traced (simulate inside jax.jit or
         # jax.grad): the plant is cached, and a cached tracer would leak into later traces
         with jax.ensure_compile_time_eval():
-            plants[key] = (mjx_backend.Plant(model, joint_limits), {}, key)
+            plants[key] = (mjx_backend.Plant(model, joint_limits), {}, {}, key)
     return plants[key]
 
 
@@ -331,7 +332,9 @@ def _dmp_batch_axes():
 
 
 def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, plant):
-    mjx_plant, compiled, plant_key = _plant_and_cache(model, opts.joint_limits)
+    mjx_plant, compiled, programs, plant_key = _plant_and_cache(
+        model, opts.joint_limits
+    )
     batch_ndim = len(gains.batch_shape)
     per_config_mix = weights is not None and weights.ndim > 1
     key = (
@@ -366,7 +369,9 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, pla
     if _programs.usable(
         args
     ):  # a later process reads the program instead of tracing it
-        metrics, traces = _programs.call(compiled[key], (plant_key, key), args)
+        metrics, traces = _programs.call(
+            compiled[key], (plant_key, key), args, programs
+        )
     else:
         metrics, traces = compiled[key](*args)
     return SimResult(metrics, traces, "mjx", mjx_backend.device_name(), dt)

@@ -3,22 +3,25 @@
 JAX's persistent compilation cache (`bioimp.enable_compilation_cache`) spares a second process
 XLA's compile, but not the tracing: the cache's key is the lowered program, so each process
 traces the vmapped loop again before it can look the program up, which is seconds (most of a
-warm sweep's wait for its first chunk, BENCHMARKS.md). Where that cache is on, `bioimp.simulate`
-also keeps its MJX program, exported with `jax.export`, in the cache's ``bioimp-programs``
-folder. A later process with the same key reads the program back (milliseconds) and calls it;
-its compile is then a hit in the compilation cache.
+warm sweep's wait for its first chunk, BENCHMARKS.md). Where that cache is enabled and has a
+local directory, `bioimp.simulate` also keeps its MJX program, exported with `jax.export`, in
+the directory's ``bioimp-programs`` folder. A later process with the same key reads the program
+back (milliseconds) and calls it; its compile is then a hit in the compilation cache wherever
+JAX stored the compile (it stores those above its time threshold).
 
 The key holds everything the traced program depends on: the model's content, the run's static
 options, the inputs' tree, shapes and dtypes, the platform and device kind, JAX's precision and
 promotion settings, the versions of the packages (`bioimp.provenance.versions`) and a digest of
 bioimp's own source files. Each file holds a checksum of its program; a file that fails it, or
 that JAX cannot read back, is exported again and replaced (atomically, so processes sharing the
-cache never read half a file).
+cache never read half a file). A folder that cannot be written costs the keeping, with one
+warning, not the run.
 
-Used for concrete inputs on one device only. Under `jax.grad`, `jax.jit` or `jax.vmap` the
-inputs are tracers and `simulate` traces as before (an exported program carries no derivative),
-and so does a run sharded over several devices. A program JAX cannot export (a custom call
-without a stability guarantee, say) is traced in each process, with one warning.
+Used only in a process with one local device, for concrete inputs placed on it (no default
+device set elsewhere). Under `jax.grad`, `jax.jit` or `jax.vmap` the inputs are tracers and
+`simulate` traces as before (an exported program carries no derivative). A program JAX cannot
+export (a custom call without a stability guarantee, say) is traced in each process, with one
+warning.
 """
 
 from __future__ import annotations
@@ -43,30 +46,35 @@ _CONFIG = (  # JAX settings that change what a trace produces
     "jax_numpy_dtype_promotion",
     "jax_numpy_rank_promotion",
 )
-_LOADED: dict[
-    str, object
-] = {}  # key -> the jitted call of its program, in this process
+_WARNED: set[str] = set()  # the warnings given in this process, once each
 
 
 def directory() -> str | None:
-    """The folder programs are kept in, or None: no persistent compilation cache is set, or it
-    is not a local folder."""
+    """The folder programs are kept in, or None: no persistent compilation cache is enabled, or
+    its directory is not a local folder."""
     cache = jax.config.jax_compilation_cache_dir
-    if not cache or "://" in str(cache):
+    if not (cache and jax.config.jax_enable_compilation_cache) or "://" in str(cache):
         return None
     return os.path.join(os.fspath(cache), FOLDER)
 
 
 def usable(args) -> bool:
     """Whether a call with ``args`` runs through a kept program (see the module docstring)."""
-    return (
-        directory() is not None and jax.local_device_count() == 1 and not traced(args)
+    if directory() is None or jax.local_device_count() != 1 or traced(args):
+        return False
+    if jax.config.jax_default_device is not None:
+        return False
+    device = jax.devices()[0]  # where the program was exported for
+    return all(
+        leaf.devices() == {device}
+        for leaf in jax.tree_util.tree_leaves(args)
+        if isinstance(leaf, jax.Array)
     )
 
 
 @functools.cache
-def source_digest() -> str:
-    """SHA-256 over bioimp's Python sources (their paths and bytes)."""
+def _fixed_parts() -> dict:
+    """The key's parts that a process cannot change: versions and bioimp's sources."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     digest = hashlib.sha256()
     for folder, dirs, files in os.walk(root):
@@ -76,7 +84,7 @@ def source_digest() -> str:
             digest.update(os.path.relpath(path, root).encode() + b"\0")
             with open(path, "rb") as fh:
                 digest.update(fh.read() + b"\0")
-    return digest.hexdigest()
+    return {"versions": provenance.versions(), "sources": digest.hexdigest()}
 
 
 def key(identity, leaves, tree) -> str:
@@ -93,29 +101,30 @@ def key(identity, leaves, tree) -> str:
         "platform": device.platform,
         "device": getattr(device, "device_kind", device.platform),
         "config": {name: str(getattr(jax.config, name)) for name in _CONFIG},
-        "versions": provenance.versions(),
-        "sources": source_digest(),
+        **_fixed_parts(),
     }
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
-def call(fn, identity, args):
+def call(fn, identity, args, loaded: dict):
     """``fn(*args)`` through its kept program: read from `directory`, else exported there first.
 
     Args:
       fn: the jitted program (a function of the pytrees ``args``).
       identity: what, besides ``args``' shapes, makes the program (its repr is part of the key).
       args: the inputs, concrete arrays (`usable`).
+      loaded: the caller's table of programs read in this process, key -> jitted call (it goes
+        when the caller drops it, as `bioimp.simulate` drops a model's earlier content).
 
     Returns:
       ``fn(*args)``'s value.
     """
     leaves, tree = jax.tree_util.tree_flatten(args)
     name = key(identity, leaves, tree)
-    run = _LOADED.get(name)
+    run = loaded.get(name)
     if run is None:
         path = os.path.join(directory(), name[:40] + ".jaxexport")
-        run = _LOADED[name] = _program(fn, tree, leaves, path)
+        run = loaded[name] = _program(fn, tree, leaves, path)
     return run(*leaves)
 
 
@@ -129,15 +138,20 @@ def _program(fn, tree, leaves, path: str):
         try:  # the export reuses that trace
             body = bytes(export.export(flat)(*leaves).serialize())
         except Exception as err:
-            warnings.warn(
+            _warn_once(
                 f"the MJX program could not be kept on disk ({type(err).__name__}: "
-                f"{err}); each process traces it again",
-                stacklevel=5,
+                f"{err}); each process traces it again"
             )
             return flat
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        provenance.write_bytes(path, MAGIC + _sha(body).encode() + b"\n" + body)
         program = export.deserialize(bytearray(body))  # what a later process runs
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            provenance.write_bytes(path, MAGIC + _sha(body).encode() + b"\n" + body)
+        except OSError as err:
+            _warn_once(
+                f"the MJX program could not be written to {os.path.dirname(path)} "
+                f"({err}); later processes trace it again"
+            )
     return jax.jit(program.call)
 
 
@@ -159,6 +173,13 @@ def _read(path: str):
         return export.deserialize(bytearray(body))
     except Exception:  # written by a JAX that reads differently: export it again
         return None
+
+
+def _warn_once(message: str) -> None:
+    kind = message.split(" (")[0]
+    if kind not in _WARNED:
+        _WARNED.add(kind)
+        warnings.warn(message, stacklevel=6)
 
 
 def _sha(data: bytes) -> str:
