@@ -404,6 +404,38 @@ def test_the_compensations_tree_sums_hold_on_a_branched_model_with_two_trees(
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-10)
 
 
+def test_the_mass_matrix_from_tree_sums_equals_mjx_and_mujoco():
+    """`_mass_matrix` builds qM from the bodies' own inertias with `_tree_sums` where MJX's
+    `crb` scans the tree: on the branched model with two trees, a body with two joints and
+    armature added, it equals MJX's qM (float64) and MuJoCo's `mj_fullM` at random poses."""
+    from mujoco import mjx
+
+    from bioimp.sim import mjx_backend
+
+    model = mujoco.MjModel.from_xml_string(BRANCHED)
+    model.dof_armature[:] = np.linspace(0.01, 0.05, model.nv)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(7)
+    with jax.enable_x64(True):
+        mx = mjx.put_model(model)
+
+        @jax.jit
+        def both(qpos):
+            d = mjx.fwd_position(mx, mjx.make_data(mx).replace(qpos=qpos))
+            return mjx_backend._mass_matrix(mx, d), mjx.full_m(mx, d)
+
+        for _ in range(3):
+            qpos = rng.uniform(-1, 1, model.nq)
+            got, want = (np.asarray(a) for a in both(jnp.asarray(qpos)))
+            data.qpos[:] = qpos
+            mujoco.mj_forward(model, data)
+            dense = np.zeros((model.nv, model.nv))
+            mujoco.mj_fullM(model, data, dense)
+            assert np.count_nonzero(np.abs(want) > 1e-9) > model.nv  # coupled dofs
+            np.testing.assert_allclose(got, want, atol=1e-10)
+            np.testing.assert_allclose(got, dense, atol=1e-10)
+
+
 @pytest.mark.parametrize(
     "name, message",
     [
