@@ -30,6 +30,8 @@
 #                                                  # chunk size; quickstart cold and warm
 #   BASE=DIR bash scripts/device_bench.sh "$OUT" forward-ab  # forward at 32,768: the bioimp/
 #                                                  # copied to DIR against this tree's, in turns
+#   BASE=DIR bash scripts/device_bench.sh "$OUT" gradient-base-ab  # the gradient at 4,096: the
+#                                                  # bioimp/ copied to DIR, then this tree's
 #   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
 #                                                  # plants: the bioimp/ copied to DIR against
 #                                                  # this tree's, in turns
@@ -96,6 +98,13 @@ case "$what" in
         --steps 2000 --json "$out/forward_base.json")
       bench --suite --parts forward --batches 32768 --steps 2000 --json "$out/forward_head.json"
     done
+    ;;
+  gradient-base-ab)
+    # the gradient at 4,096 x 2000 of an earlier bioimp/ at $BASE against this tree's
+    (cd "$BASE" && PYTHONPATH=/tmp/site bench --suite --parts gradient-variants --variants '[{}]' \
+      --steps 2000 --json "$out/gradient_base.json")
+    bench --suite --parts gradient-variants --variants '[{}]' --steps 2000 \
+      --json "$out/gradient_head.json"
     ;;
   fit-throughput)
     # the fit loop at 4,096 starts x 2,000 steps beside simulate's gradient, in one process

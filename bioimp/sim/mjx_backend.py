@@ -53,47 +53,26 @@ def _tree_sums(mx):
     return up, up.T
 
 
-def _body_frames(mx, d):
-    """Each body's mass (nbody, 1), principal inertia (nbody, 3), inertia frame (``ximat``) and
-    centre of mass relative to the frame in which MJX's motions (``cdof``, ``cvel``) are
-    expressed, the subtree centre of mass of its root: the model's masses, inertias and
-    centres of mass placed on the body poses of ``d``."""
-    dtype = d.xpos.dtype
-    mass = jnp.asarray(mx.body_mass, dtype)[:, None]
-    com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
-    r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
-    return mass, jnp.asarray(mx.body_inertia, dtype), d.ximat, r
-
-
-def _momentum(frames, w, v):
-    """Each body's spatial momentum, as (moment about the motion's origin o, momentum), for the
-    motions (w, v) at o, shaped (..., nbody, 3): the body's spatial inertia is applied at its
-    centre of mass rather than assembled as MJX's composite inertia ``cinert``. With r the
-    centre of mass less o, the momentum is m v_c (v_c = v + w x r) and its moment about o is
-    R (I * R^T w) + r x m v_c, where R is the inertia frame and I the principal inertia. The
-    3x3 products are written out as sums of columns, which XLA fuses with the rest (an einsum
-    here is a separate dot kernel: 1.4 kB more per configuration-step by XLA:CPU's count)."""
-    mass, inertia, rot, r = frames
-    lin = mass * (v + jnp.cross(w, r))
-    local = inertia * sum(rot[:, i, :] * w[..., i : i + 1] for i in range(3))
-    moment = sum(rot[:, :, i] * local[..., i : i + 1] for i in range(3))
-    return moment + jnp.cross(r, lin), lin
-
-
 def _bias_force(mx, d, velocity: bool):
     """The bias force of model ``mx`` at the motion dofs, velocities and body poses of ``d``:
     RNE with zero joint acceleration (MJX's `mjx.rne`, smooth.py), or gravity alone where
     ``velocity`` is False. ``mx`` is the nominal model and ``d`` the plant's state under a
-    plant (`_nominal_compensation`), or both the nominal model's. The bodies' inertias act
-    through `_momentum`; RNE's two tree scans are the products of `_tree_sums`. The sums run
-    in another order than MJX's, so results agree to float rounding (tests)."""
+    plant (`_nominal_compensation`), or both the nominal model's. Each body's spatial inertia
+    is applied at its centre of mass rather than assembled as MJX's composite inertia
+    ``cinert``: for a motion (w, v) at the frame's origin o, with r the centre of mass less o,
+    the momentum is m v_c (v_c = v + w x r) and its moment about o is R (I * R^T w) + r x m v_c,
+    where R is the inertia frame (``ximat``) and I the principal inertia. RNE's two tree scans
+    are the products of `_tree_sums`. The sums run in another order than MJX's, so results
+    agree to float rounding (tests)."""
     dtype = d.xpos.dtype
     up, down = _tree_sums(mx)
     gravity = jnp.asarray(mx.opt.gravity, dtype)
     if mx.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
         gravity = jnp.zeros_like(gravity)
-    frames = _body_frames(mx, d)
-    mass, _, _, r = frames
+    mass = jnp.asarray(mx.body_mass, dtype)[:, None]
+    # the model's centres of mass on the body frames of d, from the frame's origin
+    com = d.xpos + jnp.einsum("bij,bj->bi", d.xmat, jnp.asarray(mx.body_ipos, dtype))
+    r = com - d.subtree_com[jnp.asarray(mx.body_rootid)]
 
     # gravity alone: each body's weight m (-g) at its centre of mass, whose subtree sums need
     # only the sums of m and m r below each dof
@@ -104,12 +83,24 @@ def _bias_force(mx, d, velocity: bool):
         return jnp.sum(d.cdof * jnp.concatenate([moment, weight], -1), -1)
 
     up, down = jnp.asarray(up, dtype), jnp.asarray(down, dtype)
+    inertia, rot = jnp.asarray(mx.body_inertia, dtype), d.ximat
+
+    # the spatial inertia times motions (..., nbody, 3): (moment about o, momentum), with
+    # local = I R^T w; the 3x3 products are written out as sums of columns, which XLA fuses
+    # with the rest (an einsum here is a separate dot kernel: 1.4 kB more per
+    # configuration-step by XLA:CPU's count)
+    def momentum(w, v):
+        lin = mass * (v + jnp.cross(w, r))
+        local = inertia * sum(rot[:, i, :] * w[..., i : i + 1] for i in range(3))
+        moment = sum(rot[:, :, i] * local[..., i : i + 1] for i in range(3))
+        return moment + jnp.cross(r, lin), lin
+
     # the acceleration with zero joint acceleration (gravity as the base's upward
     # acceleration, the dofs' velocity products), and the velocity: their momenta at once
     cacc = up @ (d.cdof_dot * d.qvel[:, None])
     w, v = d.cvel[:, :3], d.cvel[:, 3:]
-    ang, lin = _momentum(
-        frames, jnp.stack([cacc[:, :3], w]), jnp.stack([cacc[:, 3:] - gravity, v])
+    ang, lin = momentum(
+        jnp.stack([cacc[:, :3], w]), jnp.stack([cacc[:, 3:] - gravity, v])
     )
     ang = ang[0] + jnp.cross(w, ang[1]) + jnp.cross(v, lin[1])
     lin = lin[0] + jnp.cross(w, lin[1])
@@ -130,22 +121,32 @@ def _dof_ancestry(mx) -> np.ndarray:
     return a
 
 
+def _inert_mul(inertia, motion):
+    """The force of MuJoCo's 10-number inertias (``cinert``: the inertia matrix's xx, yy, zz,
+    xy, xz, yz, then mass times the centre of mass, then the mass) on spatial motions
+    (angular, linear), over the leading axes (MuJoCo's ``mju_mulInertVec``)."""
+    i = [inertia[..., k] for k in range(10)]
+    w, v = motion[..., :3], motion[..., 3:]
+    matrix = ((i[0], i[3], i[4]), (i[3], i[1], i[5]), (i[4], i[5], i[2]))
+    ang = jnp.stack([sum(row[k] * w[..., k] for k in range(3)) for row in matrix], -1)
+    pos = inertia[..., 6:9]
+    ang = ang + jnp.cross(pos, v)
+    lin = i[9][..., None] * v - jnp.cross(pos, w)
+    return jnp.concatenate([ang, lin], -1)
+
+
 def _mass_matrix(mx, d):
     """MuJoCo's dense joint-space inertia ``qM`` (MJX's `crb` and `make_m`, smooth.py) at the
-    poses of ``d``: for each dof i, the force F_i = (composite inertia of the subtree dof i
-    moves) cdof_i is the sum, over that subtree's bodies, of their momenta for the motion
-    cdof_i (`_momentum`, one product with `_tree_sums`' ``down``, where MJX sums the composite
-    inertias by a reverse tree scan); then qM[i, j] = F_i . cdof_j where dof j is dof i or an
-    ancestor of it, mirrored, plus the armature on the diagonal. The sums run in another order
-    than MJX's, so results agree to float rounding (tests)."""
+    poses of ``d``. Each dof's composite inertia, the sum of ``cinert`` over the subtree the
+    dof moves, is one product with `_tree_sums`' ``down`` matrix, where MJX's `crb` sums them
+    by a reverse tree scan (which XLA fuses into a loop kernel that recomputes the chain for
+    every element); then F_i = composite inertia times cdof_i, and qM[i, j] = F_i . cdof_j
+    where dof j is dof i or an ancestor of it, mirrored, plus the armature on the diagonal.
+    The sums run in another order than MJX's, so results agree to float rounding (tests)."""
     dtype = d.xpos.dtype
     _, down = _tree_sums(mx)
-    w = d.cdof[:, None, :3]  # (nv, 1, 3) against the bodies' (nbody, 3)
-    v = d.cdof[:, None, 3:]
-    ang, lin = _momentum(_body_frames(mx, d), w, v)
-    force = jnp.einsum(
-        "ib,ibk->ik", jnp.asarray(down, dtype), jnp.concatenate([ang, lin], -1)
-    )
+    composite = jnp.asarray(down, dtype) @ d._impl.cinert  # (nv, 10)
+    force = _inert_mul(composite, d.cdof)
     lower = jnp.where(_dof_ancestry(mx), force @ d.cdof.T, 0.0)
     armature = jnp.asarray(mx.dof_armature, dtype)
     return lower + jnp.tril(lower, -1).T + jnp.diag(armature)
