@@ -35,6 +35,7 @@
 #   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
 #                                                  # plants: the bioimp/ copied to DIR against
 #                                                  # this tree's, in turns
+#   bash scripts/device_bench.sh "$OUT" gpu-tests  # pytest -m gpu tests/test_gpu.py, if pytest is there
 #   bash scripts/device_bench.sh "$OUT" compile-ab # forward at 32,768 with and without XLA's GPU
 #                                                  # autotuning, in turns (compile time, rate)
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
@@ -98,6 +99,16 @@ case "$what" in
         --steps 2000 --json "$out/forward_base.json")
       bench --suite --parts forward --batches 32768 --steps 2000 --json "$out/forward_head.json"
     done
+    ;;
+  gpu-tests)
+    # the GPU tests (MJX against the C oracle, gradients, the kept program, a sweep), where the
+    # machine has pytest
+    if python3 -c "import pytest" 2>/dev/null; then
+      python3 -m pytest -q -o addopts= -m gpu tests/test_gpu.py -p no:cacheprovider 2>&1 | tail -15 \
+        | tee "$out/gpu_tests.txt"
+    else
+      echo "no pytest on this machine" | tee "$out/gpu_tests.txt"
+    fi
     ;;
   gradient-base-ab)
     # the gradient at 4,096 x 2000 of an earlier bioimp/ at $BASE against this tree's

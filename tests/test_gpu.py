@@ -80,6 +80,26 @@ def test_gradient_on_the_gpu_with_either_indexing(baxter, reference):
         )
 
 
+def test_the_kept_program_runs_to_the_traced_values_on_the_gpu(reference, tmp_path):
+    """The program read back from the compilation cache's folder (`bioimp.sim._programs`) gives
+    the plain traced run's values, bit for bit, on the GPU too."""
+    before = jax.config.jax_compilation_cache_dir
+    gains = _gains(64)
+    runs = []
+    try:
+        for cache in (str(tmp_path / "cache"), str(tmp_path / "cache"), None):
+            jax.config.update("jax_compilation_cache_dir", cache)
+            model = bioimp.robots.load("baxter_left")  # nothing of it cached in memory
+            out = bioimp.simulate(model, reference, gains, n_steps=400, backend="mjx")
+            runs.append({k: np.asarray(v) for k, v in out.metrics.items()})
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    assert (tmp_path / "cache" / "bioimp-programs").is_dir()
+    for name in runs[0]:
+        np.testing.assert_array_equal(runs[0][name], runs[2][name], err_msg=name)
+        np.testing.assert_array_equal(runs[1][name], runs[2][name], err_msg=name)
+
+
 def test_a_sweep_on_the_gpu(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(
