@@ -366,9 +366,8 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, pla
     if plant is not None:
         plant = jax.tree_util.tree_map(lambda a: jax.numpy.asarray(a, dtype), plant)
     args = (gains, ref, force, weights, plant)
-    if _programs.usable(
-        args
-    ):  # a later process reads the program instead of tracing it
+    # kept on disk where a compilation cache is set: a later process reads it, untraced
+    if _programs.usable(args):
         metrics, traces = _programs.call(
             compiled[key], (plant_key, key), args, programs
         )

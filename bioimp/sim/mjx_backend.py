@@ -139,8 +139,7 @@ def _mass_matrix(mx, d):
     """MuJoCo's dense joint-space inertia ``qM`` (MJX's `crb` and `make_m`, smooth.py) at the
     poses of ``d``. Each dof's composite inertia, the sum of ``cinert`` over the subtree the
     dof moves, is one product with `_tree_sums`' ``down`` matrix, where MJX's `crb` sums them
-    by a reverse tree scan (which XLA fuses into a loop kernel that recomputes the chain for
-    every element); then F_i = composite inertia times cdof_i, and qM[i, j] = F_i . cdof_j
+    by a reverse tree scan (on the GPU, the slowest kernel of a step; BENCHMARKS.md); then F_i = composite inertia times cdof_i, and qM[i, j] = F_i . cdof_j
     where dof j is dof i or an ancestor of it, mirrored, plus the armature on the diagonal.
     The sums run in another order than MJX's, so results agree to float rounding (tests)."""
     dtype = d.xpos.dtype
@@ -216,8 +215,8 @@ def _physics_step(
         m = mjx.full_m(mx, d)
     else:
         qfrc_total = _smooth_force(plant, mx, d, wrench)
-        # M from the bodies' own inertias: MJX's own, from fwd_position, is then unread and
-        # XLA drops its composite-inertia pass
+        # MJX's own M, from fwd_position, is then unread and XLA drops its composite-inertia
+        # pass
         m = _mass_matrix(mx, d)
         # the undamped acceleration, as MJX's qacc_smooth; nothing in the loop reads it
         qacc = _linalg.solve_spd(m, qfrc_total)
