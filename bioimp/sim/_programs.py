@@ -15,7 +15,9 @@ promotion settings, the versions of the packages (`bioimp.provenance.versions`) 
 bioimp's own source files. Each file holds a checksum of its program; a file that fails it, or
 that JAX cannot read back, is exported again and replaced (atomically, so processes sharing the
 cache never read half a file). A folder that cannot be written costs the keeping, with one
-warning, not the run.
+warning, not the run. Nothing is evicted: another model, option set, shape or version adds a
+file (about 100 kB for the arm's loop); deleting the folder is safe, it fills again as programs
+are traced.
 
 Used only in a process with one local device, for concrete inputs placed on it (no default
 device set elsewhere). Under `jax.grad`, `jax.jit` or `jax.vmap` the inputs are tracers and
