@@ -185,21 +185,17 @@ def test_the_key_follows_what_the_program_depends_on(tmp_path, reference, folder
     assert not np.array_equal(heavier["rmse"], biomimetic["rmse"])
 
 
-def test_traced_calls_keep_tracing_and_stay_differentiable(tmp_path, reference, folder):
+def test_traced_calls_trace_as_before(tmp_path, reference, folder):
+    """Inside jax.jit (as inside jax.grad, whose gradients through simulate the other test
+    files check with the tests' cache on) the inputs are tracers: nothing is kept."""
     model = _arm(tmp_path)
-    gains = _gains()
-
-    def loss(pi):
-        g = dataclasses.replace(gains, pi=pi)
-        return jnp.mean(
-            bioimp.simulate(
-                model, reference, g, n_steps=N_STEPS, backend="mjx"
-            ).metrics["rmse"]
-        )
-
-    grad = jax.grad(loss)(jnp.asarray(gains.pi))
-    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
-    assert not folder.exists()  # nothing kept for a traced call
+    run = jax.jit(
+        lambda g: bioimp.simulate(
+            model, reference, g, n_steps=N_STEPS, backend="mjx"
+        ).metrics["rmse"]
+    )
+    assert np.all(np.isfinite(np.asarray(run(_gains()))))
+    assert not folder.exists()
 
 
 def test_a_program_jax_cannot_export_is_traced_with_one_warning(
