@@ -48,7 +48,7 @@ _CONFIG = (  # JAX settings that change what a trace produces
     "jax_numpy_dtype_promotion",
     "jax_numpy_rank_promotion",
 )
-_WARNED: set[str] = set()  # the warnings given in this process, once each
+_WARNED: set[str] = set()  # the kinds of warning given in this process, once each
 
 
 def directory() -> str | None:
@@ -141,8 +141,9 @@ def _program(fn, tree, leaves, path: str):
             body = bytes(export.export(flat)(*leaves).serialize())
         except Exception as err:
             _warn_once(
+                "export",
                 f"the MJX program could not be kept on disk ({type(err).__name__}: "
-                f"{err}); each process traces it again"
+                f"{err}); each process traces it again",
             )
             return flat
         program = export.deserialize(bytearray(body))  # what a later process runs
@@ -151,8 +152,9 @@ def _program(fn, tree, leaves, path: str):
             provenance.write_bytes(path, MAGIC + _sha(body).encode() + b"\n" + body)
         except OSError as err:
             _warn_once(
+                "write",
                 f"the MJX program could not be written to {os.path.dirname(path)} "
-                f"({err}); later processes trace it again"
+                f"({err}); later processes trace it again",
             )
     return jax.jit(program.call)
 
@@ -177,8 +179,7 @@ def _read(path: str):
         return None
 
 
-def _warn_once(message: str) -> None:
-    kind = message.split(" (")[0]
+def _warn_once(kind: str, message: str) -> None:
     if kind not in _WARNED:
         _WARNED.add(kind)
         warnings.warn(message, stacklevel=6)
