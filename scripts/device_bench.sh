@@ -38,6 +38,9 @@
 #   bash scripts/device_bench.sh "$OUT" gpu-tests  # pytest -m gpu tests/test_gpu.py, if pytest is there
 #   bash scripts/device_bench.sh "$OUT" compile-ab # forward at 32,768 with and without XLA's GPU
 #                                                  # autotuning, in turns (compile time, rate)
+#   bash scripts/device_bench.sh "$OUT" quickstart-profile  # where a warm quickstart process's
+#                                                  # time goes: imports (-X importtime) and
+#                                                  # cProfile, after a cold run fills the cache
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -93,8 +96,8 @@ case "$what" in
     ;;
   forward-ab)
     # the forward at 32,768 x 2000 (and its memory traffic per step) of an earlier bioimp/ at
-    # $BASE (git archive REV bioimp | tar -x -C DIR) against this tree's, in turns
-    for turn in 1 2; do
+    # $BASE (git archive REV bioimp | tar -x -C DIR) against this tree's, in $TURNS turns (2)
+    for turn in $(seq "${TURNS:-2}"); do
       (cd "$BASE" && PYTHONPATH=/tmp/site bench --suite --parts forward --batches 32768 \
         --steps 2000 --json "$out/forward_base.json")
       bench --suite --parts forward --batches 32768 --steps 2000 --json "$out/forward_head.json"
@@ -178,6 +181,21 @@ print('rows identical across runs:', all(r == runs[0] for r in runs), [len(r) fo
         --out "/tmp/quick_$run" --no-progress
       cp "/tmp/quick_$run/sweep.json" "$out/quickstart_$run.json"
     done
+    ;;
+  quickstart-profile)
+    export BIOIMP_CACHE_DIR=/tmp/bioimp-cache-qp
+    rm -rf "$BIOIMP_CACHE_DIR" /tmp/qp_*
+    timed "$out/qp_cold.s" python3 -m bioimp.cli sweep sweeps/quickstart.toml --out /tmp/qp_cold \
+      --no-progress
+    timed "$out/qp_warm.s" python3 -m bioimp.cli sweep sweeps/quickstart.toml --out /tmp/qp_warm \
+      --no-progress
+    python3 -X importtime -m bioimp.cli sweep sweeps/quickstart.toml --out /tmp/qp_imports \
+      --no-progress 2> "$out/qp_importtime.txt" >/dev/null
+    python3 -m cProfile -o "$out/qp_warm.prof" -m bioimp.cli sweep sweeps/quickstart.toml \
+      --out /tmp/qp_prof --no-progress >/dev/null 2>&1
+    python3 -c "import pstats, sys; pstats.Stats(sys.argv[1]).sort_stats('cumulative').print_stats(60)" \
+      "$out/qp_warm.prof" > "$out/qp_warm_profile.txt"
+    for run in cold warm prof; do cp "/tmp/qp_$run/sweep.json" "$out/qp_$run.json"; done
     ;;
   suite)
     bench --suite --parts parity,compile,forward,gradient --steps 2000 \
@@ -273,7 +291,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: c-ceiling, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac
