@@ -257,8 +257,10 @@ def make(
     ):  # numpy leaves, float64 by default: for the C backend, exact whatever JAX's x64
         dtype = np.float64 if dtype is None else dtype
         return Gains(**{k: np.array(v, dtype) for k, v in arrays.items()})
-    dtype = jnp.result_type(float) if dtype is None else dtype
-    return Gains(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
+    # cast on the host and copied: jnp.asarray(v, dtype) of a float64 array casts on the device,
+    # a small XLA program per shape, which a GPU compiles anew in each process
+    dtype = np.dtype(jnp.result_type(float) if dtype is None else dtype)
+    return Gains(**{k: jax.device_put(np.asarray(v, dtype)) for k, v in arrays.items()})
 
 
 def as_numbers(value, where: str) -> np.ndarray:

@@ -297,7 +297,9 @@ def fit(
         gram = design.T @ design + regularization * np.eye(design.shape[1])
         weights = np.linalg.lstsq(gram, design.T @ f_target, rcond=None)[0].T
 
-    as_jax = lambda a: jnp.asarray(a, dtype=jnp.result_type(float))
+    # cast on the host and copied, so no XLA program runs (`adaptation.make`)
+    dtype = np.dtype(jnp.result_type(float))
+    as_jax = lambda a: jax.device_put(np.asarray(a, dtype))
     return DMPParams(
         weights=as_jax(weights),
         centres=as_jax(c),

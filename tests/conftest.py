@@ -1,6 +1,7 @@
 """Test set-up: bioimp is imported first so that its XLA flags are in place before JAX starts."""
 
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
@@ -17,6 +18,26 @@ import bioimp
 os.environ["BIOIMP_CACHE_DIR"] = tempfile.mkdtemp(prefix="bioimp-test-cache-")
 atexit.register(shutil.rmtree, os.environ["BIOIMP_CACHE_DIR"], ignore_errors=True)
 bioimp.enable_compilation_cache()
+
+
+@contextlib.contextmanager
+def xla_compiles():
+    """The list of XLA backend compiles (their event names) made inside the block."""
+    from jax import monitoring
+
+    events = []
+    active = [True]
+
+    def listener(name, secs, **kwargs):
+        if active[0] and name == "/jax/core/compile/backend_compile_duration":
+            events.append(name)
+
+    monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield events
+    finally:
+        active[0] = False  # jax.monitoring has no public way to remove a listener
+
 
 DT = 0.0005  # s, the paper's 2000 Hz control rate (Sec. 4)
 NEUTRAL = np.array(

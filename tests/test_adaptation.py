@@ -7,6 +7,8 @@ import pytest
 from bioimp import adaptation
 from bioimp.errors import BioimpError
 
+from .conftest import xla_compiles
+
 
 def _gains(**overrides):
     base = dict(
@@ -123,3 +125,19 @@ def test_unknown_law_and_set():
         )
     with pytest.raises(BioimpError, match="unknown paper gain set"):
         adaptation.paper("welding")
+
+
+def test_make_puts_the_gains_on_the_device_without_an_xla_program():
+    """The gains are cast on the host and copied: casting on the device would compile a small
+    XLA program per shape in every process (on a GPU, a compile each). The batch of 53 is a
+    shape no other test builds, so a device cast would compile here."""
+    base = dict(
+        delta=0.008, alpha=5.0, beta=0.3, a=0.05, b=10.0, k_min=2.0, k_max=200.0
+    )
+    pi = np.linspace(0.8, 1.6, 53)
+    with xla_compiles() as compiles:
+        gains = adaptation.make(7, **base, pi=pi, batch_shape=(53,))
+    assert compiles == []
+    assert gains.pi.dtype == jnp.result_type(float) and not gains.pi.weak_type
+    assert gains.alpha.shape == (53, 7)
+    np.testing.assert_array_equal(gains.pi, jnp.asarray(pi, jnp.result_type(float)))

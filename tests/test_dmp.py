@@ -10,7 +10,7 @@ import pytest
 from bioimp import demos, dmp
 from bioimp.errors import BioimpError
 
-from .conftest import DT, NEUTRAL, REACH
+from .conftest import DT, NEUTRAL, REACH, xla_compiles
 
 
 def _rmse(a, b):
@@ -344,3 +344,14 @@ def test_a_goal_of_traced_joint_values_is_taken(smooth_demo):
         return x[-1, 0]
 
     assert float(jax.grad(end)(goal[0])) > 0
+
+
+def test_fit_runs_no_xla_program(smooth_demo):
+    """Stage 1 is numpy; its parameters are cast on the host and copied to the device, with no
+    XLA program compiled (29 basis functions: a shape no other test fits)."""
+    with xla_compiles() as compiles:
+        params = dmp.fit(smooth_demo, DT, n_basis=29)
+    assert compiles == []
+    assert params.weights.shape == (smooth_demo.shape[1], 29)
+    assert params.weights.dtype == jnp.result_type(float)
+    assert not params.tau.weak_type
