@@ -30,6 +30,7 @@
 #                                                  # chunk size; quickstart cold and warm
 #   BASE=DIR bash scripts/device_bench.sh "$OUT" forward-ab  # forward at 32,768: the bioimp/
 #                                                  # copied to DIR against this tree's, in turns
+#                                                  # (TURNS=N of them, 2 by default)
 #   BASE=DIR bash scripts/device_bench.sh "$OUT" gradient-base-ab  # the gradient at 4,096: the
 #                                                  # bioimp/ copied to DIR, then this tree's
 #   PLANT_BASE=DIR bash scripts/device_bench.sh "$OUT" plant-ab  # nominal and per-configuration
