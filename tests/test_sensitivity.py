@@ -840,3 +840,52 @@ def test_a_local_studys_ranges_must_hold_the_nominal_point(tmp_path):
                 ),
             )
         )
+
+
+def test_the_heatmap_names_why_a_metric_column_is_empty(tmp_path, monkeypatch):
+    """A metric whose indices are all NaN though it was analysed (a local study at a nominal
+    value of 0) is labelled "no finite index"; a refused one carries its report's status; one
+    the report does not know says "no indices"; a metric with indices is not marked."""
+    import types
+
+    from bioimp.sensitivity import plots
+
+    texts = []
+
+    def keep_texts(fig, path, dpi=110):
+        texts.extend(t.get_text() for t in fig.axes[0].texts)
+        plots.figures.close(fig)
+        return path
+
+    monkeypatch.setattr(plots.figures, "save", keep_texts)
+    names = ["pi", "a"]
+    columns = {"metric": [], "parameter": [], "index": [], "value": [], "conf": []}
+    for metric, values in [("rmse", [0.5, -0.2]), ("effort", [np.nan, np.nan])]:
+        for name, value in zip(names, values, strict=True):
+            for key, item in zip(
+                columns, (metric, name, "elasticity", value, None), strict=True
+            ):
+                columns[key].append(item)
+    columns["metric"] += ["saturation", "jerk"]
+    columns["parameter"] += ["pi", "pi"]
+    columns["index"] += ["sigma", "sigma"]  # rows of another index: no elasticity
+    columns["value"] += [1.0, 1.0]
+    columns["conf"] += [None, None]
+    spec = types.SimpleNamespace(
+        method="local", names=names, sweep=types.SimpleNamespace(name="study")
+    )
+    report = {
+        "rmse": {"status": "analysed"},
+        "effort": {"status": "analysed"},
+        "saturation": {"status": "constant"},
+    }
+    plots.heatmap(spec, pa.table(columns), str(tmp_path / "heatmap.png"), report)
+    labels = [t for t in texts if t.startswith("not analysed")]
+    assert sorted(labels) == sorted(
+        [
+            "not analysed\n(no finite index)",
+            "not analysed\n(constant)",
+            "not analysed\n(no indices)",
+        ]
+    )
+    assert "0.50" in texts and "-0.20" in texts  # the analysed metric's cells
