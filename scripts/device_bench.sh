@@ -194,7 +194,7 @@ print('rows identical across runs:', all(r == runs[0] for r in runs), [len(r) fo
       --no-progress 2> "$out/qp_importtime.txt" >/dev/null
     python3 -m cProfile -o "$out/qp_warm.prof" -m bioimp.cli sweep sweeps/quickstart.toml \
       --out /tmp/qp_prof --no-progress >/dev/null 2>&1
-    python3 -c "import pstats, sys; pstats.Stats(sys.argv[1]).sort_stats('cumulative').print_stats(60)" \
+    python3 -c "import pstats, sys; pstats.Stats(sys.argv[1]).sort_stats('cumulative').print_stats(80)" \
       "$out/qp_warm.prof" > "$out/qp_warm_profile.txt"
     for run in cold warm prof; do cp "/tmp/qp_$run/sweep.json" "$out/qp_$run.json"; done
     ;;

@@ -139,9 +139,10 @@ def _mass_matrix(mx, d):
     """MuJoCo's dense joint-space inertia ``qM`` (MJX's `crb` and `make_m`, smooth.py) at the
     poses of ``d``. Each dof's composite inertia, the sum of ``cinert`` over the subtree the
     dof moves, is one product with `_tree_sums`' ``down`` matrix, where MJX's `crb` sums them
-    by a reverse tree scan (on the GPU, the slowest kernel of a step; BENCHMARKS.md); then F_i = composite inertia times cdof_i, and qM[i, j] = F_i . cdof_j
-    where dof j is dof i or an ancestor of it, mirrored, plus the armature on the diagonal.
-    The sums run in another order than MJX's, so results agree to float rounding (tests)."""
+    by a reverse tree scan (one slow reduction kernel a step on the GPU; BENCHMARKS.md). Then
+    F_i = composite inertia times cdof_i, and qM[i, j] = F_i . cdof_j where dof j is dof i or an
+    ancestor of it, mirrored, plus the armature on the diagonal. The sums run in another order
+    than MJX's, so results agree to float rounding (tests)."""
     dtype = d.xpos.dtype
     _, down = _tree_sums(mx)
     composite = jnp.asarray(down, dtype) @ d._impl.cinert  # (nv, 10)
