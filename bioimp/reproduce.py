@@ -191,6 +191,10 @@ def summary(rep: Reproduction) -> dict:
     }
 
 
+def _plain_file(path: str) -> bool:
+    return os.path.isfile(path) and not os.path.islink(path)
+
+
 def check_out_dir(out_dir, overwrite: bool = False) -> None:
     """Refuse ``out_dir`` if it holds anything `write` does not write, or an earlier
     reproduction while ``overwrite`` is False; called before the closed loop runs, and again by
@@ -199,7 +203,12 @@ def check_out_dir(out_dir, overwrite: bool = False) -> None:
     if not os.path.isdir(out_dir):
         return
     entries = sorted(e for e in os.listdir(out_dir) if not e.startswith(SCRATCH))
-    foreign = [e for e in entries if e not in OUTPUT_FILES]
+    foreign = [
+        e
+        for e in entries
+        # a link among the outputs would be replaced, the file it names left: refused too
+        if e not in OUTPUT_FILES or not _plain_file(os.path.join(out_dir, e))
+    ]
     if foreign:
         raise BioimpError(
             f"out: {out_dir} holds {', '.join(foreign)}, which reproduce does not write; "

@@ -337,7 +337,7 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
         "spec.toml",
     ):
         assert (out / name).stat().st_size > 0, name
-    assert not (out / "checkpoint.pkl").exists()  # a finished fit keeps no checkpoint
+    assert not (out / "checkpoint.npz").exists()  # a finished fit keeps no checkpoint
     meta = json.loads((out / "fit.json").read_text())
     assert meta["loss"]["fitted"] <= meta["loss"]["initial"]
     for label in ("initial", "fitted"):
@@ -416,8 +416,25 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
         resumed.config_steps == 2 * 2 * problem.n_steps
     )  # two iterations computed here
     # a saved state of another spec is refused, a damaged one is said and dropped
-    path = tmp_path / "checkpoint.pkl"
+    path = tmp_path / "checkpoint.npz"
     run._write_checkpoint(str(path), spec, states[0])
+    # the file round-trips the state exactly (the same arrays, the same history)
+    back = run._read_checkpoint(str(path), spec, print, shape=np.shape(init))
+    assert len(back["history"]) == len(states[0]["history"])
+    for got, want in zip(back["history"], states[0]["history"], strict=True):
+        assert list(got) == list(want)
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name])
+            assert got[name].dtype == want[name].dtype
+    for key in ("z", "best_loss", "best_values"):
+        np.testing.assert_array_equal(back[key], states[0][key])
+    for a, b in zip(back["opt_state"], states[0]["opt_state"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert back["frozen"] == states[0]["frozen"] and back["since"] == states[0]["since"]
+    resumed_from_disk = optimize.fit(
+        problem, init, iterations=3, optimizer=opt(), resume=back
+    )
+    np.testing.assert_array_equal(resumed_from_disk.values, whole.values)
     assert run._read_checkpoint(str(path), spec, print)["iteration"] == 1
     other = fit_spec.load(
         _write(tmp_path, TINY.replace("seed = 1", "seed = 2"), "o.toml")
@@ -873,13 +890,21 @@ def test_an_interrupted_fit_says_what_is_saved_and_keeps_when_it_began(
 
     def stopped(problem, init, *, checkpoint=None, resume=None, **kwargs):
         seen.append(resume)
-        checkpoint({"iteration": len(seen)})
+        n, p = np.shape(init)
+        checkpoint(
+            {
+                "iteration": len(seen),
+                "z": np.zeros((n, p), np.float32),
+                "best_loss": np.zeros(n),
+                "best_values": np.asarray(init, float),
+            }
+        )
         raise KeyboardInterrupt
 
     clock = iter(f"2026-01-01T00:00:0{i}+00:00" for i in range(10))
     monkeypatch.setattr(run.store, "now", lambda: next(clock))
     monkeypatch.setattr(optimize, "fit", stopped)
-    path = str(out / "checkpoint.pkl")
+    path = str(out / "checkpoint.npz")
     with pytest.raises(Interrupted, match="1 of 3 iterations are saved in"):
         run.run(spec, out, progress=False, plots=False, log=lambda m: None)
     began = run._read_checkpoint(path, spec, print)["started"]

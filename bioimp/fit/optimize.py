@@ -425,7 +425,7 @@ def fit(
     overall, since, first, elapsed0 = np.inf, 0, 0, 0.0
     if resume is not None:
         z = jnp.asarray(resume["z"])
-        state = jax.tree_util.tree_map(jnp.asarray, resume["opt_state"])
+        state = _restored_opt_state(state, resume["opt_state"])
         best_loss, best_values = (
             resume["best_loss"].copy(),
             resume["best_values"].copy(),
@@ -512,7 +512,10 @@ def fit(
                 {
                     "iteration": it + 1,
                     "z": np.asarray(z_next),
-                    "opt_state": jax.tree_util.tree_map(np.asarray, state_next),
+                    # the leaves alone: `resume` puts them back on optimizer.init's tree
+                    "opt_state": [
+                        np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(state_next)
+                    ],
                     "best_loss": best_loss.copy(),
                     "best_values": best_values.copy(),
                     "frozen": dict(frozen),
@@ -542,6 +545,23 @@ def fit(
         config_steps=n_starts * problem.n_steps * done_here,
         iterations_here=done_here,
     )
+
+
+def _restored_opt_state(fresh, leaves):
+    """The optimiser state whose leaves a checkpoint saved, on the tree of ``fresh`` (the
+    same optimiser's ``init``); refused where they do not fit it."""
+    template, tree = jax.tree_util.tree_flatten(fresh)
+    leaves = list(leaves)
+    fits = len(leaves) == len(template) and all(
+        np.shape(a) == np.shape(b) and np.asarray(a).dtype == np.asarray(b).dtype
+        for a, b in zip(leaves, template, strict=True)
+    )
+    if not fits:
+        raise BioimpError(
+            "resume: the saved optimiser state does not fit this optimiser (a different "
+            "optimiser or number of starts); start the fit over"
+        )
+    return jax.tree_util.tree_unflatten(tree, [jnp.asarray(a) for a in leaves])
 
 
 def _launcher(problem: Problem, optimizer, clip, n_starts: int):

@@ -16,19 +16,21 @@
 The directory rules are the sweep's (`bioimp.sweep.store`): a directory is used only if it is new,
 empty, or a fit directory (it has fit.json) and ``overwrite`` is given; only the files above are
 replaced; one writer at a time (the same lock); every file is written atomically. While a fit
-runs, OUT/checkpoint.pkl holds the loop's state after every ``checkpoint_every`` iterations (the
+runs, OUT/checkpoint.npz holds the loop's state after every ``checkpoint_every`` iterations (the
 spec's key, default 1; with the spec's hash and a checksum; it holds the whole history, so fits of
-thousands of starts save every few iterations); rerunning an interrupted fit goes on from it, and gives what an unbroken run gives.
-The checkpoint is a pickle: resume only from directories you wrote.
+thousands of starts save every few iterations); rerunning an interrupted fit goes on from it, and
+gives what an unbroken run gives. The checkpoint is arrays and JSON (`bioimp.fit.checkpoint`),
+read without unpickling, so a file planted in a shared directory cannot run code; a
+``checkpoint.pkl`` (a pickle) is refused unread. A temporary file a killed write left
+(``.NAME.<random>.tmp`` of a file above) is the fit's own and is removed when it runs again.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import os
-import pickle
+import re
 import sys
 
 import numpy as np
@@ -38,7 +40,7 @@ import pyarrow.parquet as pq
 from bioimp import _fields as fields
 from bioimp import figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
-from bioimp.fit import optimize
+from bioimp.fit import checkpoint, optimize
 from bioimp.fit.spec import (
     FitSpec,
     clamped_starts,
@@ -48,9 +50,8 @@ from bioimp.fit.spec import (
 )
 from bioimp.sweep import store
 
-CHECKPOINT = (
-    "checkpoint.pkl"  # the loop's state after each iteration, until the fit ends
-)
+CHECKPOINT = "checkpoint.npz"  # the loop's state after each iteration, until the fit ends
+PICKLED = "checkpoint.pkl"  # a pickle: never unpickled (it could run code), so refused
 OWNED = (
     CHECKPOINT,
     "fit.json",
@@ -61,6 +62,8 @@ OWNED = (
     "after.png",
     "spec.toml",
 )
+# what `provenance.write_bytes` leaves of one of the files above if killed mid-write
+TEMP_FILE = re.compile(r"^\.(" + "|".join(map(re.escape, OWNED)) + r")\..+\.tmp$")
 
 
 def problem_of(spec: FitSpec) -> optimize.Problem:
@@ -89,9 +92,18 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
     if not os.path.isdir(out_dir):
         raise BioimpError(f"out: {out_dir} exists and is not a directory")
     entries = sorted(e for e in os.listdir(out_dir) if e != store.LOCK)
+    if PICKLED in entries:
+        raise BioimpError(
+            f"out: {os.path.join(out_dir, PICKLED)} is a pickle, which bioimp never loads: "
+            "unpickling a file can run any code in it. A fit checkpoints to "
+            f"{CHECKPOINT}; delete the pickle to start this fit over, or use another --out"
+        )
     if not entries:
         return
-    if "fit.json" not in entries and CHECKPOINT not in entries:
+    own = lambda e: e in OWNED or TEMP_FILE.match(e)
+    if not any(e in ("fit.json", CHECKPOINT) for e in entries) and not all(
+        map(own, entries)
+    ):
         raise BioimpError(
             f"out: {out_dir} is not empty and is not a bioimp fit directory (no fit.json); "
             "use another --out"
@@ -99,7 +111,7 @@ def _check_dir(out_dir: str, overwrite: bool) -> None:
     foreign = [
         e
         for e in entries
-        if e not in OWNED
+        if not own(e)
         or not os.path.isfile(os.path.join(out_dir, e))
         or os.path.islink(os.path.join(out_dir, e))
     ]
@@ -226,11 +238,12 @@ def _run_locked(
             )
 
     path = os.path.join(out_dir, CHECKPOINT)
-    if overwrite:  # `_check_dir` found only a fit's own files
-        for name in OWNED:
-            if os.path.exists(os.path.join(out_dir, name)):
-                os.unlink(os.path.join(out_dir, name))
-    resume = _read_checkpoint(path, spec, log)
+    # `_check_dir` found only a fit's own files: a killed write's temporary ones go now, and
+    # with overwrite the earlier fit's too
+    for name in os.listdir(out_dir):
+        if TEMP_FILE.match(name) or (overwrite and name in OWNED):
+            os.unlink(os.path.join(out_dir, name))
+    resume = _read_checkpoint(path, spec, log, shape=np.shape(init))
     done = [0 if resume is None else resume["iteration"]]
     if resume is not None:  # when the fit itself began, not this run of it
         started = resume.get("started", started)
@@ -351,51 +364,44 @@ def _run_locked(
     return meta
 
 
+def _identity(spec: FitSpec) -> dict:
+    return {"spec_hash": spec.hash(), "precision": fields.jax_precision()}
+
+
 def _write_checkpoint(path: str, spec: FitSpec, state: dict) -> None:
-    payload = pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
-    wrapped = {
-        "spec_hash": spec.hash(),
-        "precision": fields.jax_precision(),
-        "sha256": hashlib.sha256(payload).hexdigest(),
-        "payload": payload,
-    }
-    provenance.write_bytes(
-        path, pickle.dumps(wrapped, protocol=pickle.HIGHEST_PROTOCOL)
-    )
+    checkpoint.write(path, state, _identity(spec))
 
 
-def _read_checkpoint(path: str, spec: FitSpec, log) -> dict | None:
-    """The saved loop state of an interrupted run of this spec, verified, or None.
+def _read_checkpoint(path: str, spec: FitSpec, log, shape=None) -> dict | None:
+    """The saved loop state of an interrupted run of this spec, verified, or None; a damaged
+    one (torn, edited, or of the wrong ``shape``, (starts, parameters)) is said and removed.
 
     Raises:
-      BioimpError: the checkpoint belongs to another spec (the directory is left alone).
+      BioimpError: the checkpoint belongs to another spec or precision (the directory is left
+        alone).
     """
-    if not os.path.exists(path):
+    if not os.path.lexists(path):
         return None
     try:
-        with open(path, "rb") as fh:
-            wrapped = pickle.load(fh)
-        payload = wrapped["payload"]
-        ok = hashlib.sha256(payload).hexdigest() == wrapped["sha256"]
-    except (OSError, pickle.UnpicklingError, KeyError, TypeError, EOFError, ValueError):
-        wrapped, ok = {}, False
-    precision = fields.jax_precision()
-    if ok and wrapped.get("precision", "float32") != precision:
-        raise BioimpError(
-            f"out: {path} is an interrupted fit in {wrapped.get('precision', 'float32')}, and "
-            f"JAX runs in {precision} (JAX_ENABLE_X64); resume it as it was run, or use "
-            "another --out"
-        )
-    if ok and wrapped.get("spec_hash") != spec.hash():
-        raise BioimpError(
-            f"out: {path} is an interrupted fit of another spec (hash "
-            f"{wrapped.get('spec_hash')}, this one is {spec.hash()}); use another --out"
-        )
-    if not ok:
-        log(f"{path} is damaged (checksum); starting the fit from the beginning")
+        state, identity = checkpoint.read(path)
+        if shape is not None:
+            checkpoint.check_state(state, *shape)
+    except checkpoint.Damaged as why:
+        log(f"{path} is damaged ({why}); starting the fit from the beginning")
         os.unlink(path)
         return None
-    state = pickle.loads(payload)
+    precision = fields.jax_precision()
+    if identity.get("precision", "float32") != precision:
+        raise BioimpError(
+            f"out: {path} is an interrupted fit in {identity.get('precision', 'float32')}, "
+            f"and JAX runs in {precision} (JAX_ENABLE_X64); resume it as it was run, or use "
+            "another --out"
+        )
+    if identity.get("spec_hash") != spec.hash():
+        raise BioimpError(
+            f"out: {path} is an interrupted fit of another spec (hash "
+            f"{identity.get('spec_hash')}, this one is {spec.hash()}); use another --out"
+        )
     log(f"resuming {spec.name} after iteration {state['iteration']} ({path})")
     return state
 

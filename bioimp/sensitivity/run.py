@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import time
 
 import numpy as np
@@ -60,13 +61,25 @@ OWNED = (
 )
 
 
+# what `provenance.write_bytes` leaves of one of the files above if killed mid-write
+TEMP_FILE = re.compile(r"^\.(" + "|".join(map(re.escape, OWNED)) + r")\..+\.tmp$")
+
+
 def _check_dir(out_dir: str, overwrite: bool, local: bool) -> None:
     if not os.path.exists(out_dir):
         return
     if not os.path.isdir(out_dir):
         raise BioimpError(f"out: {out_dir} exists and is not a directory")
     entries = sorted(os.listdir(out_dir))
-    foreign = [e for e in entries if e not in (*OWNED, SAMPLES, store.LOCK)]
+    own_file = lambda e: e in OWNED or TEMP_FILE.match(e)
+    foreign = [
+        e
+        for e in entries
+        if not (own_file(e) or e in (SAMPLES, store.LOCK))
+        # a link would lead the study's writes out of the directory
+        or os.path.islink(os.path.join(out_dir, e))
+        or (own_file(e) and not os.path.isfile(os.path.join(out_dir, e)))
+    ]
     if foreign:
         raise BioimpError(
             f"out: {out_dir} holds {', '.join(foreign)}, which a sensitivity study does not "
@@ -81,6 +94,14 @@ def _check_dir(out_dir: str, overwrite: bool, local: bool) -> None:
             f"out: {out_dir} holds the samples of a sampled study, which a local study (it "
             "takes none) would delete; give --overwrite to replace them"
         )
+
+
+def _remove_temporary_files(out_dir: str) -> None:
+    """What a killed write left of the study's own files (`TEMP_FILE`); called under the lock,
+    after `_check_dir` accepted the directory."""
+    for name in os.listdir(out_dir):
+        if TEMP_FILE.match(name):
+            os.unlink(os.path.join(out_dir, name))
 
 
 def _remove_own_files(out_dir: str) -> None:
@@ -314,6 +335,7 @@ def run(
         with store.Lock(out_dir, "sensitivity study"):
             # again, under the lock: another study may have run here
             _check_dir(out_dir, overwrite, local)
+            _remove_temporary_files(out_dir)
             if local:
                 return _run_local(spec, out_dir, plots)
             return _run_sampled(

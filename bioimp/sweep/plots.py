@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib import ticker
 
 from bioimp import figures
+from bioimp.errors import BioimpError
 from bioimp.sweep import results
 
 plt = figures.plt
@@ -219,6 +220,11 @@ def plot_all(sweep_dir) -> list[str]:
     table = results.load(sweep_dir)
     meta = results.metadata(sweep_dir)
     out = os.path.join(os.fspath(sweep_dir), "plots")
+    if os.path.islink(out) or (os.path.exists(out) and not os.path.isdir(out)):
+        raise BioimpError(
+            f"out: {out} is a symbolic link or not a directory; the figures are written only "
+            "inside the sweep's own directory: remove it, then plot again"
+        )
     os.makedirs(out, exist_ok=True)
     paths = [
         pareto(table, meta, os.path.join(out, "pareto.png")),

@@ -31,6 +31,7 @@ import json
 import os
 import re
 import socket
+import stat
 
 import numpy as np
 import pyarrow as pa
@@ -254,7 +255,7 @@ class Lock:
 
     def __enter__(self) -> Lock:
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = _open_lock(self.path)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -291,6 +292,34 @@ class Lock:
                 pass
             os.close(self.fd)  # closing releases the flock
             self.fd = None
+
+
+def _open_lock(path: str) -> int:
+    """The lock file's descriptor: created with O_EXCL, or a stale one reopened, never through a
+    symbolic link (O_NOFOLLOW) nor a file with other names (a hard link to a file elsewhere),
+    so that writing the owner never lands outside the directory."""
+    flags = os.O_RDWR | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+    try:
+        return os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        pass
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:  # the owner finished between the two opens: try again
+        return _open_lock(path)
+    except OSError as err:
+        raise BioimpError(
+            f"out: {path} is not a lock file bioimp wrote ({err.strerror}: a symbolic link "
+            "or not a file); the directory is left as it is: remove it or use another --out"
+        ) from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        os.close(fd)
+        raise BioimpError(
+            f"out: {path} is not a lock file bioimp wrote (not a regular file with one name); "
+            "the directory is left as it is: remove it or use another --out"
+        )
+    return fd
 
 
 def _read_owner(fd: int) -> tuple[str, str]:
