@@ -22,6 +22,9 @@ MAX_SEED = 2**63 - 1
 MAX_STEPS = 10**8  # control steps of one run: 14 hours at 2000 Hz
 # A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
+# characters of a run's name: it names a directory (runs/<name>), and file systems refuse names
+# beyond 255 bytes; the rest leaves room for a temporary name built on it
+NAME_MAX = 200
 
 
 def load(path, what: str, from_dict):
@@ -184,13 +187,23 @@ def seed(raw: dict) -> int:
 
 
 def duration(raw: dict, task) -> float | None:
-    """The spec's ``duration`` (s), at least one control step, or None."""
+    """The spec's ``duration`` (s), at least one control step and at most the task's, or None.
+
+    A run covers the first ``duration`` seconds of the task: its reference, its force profile
+    and its payload's schedule are defined over the task's own duration and no further (a
+    longer run would simulate a made-up tail), so a longer one is refused, naming the task's.
+    """
     value = raw.get("duration")
     if value is None:
         return None
     value = number(value, "duration")
     if not value > 0:
         raise BioimpError(f"duration: must be positive (s), got {value}")
+    if round(value * task.control_rate) > task.n_steps:
+        raise BioimpError(
+            f"duration: {value:g} s is longer than the task ({task.duration:g} s); a task "
+            "file's own duration sets how long it runs"
+        )
     if round(value * task.control_rate) < 1:
         raise BioimpError(
             f"duration: {value:g} s is shorter than one control step "
@@ -250,6 +263,11 @@ def run_name(raw: dict, source: str, default: str) -> str:
         raise BioimpError(
             f"name: {name!r} must be one plain file name (letters, digits, _ . + -; no path "
             "separators, not starting with a dot): it names the output directory runs/<name>"
+        )
+    if len(name) > NAME_MAX:
+        raise BioimpError(
+            f"name: {len(name)} characters ({name[:20]}...); at most {NAME_MAX}: it names the "
+            "output directory runs/<name>"
         )
     return name
 

@@ -289,6 +289,28 @@ def as_numbers(value, where: str) -> np.ndarray:
         ) from None
 
 
+def check_values(gains: Gains) -> None:
+    """Raise naming the field if concrete ``gains`` break a rule of `find_invalid`: gains
+    built by hand or edited with `dataclasses.replace` (a NaN, k_min > k_max) get the check
+    `make` gives. Traced gains (under `jax.grad`, `jax.jit`) are left to the caller, who
+    built them from checked values."""
+    values = {}
+    for name in SCALAR_FIELDS + JOINT_FIELDS:
+        value = getattr(gains, name)
+        if isinstance(value, jax.core.Tracer):
+            return
+        values[name] = np.asarray(value)
+    problem = find_invalid(values)
+    if problem is not None:
+        name, index, rule = problem
+        config = tuple(int(i) for i in (index[:-1] if name in JOINT_FIELDS else index))
+        where = f" (configuration {config[0] if len(config) == 1 else config})"
+        raise BioimpError(
+            f"gains.{name}: must {rule}, got {values[name][index]:g}"
+            + (where if values[name].ndim > (name in JOINT_FIELDS) else "")
+        )
+
+
 def find_invalid(fields: dict):
     """The first rule broken by broadcast gain ``fields`` (name -> array, batch first), or None.
 

@@ -69,6 +69,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     bench.check_names("--backends", backends, bench.BENCH_BACKENDS)
     if args.batch < 1 or args.steps < 1:
         raise BioimpError("--batch and --steps: must be positive integers")
+    if args.markdown and not args.suite:
+        raise BioimpError("--markdown: writes the suite's table; give --suite with it")
     if not args.suite:
         result = bench.run(batch=args.batch, steps=args.steps, backends=backends)
         print(bench.table(result))
@@ -487,7 +489,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"suite: steps of the profiled programs (default {benchmarks.PROFILE_STEPS})",
     )
     bench.add_argument(
-        "--markdown", default=None, help="suite: also write a markdown table"
+        "--markdown",
+        type=_file_path,
+        default=None,
+        help="suite: also write a markdown table",
     )
     bench.set_defaults(func=_cmd_bench)
     listing = sub.add_parser(

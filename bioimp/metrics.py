@@ -16,8 +16,8 @@ Metrics (per configuration; time means are over control steps):
 - ``saturation``: the fraction of control steps at which some motor's torque was clipped at its
   limit (the controller then no longer acts as Eqs. 8-9 say; a run that saturates most of the time
   is bang-bang control, however small its effort looks). Sweeps use it in their failure rule.
-- ``diverged``: a non-finite state or |q_dot| above the bound at any step. A diverged configuration's
-  other metrics are NaN, so that it is reported, never averaged in.
+- ``diverged``: a non-finite state, torque, K or u, or |q_dot| above the bound at any step. A
+  diverged configuration's other metrics are NaN, so that it is reported, never averaged in.
 - ``out_of_range``: some joint left its range [lower, upper] at some step (a flag, not a failure:
   the simulator may run without joint-limit constraints).
 """
@@ -95,9 +95,10 @@ def accumulate(
     """Fold one control step into the sums. Inputs are (..., n_joints); q_range is (n_joints, 2);
     ``saturated`` is (...,), true where some motor's torque was clipped at its limit."""
     # NaN compares false and propagates through a sum, so one reduction per test suffices.
-    bad = ~(xp.max(xp.abs(q_dot), axis=-1) <= max_qvel) | ~xp.isfinite(
-        xp.sum(q, axis=-1)
-    )
+    # A NaN anywhere in the controller's output (the torque, the adapted K and u) counts too,
+    # whether or not it has reached the state yet: a NaN run is never "not diverged".
+    finite = xp.sum(q, axis=-1) + xp.sum(tau_c, axis=-1) + xp.sum(k + u, axis=-1)
+    bad = ~(xp.max(xp.abs(q_dot), axis=-1) <= max_qvel) | ~xp.isfinite(finite)
     outside = xp.any((q < q_range[:, 0]) | (q > q_range[:, 1]), axis=-1)
     return MetricsAcc(
         sq_error=acc.sq_error + xp.mean(e**2, axis=-1),

@@ -53,21 +53,29 @@ MODEL_FIELDS = (
     "payload_mass",
     "com_offset",
 )
+# The upper ends are far beyond an arm of this class (Baxter's links weigh at most 5.7 kg, its
+# joints' damping is 0.7 N m s/rad, armature 0.03 kg m^2, payload 2.3 kg) and still inside what
+# float32 resolves next to the nominal compensation: beyond them a run measures rounding and
+# torque saturation, not the controller, so such a value is refused rather than scored.
 MODEL_BOUNDS = {
-    "mass_scale": adaptation.Bound(0.0, lo_open=True),
-    "damping": adaptation.Bound(0.0),
-    "armature": adaptation.Bound(0.0),
-    "friction": adaptation.Bound(0.0),
-    "payload_mass": adaptation.Bound(0.0),
-    "com_offset": adaptation.Bound(),
+    "mass_scale": adaptation.Bound(0.0, 100.0, lo_open=True),
+    "damping": adaptation.Bound(0.0, 1000.0),  # N m s/rad
+    "armature": adaptation.Bound(0.0, 10.0),  # kg m^2
+    "friction": adaptation.Bound(0.0, 1000.0),  # N m
+    "payload_mass": adaptation.Bound(0.0, 100.0),  # kg
+    "com_offset": adaptation.Bound(-1.0, 1.0),  # m, in the end effector body's frame
 }
+MODEL_BOUND_REASON = (
+    "(plant parameters are bounded far beyond an arm of this class, where float32 still "
+    "resolves the run; a larger one would measure rounding, not the controller)"
+)
 MODEL_PER_JOINT = ("damping", "armature", "friction")
 COM_AXES = ("x", "y", "z")  # model.com_offset.<axis>: in the end effector body's frame
 CONDITION_BOUNDS = {
     "goal_offset": adaptation.Bound(),
     "tau": adaptation.Bound(0.0, lo_open=True),
     "force_scale": adaptation.Bound(),
-    "payload_mass": adaptation.Bound(0.0),
+    "payload_mass": adaptation.Bound(0.0, 100.0),  # kg, as the plant's payload
 }
 FACTOR_BOUND = adaptation.Bound(0.0)  # a `.scale` factor
 # Gains whose valid values are all positive, and so vary naturally on a log scale.
@@ -113,10 +121,12 @@ class Param:
 
     def check(self, values, where: str) -> None:
         """Raise naming ``where`` if a value is outside `bound`."""
+        why = f" {MODEL_BOUND_REASON}" if self.kind == "model" else ""
         for v in np.ravel(np.asarray(values, float)):
             if not self.bound.holds(v):
                 raise BioimpError(
-                    f"{where}: {v:g} is not allowed; the values must {self.bound.describe()}"
+                    f"{where}: {v:g} is not allowed; the values must "
+                    f"{self.bound.describe()}{why}"
                 )
 
 

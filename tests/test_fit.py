@@ -116,6 +116,32 @@ def test_loss_is_the_sweep_score_by_default():
             "optimizer.learning_rate: must be > 0",
         ),
         (("effort = 0.005", "effort = inf"), "loss.effort: must be a finite number"),
+        # optax builds these and runs them; each means another algorithm than asked for
+        (
+            ("learning_rate = 0.2", "learning_rate = 0.2\neps = -1.0"),
+            r"optimizer.eps: adam's eps must be in \[0, inf\), got -1.0",
+        ),
+        (
+            ("learning_rate = 0.2", "learning_rate = 0.2\nb1 = 5.0"),
+            r"optimizer.b1: adam's b1 must be in \[0, 1\), got 5.0",
+        ),
+        (
+            ("learning_rate = 0.2", "learning_rate = 0.2\nb2 = nan"),
+            "optimizer.b2: must be finite",
+        ),
+        (  # negative only from step 2 on: inside the run's 3 iterations
+            (
+                "learning_rate = 0.2",
+                "schedule = { name = 'linear_schedule', init_value = 0.2, "
+                "end_value = -0.2, transition_steps = 3 }",
+            ),
+            r"optimizer.schedule: its learning rate is -0.0666667 at step 2; it must be >= 0 "
+            "at every step of the run",
+        ),
+        (
+            ("duration = 0.1", "duration = 100.0"),
+            r"duration: 100 s is longer than the task",
+        ),
     ],
 )
 def test_bad_fit_specs_are_refused_by_name(tmp_path, change, message):
@@ -209,6 +235,20 @@ def test_a_fit_starts_from_a_finished_sweep_of_its_task_or_says_why_not(tmp_path
         text = TINY.replace("duration = 0.1", f'duration = 0.1\ninit = "{out}"')
         with pytest.raises(BioimpError, match=message):
             fit_spec.load(_write(tmp_path, text))
+
+
+def test_a_schedule_is_checked_over_the_run_it_serves():
+    """A rate that turns negative only after the run's last step is the run's business; one
+    that turns negative before it is refused, however late."""
+    late = {
+        "name": "linear_schedule",
+        "init_value": 0.1,
+        "end_value": -0.1,
+        "transition_steps": 4000,
+    }
+    make_optimizer("adam", {}, schedule=late, iterations=2000)  # >= 0 up to step 1999
+    with pytest.raises(BioimpError, match="at step 2001"):
+        make_optimizer("adam", {}, schedule=late, iterations=3000)
 
 
 def test_make_optimizer_takes_any_optax_optimizer_and_a_schedule():
@@ -681,8 +721,17 @@ def test_the_robust_aggregates():
             "robust.model.friction: sets friction of joint W2",
         ),
         (
-            'cvar_alpha = 0\n"model.armature" = { range = [0.01, 0.05] }',
+            'aggregate = "cvar"\ncvar_alpha = 0\n"model.armature" = { range = [0.01, 0.05] }',
             r"robust.cvar_alpha: must be in \(0, 1\]",
+        ),
+        (  # the mean ignores it: a value given there would be silently dropped
+            'cvar_alpha = 0.5\n"model.armature" = { range = [0.01, 0.05] }',
+            r"robust.cvar_alpha: applies to aggregate = .cvar. only, and aggregate is 'mean'",
+        ),
+        (  # absurd but finite: refused with the bound and its reason
+            '"model.mass_scale" = { range = [1.0, 1e30] }',
+            r"robust.model.mass_scale.range: 1e\+30 is not allowed; the values must lie in "
+            r"\(0, 100\] \(plant parameters are bounded",
         ),
     ],
 )

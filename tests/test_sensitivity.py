@@ -325,6 +325,11 @@ def test_a_refused_metric_is_reported_and_the_figures_still_drawn(tmp_path):
             ("trajectories = 4", "trajectories = 4\nbootstrap = 1"),
             "morris.bootstrap: must be >= 2, got 1",
         ),
+        (  # every resample is drawn at once: bounded by the memory it takes
+            ("trajectories = 4", "trajectories = 4\nbootstrap = 1000000000"),
+            r"morris.bootstrap: 1,000,000,000 resamples of 4 samples hold 59.6 GiB at once "
+            r"per parameter; at most 16,777,216 here \(1 GiB\)",
+        ),
     ],
 )
 def test_bad_studies_are_refused_by_name(tmp_path, change, message):

@@ -378,6 +378,19 @@ BAD_SPECS = [
         "[score]\nmax_saturation = 2\n[axes]\npi = { values = [1.0] }",
         "score.max_saturation",
     ),
+    (  # a fit refuses the same: the task's reference and force end with the task
+        "duration = 100.0\n[axes]\npi = { values = [1.0] }",
+        r"duration: 100 s is longer than the task \(\d",
+    ),
+    (
+        "name = '" + "n" * 300 + "'\n[axes]\npi = { values = [1.0] }",
+        r"name: 300 characters \(nnnn.*at most 200",
+    ),
+    (
+        "[axes]\n'model.mass_scale' = { values = [1e30] }",
+        r"axes.model.mass_scale.values: 1e\+30 is not allowed; the values must lie in "
+        r"\(0, 100\] \(plant parameters are bounded",
+    ),
 ]
 
 
@@ -413,6 +426,11 @@ def test_a_bench_json_path_in_no_directory_is_refused_before_the_benchmark(
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and "is not an existing directory" in err
     assert "--json" in err and not target.parent.exists()
+    # the suite's markdown table, written after the whole suite: refused before it too
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", "--suite", "--markdown", str(target)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "--markdown" in err and "not an existing" in err
 
 
 def test_non_utf8_spec_and_a_directory_as_spec(tmp_path, capsys):

@@ -113,7 +113,10 @@ def test_the_checkpoint_round_trips_a_state_exactly(tmp_path):
         "frozen": {1: 0},
         "zero_iters": {"pi": 1},
         "history": [
-            {"loss": np.array([1.0, 2.0, 3.0]), "frozen": np.array([False, True, False])}
+            {
+                "loss": np.array([1.0, 2.0, 3.0]),
+                "frozen": np.array([False, True, False]),
+            }
         ]
         * 2,
         "overall": float("inf"),
@@ -221,3 +224,24 @@ def test_a_studys_own_temporary_file_is_accepted_and_removed(tmp_path):
     (out / "indices.csv").symlink_to(tmp_path / "victim.csv")
     with pytest.raises(BioimpError, match="indices.csv"):
         study_run._check_dir(str(out), overwrite=False, local=False)
+
+
+def test_the_c_engine_writes_no_log_file_into_the_current_directory(
+    tmp_path, monkeypatch
+):
+    """MuJoCo appends its warnings to MUJOCO_LOG.TXT in the working directory by default; while
+    bioimp's C backend runs they go to the console only, and the user's setting comes back."""
+    import mujoco
+
+    from bioimp.sim import mujoco_backend
+
+    monkeypatch.chdir(tmp_path)
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint/><geom size=".1"/></body></worldbody></mujoco>'
+    )
+    data = mujoco.MjData(model)
+    with mujoco_backend._no_log_file():
+        data.qvel[:] = np.nan  # the warning of an unstable simulation
+        mujoco.mj_step(model, data)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.MjLogConfig.get().logto_file  # the default again

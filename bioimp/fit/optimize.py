@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import re
 import time
 
@@ -165,13 +166,78 @@ class FitResult:
         return [{k: v[i].item() for k, v in cols.items()} for i in range(n)]
 
 
-def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
+# The meaning of optax's common arguments, as (lowest, highest, whether each end is allowed):
+# outside it an optimiser still runs but does something else (a negative adam eps flips the
+# step's sign where the second moment is small, b1 >= 1 never forgets a gradient).
+_ARGUMENT_RANGES = {
+    "learning_rate": (0.0, math.inf, False, False),
+    "b1": (0.0, 1.0, True, False),
+    "b2": (0.0, 1.0, True, False),
+    "b3": (0.0, 1.0, True, False),
+    "decay": (0.0, 1.0, True, False),
+    "momentum": (0.0, 1.0, True, False),
+    "eps": (0.0, math.inf, True, False),
+    "eps_root": (0.0, math.inf, True, False),
+    "weight_decay": (0.0, math.inf, True, False),
+    "initial_accumulator_value": (0.0, math.inf, True, False),
+}
+
+
+def _check_argument(name: str, key: str, value, where: str = "optimizer") -> None:
+    """A number of the optimiser's is finite and, for `_ARGUMENT_RANGES`, in its range."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return  # strings, flags, callables: optax's own checks
+    if not math.isfinite(value):
+        raise BioimpError(f"{where}.{key}: must be finite, got {value!r}")
+    if key not in _ARGUMENT_RANGES:
+        return
+    lo, hi, lo_ok, hi_ok = _ARGUMENT_RANGES[key]
+    inside = (value > lo or (lo_ok and value == lo)) and (
+        value < hi or (hi_ok and value == hi)
+    )
+    if not inside:
+        low = f"{'[' if lo_ok else '('}{lo:g}"
+        high = f"{hi:g}{']' if hi_ok else ')'}" if math.isfinite(hi) else "inf)"
+        raise BioimpError(
+            f"{where}.{key}: {name}'s {key} must be in {low}, {high}, got {value!r}"
+        )
+
+
+def _schedule_steps(schedule, iterations: int | None):
+    """The schedule's learning rate at every step of a run of ``iterations`` (or at a few
+    steps up to 10,000 where the run's length is unknown), as (steps, rates)."""
+    steps = (
+        np.arange(iterations)
+        if iterations is not None
+        else np.array([0, 1, 10, 100, 1000, 10000])
+    )
+    try:
+        rates = np.asarray(schedule(jnp.asarray(steps)), float)
+        if rates.shape != steps.shape:
+            raise ValueError("not one rate per step")
+    except (TypeError, ValueError):  # a schedule that takes one step at a time
+        rates = np.array([float(schedule(int(step))) for step in steps])
+    return steps, rates
+
+
+def make_optimizer(
+    name: str = "adam",
+    args: dict | None = None,
+    schedule=None,
+    iterations: int | None = None,
+):
     """An optax transformation by name, e.g. ``("adam", {"learning_rate": 0.1})``; ``schedule``
     (``{"name": "cosine_decay_schedule", "init_value": 0.1, "decay_steps": 100}``) replaces the
     learning rate by an optax schedule.
 
+    Numbers are checked against their meaning where optax has a common one (`_ARGUMENT_RANGES`:
+    a learning rate > 0, moment decays in [0, 1), eps and weight decay >= 0), and the schedule's
+    rate against >= 0 at every one of the run's ``iterations`` steps (None: at steps 0 to
+    10,000 by decades).
+
     Raises:
-      BioimpError: an unknown optimiser or schedule, or arguments it does not take.
+      BioimpError: an unknown optimiser or schedule, arguments it does not take, or a value
+        outside its meaning.
     """
     args = dict(args or {})
     if schedule is not None:
@@ -193,16 +259,19 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
                 f"optimizer.schedule.name: {kind!r} is not an optax schedule (e.g. "
                 "cosine_decay_schedule, linear_schedule, warmup_cosine_decay_schedule)"
             )
+        for key, value in schedule.items():
+            _check_argument(str(kind), key, value, "optimizer.schedule")
         try:
             rate = fn(**schedule)
-            rates = [(step, float(rate(step))) for step in (0, 1, 10, 100, 1000, 10000)]
+            steps, rates = _schedule_steps(rate, iterations)
         except (TypeError, ValueError) as err:
             raise BioimpError(f"optimizer.schedule: {err}") from None
-        bad = [(step, r) for step, r in rates if not r >= 0]
-        if bad:
+        bad = np.flatnonzero(~(rates >= 0))
+        if bad.size:
             raise BioimpError(
-                f"optimizer.schedule: its learning rate is {bad[0][1]:g} at step "
-                f"{bad[0][0]}; it must be >= 0 (a negative one ascends)"
+                f"optimizer.schedule: its learning rate is {rates[bad[0]]:g} at step "
+                f"{steps[bad[0]]}; it must be >= 0 at every step of the run (a negative one "
+                "ascends)"
             )
         args["learning_rate"] = rate
     fn = getattr(optax, str(name), None)
@@ -217,6 +286,8 @@ def make_optimizer(name: str = "adam", args: dict | None = None, schedule=None):
         raise BioimpError(f"optimizer: {name}: {err}") from None
     if not isinstance(opt, optax.GradientTransformation):
         raise BioimpError(f"optimizer.name: optax.{name} is not an optimiser")
+    for key, value in args.items():  # the ones it takes, against their meaning
+        _check_argument(str(name), key, value)
     z = jnp.zeros(1)
     try:  # the loop gives each update the gradient and the parameters, nothing else
         opt.update(z, opt.init(z), z)
@@ -514,7 +585,8 @@ def fit(
                     "z": np.asarray(z_next),
                     # the leaves alone: `resume` puts them back on optimizer.init's tree
                     "opt_state": [
-                        np.asarray(leaf) for leaf in jax.tree_util.tree_leaves(state_next)
+                        np.asarray(leaf)
+                        for leaf in jax.tree_util.tree_leaves(state_next)
                     ],
                     "best_loss": best_loss.copy(),
                     "best_values": best_values.copy(),

@@ -103,6 +103,11 @@ def from_table(table: dict, model, seed: int) -> Robust:
         raise BioimpError(
             f"robust.aggregate: {how!r} is not one of {', '.join(AGGREGATES)}"
         )
+    if "cvar_alpha" in table and how != "cvar":
+        raise BioimpError(
+            f'robust.cvar_alpha: applies to aggregate = "cvar" only, and aggregate is '
+            f'{how!r}; drop cvar_alpha or set aggregate = "cvar"'
+        )
     alpha = fields.number(table.get("cvar_alpha", 0.25), "robust.cvar_alpha")
     if not 0 < alpha <= 1:
         raise BioimpError(f"robust.cvar_alpha: must be in (0, 1], got {alpha:g}")

@@ -50,7 +50,9 @@ from bioimp.fit.spec import (
 )
 from bioimp.sweep import store
 
-CHECKPOINT = "checkpoint.npz"  # the loop's state after each iteration, until the fit ends
+CHECKPOINT = (
+    "checkpoint.npz"  # the loop's state after each iteration, until the fit ends
+)
 PICKLED = "checkpoint.pkl"  # a pickle: never unpickled (it could run code), so refused
 OWNED = (
     CHECKPOINT,
@@ -194,8 +196,7 @@ def run(
                 "at the bound, where the fit barely moves them; widen the bounds to let them in"
             )
     optimizer = optimizer_of(spec)
-    created = not os.path.exists(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
+    created = store.make_dir(out_dir)
     try:
         with store.Lock(out_dir, "fit"):
             _check_dir(out_dir, overwrite)
@@ -214,8 +215,7 @@ def run(
         BioimpError,
         KeyboardInterrupt,
     ):  # refused, or stopped before anything was kept
-        if created and not os.listdir(out_dir):
-            os.rmdir(out_dir)
+        store.remove_made(created)
         raise
 
 

@@ -155,10 +155,6 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
     duration = fields.duration(raw, task)
-    if duration is not None and duration > task.duration:
-        raise BioimpError(
-            f"duration: {duration:g} s is longer than the task ({task.duration:g} s)"
-        )
     seed = fields.seed(raw)
     starts = fields.number(raw.get("starts", 4), "starts", integer=True)
     if not 1 <= starts <= MAX_STARTS:
@@ -229,7 +225,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         )
         if optimizer["patience"] < 1:
             raise BioimpError("optimizer.patience: must be >= 1")
-    optimize.make_optimizer(**_optimizer_args(optimizer))  # refuse a bad one now
+    optimize.make_optimizer(**_optimizer_args(optimizer, iterations))  # refuse it now
     return FitSpec(
         name=fields.run_name(raw, source, "fit"),
         task=task_name,
@@ -258,16 +254,18 @@ def optimizer_of(spec: FitSpec):
     schedule; ``clip`` and ``patience`` are the loop's, `bioimp.fit.fit`)."""
     from bioimp.fit import optimize
 
-    return optimize.make_optimizer(**_optimizer_args(spec.optimizer))
+    return optimize.make_optimizer(**_optimizer_args(spec.optimizer, spec.iterations))
 
 
-def _optimizer_args(optimizer: dict) -> dict:
-    """``make_optimizer``'s keyword arguments from the [optimizer] table."""
+def _optimizer_args(optimizer: dict, iterations: int | None) -> dict:
+    """``make_optimizer``'s keyword arguments from the [optimizer] table (the schedule checked
+    over the run's ``iterations``)."""
     own = {k: v for k, v in optimizer.items() if k not in OPTIMIZER_KEYS}
     return {
         "name": optimizer["name"],
         "args": own,
         "schedule": optimizer.get("schedule"),
+        "iterations": iterations,
     }
 
 

@@ -329,8 +329,7 @@ def run(
                 f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
                 'them (use "mjx" or leave it out)'
             )
-    created = not os.path.exists(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
+    created = store.make_dir(out_dir)
     try:
         with store.Lock(out_dir, "sensitivity study"):
             # again, under the lock: another study may have run here
@@ -342,8 +341,7 @@ def run(
                 spec, out_dir, backend, overwrite, progress, plots, evaluator, log
             )
     except BioimpError:
-        if created and not os.listdir(out_dir):
-            os.rmdir(out_dir)  # refused: leave no trace
+        store.remove_made(created)  # refused: leave no trace
         raise
 
 

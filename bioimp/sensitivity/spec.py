@@ -174,6 +174,8 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
             f"{sweep_spec.MAX_CONFIGS:,} one study may hold (its samples are kept in memory "
             f"and on disk); lower {method}.{size}"
         )
+    if method != "local":
+        _check_bootstrap(method, settings)
     sweep_raw = {k: v for k, v in raw.items() if k not in OWN_KEYS}
     sweep = sweep_spec.from_dict(
         {**sweep_raw, "design": "random", "samples": n}, base_dir, source
@@ -287,6 +289,10 @@ def oat_points(sweep) -> np.ndarray:
     return np.asarray(rows)
 
 
+BOOTSTRAP_BYTES_PER_VALUE = 16
+BOOTSTRAP_MAX_BYTES = 2**30  # a laptop's share: the intervals settle long before this
+
+
 def _settings(method: str, given: dict) -> dict:
     out = dict(DEFAULTS[method])
     extra = sorted(set(given) - set(out))
@@ -316,3 +322,20 @@ def _settings(method: str, given: dict) -> dict:
     if out["bootstrap"] < 2:  # an interval needs the spread of at least two resamples
         raise BioimpError(f"{method}.bootstrap: must be >= 2, got {out['bootstrap']}")
     return out
+
+
+def _check_bootstrap(method: str, settings: dict) -> None:
+    """The estimators draw every resample at once: bootstrap x (the samples resampled) indices
+    and values, `BOOTSTRAP_BYTES_PER_VALUE` each per parameter, bounded by
+    `BOOTSTRAP_MAX_BYTES`."""
+    resampled = (
+        settings["trajectories"] if method == "morris" else settings["base_samples"]
+    )
+    need = BOOTSTRAP_BYTES_PER_VALUE * settings["bootstrap"] * resampled
+    if need > BOOTSTRAP_MAX_BYTES:
+        most = BOOTSTRAP_MAX_BYTES // (BOOTSTRAP_BYTES_PER_VALUE * resampled)
+        raise BioimpError(
+            f"{method}.bootstrap: {settings['bootstrap']:,} resamples of {resampled:,} "
+            f"samples hold {need / 2**30:,.1f} GiB at once per parameter; at most {most:,} "
+            f"here ({BOOTSTRAP_MAX_BYTES / 2**30:g} GiB)"
+        )

@@ -25,6 +25,7 @@ and the controller agree on where the arm is, and differ in what moving it takes
 from __future__ import annotations
 
 import dataclasses
+import operator
 
 import jax
 import numpy as np
@@ -62,6 +63,20 @@ class PlantParams:
     @property
     def batch_shape(self) -> tuple:
         return tuple(np.shape(self.body_mass)[:-1])
+
+
+def _batch_shape(value) -> tuple:
+    """``value`` as a batch shape: a tuple of sizes >= 1, an int standing for ``(value,)``."""
+    shape = (value,) if np.ndim(value) == 0 and not isinstance(value, tuple) else value
+    try:
+        shape = tuple(operator.index(n) for n in shape)
+    except TypeError:
+        shape = None
+    if shape is None or any(n < 1 for n in shape):
+        raise BioimpError(
+            f"batch_shape: must be a tuple of sizes >= 1 (or one int), got {value!r}"
+        )
+    return shape
 
 
 def nominal(model, batch_shape=(), xp=np, dtype=None) -> PlantParams:
@@ -122,7 +137,7 @@ def plant_params(
     Raises:
       BioimpError: a negative or non-finite perturbation, or one of the wrong shape.
     """
-    batch_shape = tuple(batch_shape)
+    batch_shape = _batch_shape(batch_shape)
     base = nominal(model, batch_shape, xp, dtype)
     dtype = base.body_mass.dtype
     fields = dict(vars(base))

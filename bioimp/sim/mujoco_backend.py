@@ -16,6 +16,7 @@ closed loop in float64:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 
@@ -105,12 +106,33 @@ def rollout(
     limits = robots.torque_limits(model)
     args = (model, opts, g, x_r, x_r_dot, force, force_weights, nthread, plant)
     context = dict(q_range=q_range, limits=limits, site=site)
-    if engine == "compiled":
-        loop = _compiled_loop()
-        if loop is not None:
-            acc, traces = loop.rollout(*args, **context)
-            return metrics.finalize(acc, np), traces
-    return _numpy_loop(*args, **context)
+    with _no_log_file():
+        if engine == "compiled":
+            loop = _compiled_loop()
+            if loop is not None:
+                acc, traces = loop.rollout(*args, **context)
+                return metrics.finalize(acc, np), traces
+        return _numpy_loop(*args, **context)
+
+
+@contextlib.contextmanager
+def _no_log_file():
+    """MuJoCo's warnings (an unstable simulation's "Nan, Inf or huge value in QACC") go to the
+    console only while the C engine runs here: by default MuJoCo also appends them to
+    MUJOCO_LOG.TXT in the current directory, outside any output directory. A run that
+    diverges says so in its ``diverged`` metric. The user's own setting comes back after."""
+    config = getattr(mujoco, "MjLogConfig", None)
+    if config is None:  # a MuJoCo without the logging configuration: its default
+        yield
+        return
+    before = config.get()
+    quiet = config.get()
+    quiet.logto_file = False
+    quiet.set()
+    try:
+        yield
+    finally:
+        before.set()
 
 
 def _numpy_loop(

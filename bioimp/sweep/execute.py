@@ -88,8 +88,7 @@ def run(
         store.inspect(
             out_dir, plan.spec_hash, identity, overwrite, copy
         )  # refuses early
-        created = not os.path.exists(out_dir)
-        os.makedirs(out_dir, exist_ok=True)
+        created = store.make_dir(out_dir)
         try:
             with store.Lock(out_dir):
                 return _run_locked(
@@ -107,8 +106,7 @@ def run(
                     on_accepted,
                 )
         except BioimpError:
-            if created and not os.listdir(out_dir):
-                os.rmdir(out_dir)  # refused under the lock: leave no trace
+            store.remove_made(created)  # refused under the lock: leave no trace
             raise
     finally:
         if cluster is not None:

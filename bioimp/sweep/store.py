@@ -45,6 +45,17 @@ PLOTS = "plots"
 MANIFEST = "sweep.json"
 SPEC_COPY = "spec.toml"
 LOCK = ".lock"
+# what every reader of sweep.json takes from it: a manifest without one of these is damaged
+MANIFEST_KEYS = {
+    "spec_hash": str,
+    "spec": dict,
+    "backend": str,
+    "n_configs": int,
+    "n_steps": int,
+    "configs_done": int,
+    "events": list,
+    "status": str,
+}
 HASH_KEY = b"bioimp.spec_hash"
 START_KEY = b"bioimp.chunk_start"
 DIGEST_KEY = b"bioimp.rows_sha256"
@@ -101,8 +112,13 @@ def read_manifest(out_dir: str, writing: bool = False) -> dict | None:
     try:
         with open(path, encoding="utf-8") as fh:
             manifest = json.load(fh)
-        if not isinstance(manifest, dict) or "spec_hash" not in manifest:
-            raise ValueError("no spec_hash")
+        if not isinstance(manifest, dict):
+            raise ValueError("not a JSON object")
+        for key, kind in MANIFEST_KEYS.items():
+            if not isinstance(manifest.get(key), kind):
+                raise ValueError(f"no {key!r} of type {kind.__name__}")
+        if not isinstance(manifest["spec"].get("name"), str):
+            raise ValueError("no spec name")
     except (OSError, ValueError) as err:
         advice = (
             "; the directory is left as it is: use another --out" if writing else ""
@@ -237,6 +253,42 @@ def clear(out_dir: str) -> list[str]:
             if not os.listdir(path):
                 os.rmdir(path)
     return gone
+
+
+# --- making it ---------------------------------------------------------------------------
+
+
+def make_dir(out_dir: str) -> list[str]:
+    """Create ``out_dir`` and its missing parents; returns the folders made, outermost first
+    (empty where it existed), for `remove_made`. A folder the file system refuses (a name too
+    long, no permission, a read-only disk) is a named error, and what was made for it goes.
+
+    Raises:
+      BioimpError: the directory cannot be made.
+    """
+    made, path = [], os.path.abspath(out_dir)
+    while not os.path.lexists(path):
+        made.append(path)
+        path = os.path.dirname(path)
+    made.reverse()
+    try:
+        for path in made:
+            os.mkdir(path)
+    except OSError as err:
+        remove_made(made)
+        raise BioimpError(
+            f"out: cannot create {out_dir} ({err.strerror}: {err.filename})"
+        ) from None
+    return made
+
+
+def remove_made(made: list[str]) -> None:
+    """Remove the folders `make_dir` made that are still empty, innermost first."""
+    for path in reversed(made):
+        try:
+            os.rmdir(path)
+        except OSError:  # not empty (something was written) or gone: leave it
+            return
 
 
 # --- one writer ------------------------------------------------------------------------------

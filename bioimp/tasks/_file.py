@@ -58,6 +58,7 @@ SECTION_KEYS = {
 }
 REQUIRED_GAINS = ("pi", "delta", "alpha", "beta", "a", "b", "k_min", "k_max")
 GAIN_KEYS = {f.name for f in adaptation.Gains.__dataclass_fields__.values()} | {"base"}
+SECTION_KEYS["gains"] = GAIN_KEYS
 
 
 def _unknown(where: str, keys, allowed) -> None:
@@ -191,8 +192,7 @@ def load(path) -> Task:
             ramp=_number(p, "ramp", "payload", 0.1),
         )
 
-    gains = dict(spec.get("gains", {}))
-    _unknown("gains", gains, GAIN_KEYS)
+    gains = dict(spec.get("gains", {}))  # a table of known keys (checked above)
     base_set = gains.pop("base", None)
     if base_set is not None:
         if base_set not in adaptation.PAPER_GAINS:

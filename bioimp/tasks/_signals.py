@@ -29,10 +29,16 @@ def read_table(path, what: str, columns: tuple[int, ...], names=None):
     if path.endswith(".npy"):
         try:
             values = np.load(path, allow_pickle=False)
-        except ValueError as err:
+        except (ValueError, OSError, EOFError) as err:
             raise BioimpError(
                 f"{what}: {path!r} is not a numeric .npy file ({err})"
             ) from None
+        if not isinstance(values, np.ndarray) or values.dtype.kind not in "biuf":
+            kind = getattr(values, "dtype", type(values).__name__)
+            raise BioimpError(
+                f"{what}: {path!r} holds {kind} values; expected a numeric (samples, "
+                "columns) array"
+            )
     elif path.endswith(".csv"):
         values, header = _read_csv(path, what)
     else:
