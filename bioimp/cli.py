@@ -630,7 +630,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run a command; exit status 0, 2 for bad input, 130 when interrupted."""
+    """Run a command; exit status 0, 2 for bad input, 1 when the file system refuses a read or
+    write (a full disk, permissions), 130 when interrupted."""
     args = build_parser().parse_args(argv)
     errors.clear_stop()
     try:  # SIGTERM (a scheduler, kill) ends a run as Ctrl-C does
@@ -649,6 +650,10 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 128 + signal.SIGPIPE
+    except OSError as err:  # the machine's refusal, not a bug: say which file and why
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"error: {where}{err.strerror or err}", file=sys.stderr)
+        return 1
     finally:
         for s, handler in (previous or {}).items():
             signal.signal(s, handler)

@@ -184,3 +184,23 @@ def test_a_nan_anywhere_in_the_command_is_diverged_even_with_a_finite_state():
         out = metrics.accumulate(acc, **{**finite, name: bad})
         assert out.diverged.tolist() == [False, True], name
     assert not metrics.accumulate(acc, **finite).diverged.any()
+
+
+def test_a_file_system_refusal_is_one_line_not_a_traceback(
+    tmp_path, monkeypatch, capsys
+):
+    """A read or write the machine refuses (here: the sweep's spec copy, as a full disk would)
+    ends the command with exit status 1 and the file and reason on one line."""
+    from bioimp import provenance
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SWEEP)
+
+    def full(path, data):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(provenance, "write_bytes", full)
+    assert _sweep(spec, "--out", tmp_path / "out") == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and err.endswith("No space left on device")
+    assert len(err.splitlines()) == 1
