@@ -138,6 +138,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     _check_out_dir(args.out)
     reproduce.check_out_dir(args.out, args.overwrite)
+    video_options = _video_options(args) if args.video else None  # before the run
     mismatch = (
         None if args.mismatch is None else reproduce.parse_mismatch(args.mismatch)
     )
@@ -153,7 +154,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             + ", ".join(f"{k} = {v:g}" for k, v in mismatch.items())
         )
     rep = reproduce.run(task, backend=args.backend, mismatch=mismatch)
-    paths = reproduce.write(rep, args.out, args.overwrite)
+    extra = None
+    if video_options is not None:
+        from bioimp import video
+
+        def extra(folder):
+            video.write(video.from_reproduction(rep), folder, video_options)
+            return video.VIDEO_FILE, video.STRIP_FILE
+
+    paths = reproduce.write(rep, args.out, args.overwrite, extra=extra)
     m = {k: np.asarray(v) for k, v in rep.result.metrics.items()}
     if rep.dmp_fit_rmse is not None:
         print(f"DMP fit to the demonstration: RMSE {rep.dmp_fit_rmse:.2e} rad")
@@ -251,7 +260,45 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _video_options(args: argparse.Namespace):
+    """`bioimp.video.VideoOptions` of --fps, --speed, --size, checked with the encoder and an
+    OpenGL context before anything runs."""
+    from bioimp import video
+
+    width, height = video.parse_size(args.size)
+    options = video.VideoOptions(
+        fps=args.fps, speed=args.speed, width=width, height=height
+    )
+    video.check_available(options)
+    return options
+
+
+def _cmd_plot_video(args: argparse.Namespace) -> int:
+    """A sweep's configuration (OUT/plots/video-ID.mp4) or a fit's before/after gains
+    (OUT/before.mp4), simulated again on the C backend, as a video and a frame strip."""
+    from bioimp import video
+
+    options = _video_options(args)
+    if os.path.isfile(os.path.join(args.out, "fit.json")):
+        clip = video.fit_clip(args.out, args.video)
+        names = (f"{args.video}.mp4", f"{args.video}-frames.png")
+    else:
+        clip, info = video.sweep_clip(args.out, args.video)
+        cid, stored, now = info["config_id"], info["stored"], info["simulated"]
+        print(
+            f"configuration {cid}: rmse {now['rmse']:.4g} rad, effort {now['effort']:.4g} "
+            f"(N m)^2 on the C backend (the sweep's {info['stored_backend']}: rmse "
+            f"{stored['rmse']:.4g}, effort {stored['effort']:.4g}, score {stored['score']:.4g})"
+        )
+        names = (f"plots/video-{cid}.mp4", f"plots/frames-{cid}.png")
+    for path in video.write(clip, args.out, options, *names):
+        print(f"wrote {path}")
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
+    if args.video is not None:
+        return _cmd_plot_video(args)
     from bioimp import sweep
 
     study = os.path.join(args.out, "sensitivity.json")
@@ -359,6 +406,36 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         if os.path.exists(os.path.join(out, name)):
             print(f"wrote {os.path.join(out, name)}")
     return 0
+
+
+_VIDEO_EXTRA = "pip install 'bioimp[video]' and an OpenGL context: MUJOCO_GL=egl"
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be a positive number, got {text!r}"
+        ) from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _add_video_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--fps", type=_positive_float, default=30.0, help="video frames per second"
+    )
+    parser.add_argument(
+        "--speed",
+        type=_positive_float,
+        default=1.0,
+        help="simulated seconds per video second (default 1: real time)",
+    )
+    parser.add_argument(
+        "--size", default="640x480", metavar="WxH", help="video size in pixels, even"
+    )
 
 
 def _positive_int(text: str) -> int:
@@ -532,6 +609,13 @@ def build_parser() -> argparse.ArgumentParser:
         "friction (N m, smooth Coulomb), payload_mass (kg at the hand), e.g. "
         "mass_scale=1.2,payload_mass=0.5",
     )
+    rep.add_argument(
+        "--video",
+        action="store_true",
+        help="also write video.mp4 (the arm, its reference ghost, K per joint, the end-point "
+        f"stiffness ellipsoid, the external force) and frames.png (needs {_VIDEO_EXTRA})",
+    )
+    _add_video_options(rep)
     rep.set_defaults(func=_cmd_reproduce)
     sw = sub.add_parser(
         "sweep", help="run a sweep spec (TOML); resumes an interrupted one"
@@ -624,7 +708,17 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser(
         "plot", help="figures of a finished sweep: Pareto, responses, heatmaps"
     )
-    pl.add_argument("out", help="a sweep's output directory")
+    pl.add_argument("out", help="a sweep's output directory (or a fit's, with --video)")
+    pl.add_argument(
+        "--video",
+        default=None,
+        metavar="CONFIG_ID|best|before|after",
+        help="instead of the figures, a video of one configuration of the sweep (its id, or "
+        "best), or of a fit's initial (before) or fitted (after) gains, simulated again on "
+        "the C backend: OUT/plots/video-ID.mp4 and frames-ID.png, or OUT/before.mp4 and "
+        f"before-frames.png (needs {_VIDEO_EXTRA})",
+    )
+    _add_video_options(pl)
     pl.set_defaults(func=_cmd_plot)
     return parser
 

@@ -30,6 +30,8 @@ from bioimp.tasks import Task
 
 MAX_TRACE_ROWS = 5000
 OUTPUT_FILES = ("figure.png", "profile.csv", "metrics.json")
+# `bioimp reproduce --video` adds these (`bioimp.video`), written by `write`'s ``extra``
+VIDEO_FILES = ("video.mp4", "frames.png")
 SCRATCH = ".reproduce-"  # the prefix of `write`'s temporary directory inside the output
 
 
@@ -207,7 +209,8 @@ def check_out_dir(out_dir, overwrite: bool = False) -> None:
         e
         for e in entries
         # a link among the outputs would be replaced, the file it names left: refused too
-        if e not in OUTPUT_FILES or not _plain_file(os.path.join(out_dir, e))
+        if e not in OUTPUT_FILES + VIDEO_FILES
+        or not _plain_file(os.path.join(out_dir, e))
     ]
     if foreign:
         raise BioimpError(
@@ -221,9 +224,13 @@ def check_out_dir(out_dir, overwrite: bool = False) -> None:
         )
 
 
-def write(rep: Reproduction, out_dir, overwrite: bool = False) -> list[str]:
+def write(rep: Reproduction, out_dir, overwrite: bool = False, extra=None) -> list[str]:
     """Write `OUTPUT_FILES` into ``out_dir`` (created if needed; refused as
-    `check_out_dir` refuses); returns their paths."""
+    `check_out_dir` refuses); returns their paths.
+
+    ``extra``: None, or ``extra(folder) -> names``, writing more files of `VIDEO_FILES` into
+    the scratch folder, moved in with the others. A file of `VIDEO_FILES` that an earlier
+    reproduction left and this one does not write is removed: it showed another run."""
     out_dir = os.fspath(out_dir)
     check_out_dir(out_dir, overwrite)
     os.makedirs(out_dir, exist_ok=True)
@@ -242,8 +249,12 @@ def write(rep: Reproduction, out_dir, overwrite: bool = False) -> list[str]:
             fmt="%.8g",
         )
         provenance.write_json(os.path.join(scratch, "metrics.json"), summary(rep))
+        names = OUTPUT_FILES + tuple(extra(scratch) if extra is not None else ())
+        for name in VIDEO_FILES:
+            if name not in names and os.path.isfile(os.path.join(out_dir, name)):
+                os.unlink(os.path.join(out_dir, name))
         paths = []
-        for name in OUTPUT_FILES:
+        for name in names:
             target = os.path.join(out_dir, name)
             os.replace(os.path.join(scratch, name), target)
             paths.append(target)

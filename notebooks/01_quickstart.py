@@ -36,9 +36,10 @@ import tempfile
 
 import matplotlib.pyplot as plt
 import numpy as np
+from IPython.display import Image, Video, display
 
 import bioimp
-from bioimp import adaptation, dmp, figures, reproduce, tasks
+from bioimp import adaptation, dmp, figures, reproduce, tasks, video
 
 SMOKE = os.environ.get("BIOIMP_SMOKE") == "1"
 OUT = (
@@ -173,6 +174,24 @@ print(
 
 # %%
 fig = figures.reproduction(rep)
+
+# %% [markdown]
+# ## The same run as a video
+#
+# `bioimp.video` draws the run with MuJoCo's headless renderer (EGL; `bioimp reproduce pouring
+# --out DIR --video` does the same from the command line): the arm at the measured angles, each
+# link coloured by its joint's K on one scale from K_min to K_max (the bar at the bottom), a
+# translucent ghost at the reference pose, and at the hand the end-point stiffness ellipsoid
+# (J K^-1 J^T)^-1, whose axes grow where the adapted K makes the hand stiff. The encoder is the
+# optional extra `pip install 'bioimp[video]'`. In smoke mode only the first few frames are
+# rendered.
+
+# %%
+options = video.VideoOptions(width=320, height=240, max_frames=4 if SMOKE else None)
+movie, strip = video.write(video.from_reproduction(rep), OUT / "pouring", options)
+print("wrote", movie, strip, sep="\n  ")
+display(Video(movie, embed=True, width=480))
+display(Image(strip))
 
 # %% [markdown]
 # Over the whole 5 s (the notebook at full size), the tracking RMSE is 0.040 rad and the effort

@@ -60,6 +60,7 @@ def test_the_numerical_core_imports_no_physics_and_no_tooling(mod):
             "bioimp.bench",
             "bioimp.cli",
             "bioimp.params",
+            "bioimp.video",
         ],
     )
     source = open(os.path.join(ROOT, mod.split(".")[1] + ".py")).read()
@@ -78,6 +79,7 @@ def test_sim_imports_no_layer_above_it():
                 "bioimp.figures",
                 "bioimp.params",
                 "bioimp.tasks",
+                "bioimp.video",
             ],
         ), mod
 
@@ -88,6 +90,11 @@ def test_nothing_imports_the_cli_and_no_backend_imports_the_other():
     ] == []
     assert not _reaches("bioimp.sim.mjx_backend", ["bioimp.sim.mujoco_backend"])
     assert not _reaches("bioimp.sim.mujoco_backend", ["bioimp.sim.mjx_backend"])
+
+
+def test_videos_sit_at_the_top_beside_the_cli():
+    """`bioimp.video` reads runs of every layer (reproduce, sweep, fit); only the CLI uses it."""
+    assert [m for m in IMPORTS if _reaches(m, ["bioimp.video"])] == ["bioimp.cli"]
 
 
 def test_no_import_circles_between_modules():

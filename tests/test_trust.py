@@ -245,3 +245,20 @@ def test_the_c_engine_writes_no_log_file_into_the_current_directory(
         mujoco.mj_step(model, data)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     assert mujoco.MjLogConfig.get().logto_file  # the default again
+
+
+def test_videos_bioimp_plot_writes_are_the_directorys_own(tmp_path):
+    """`bioimp plot OUT --video ...` writes into sweep and fit directories: an --overwrite of
+    either replaces them rather than refusing them as someone else's files."""
+    sweep_dir = tmp_path / "sweep"
+    (sweep_dir / "plots").mkdir(parents=True)
+    for name in ("video-12.mp4", "frames-12.png", ".video-3.mp4.x1.tmp"):
+        (sweep_dir / "plots" / name).write_bytes(b"v")
+    assert store.foreign_entries(str(sweep_dir)) == []
+    (sweep_dir / "plots" / "holiday.mp4").write_bytes(b"mine")
+    assert store.foreign_entries(str(sweep_dir)) == ["plots/holiday.mp4"]
+    fit_dir = tmp_path / "fit"
+    fit_dir.mkdir()
+    for name in ("fit.json", "before.mp4", "after-frames.png"):
+        (fit_dir / name).write_bytes(b"{}")
+    run._check_dir(str(fit_dir), overwrite=True)  # not refused

@@ -63,6 +63,11 @@ OWNED = (
     "before.png",
     "after.png",
     "spec.toml",
+    # `bioimp plot OUT --video before|after`
+    "before.mp4",
+    "after.mp4",
+    "before-frames.png",
+    "after-frames.png",
 )
 # what `provenance.write_bytes` leaves of one of the files above if killed mid-write
 TEMP_FILE = re.compile(r"^\.(" + "|".join(map(re.escape, OWNED)) + r")\..+\.tmp$")

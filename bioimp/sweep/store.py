@@ -7,7 +7,8 @@ Layout::
     OUT/spec.toml      the spec as given (a relative task path written as an absolute one)
     OUT/.lock          present while a sweep writes here: its pid, host and start time
     OUT/results/chunk-<first config id>.parquet   one chunk's rows, keyed by config id
-    OUT/plots/*.png    the figures (`bioimp plot`)
+    OUT/plots/*.png    the figures (`bioimp plot`); video-ID.mp4 and frames-ID.png of a
+                       configuration (`bioimp plot OUT --video ID`)
 
 Rules, each refused with a named error before anything is written:
 
@@ -60,11 +61,12 @@ HASH_KEY = b"bioimp.spec_hash"
 START_KEY = b"bioimp.chunk_start"
 DIGEST_KEY = b"bioimp.rows_sha256"
 CHUNK_FILE = re.compile(r"^chunk-(\d{9})\.parquet$")
-PLOT_FILE = re.compile(r"^(pareto|responses|heatmap-.+)\.png$")
+# the figures, and a configuration's video and frame strip (`bioimp plot OUT --video ID`)
+PLOT_NAMES = r"(pareto|responses|heatmap-.+|frames-\d+)\.png|video-\d+\.mp4"
+PLOT_FILE = re.compile(rf"^({PLOT_NAMES})$")
 # what `provenance.write_bytes` leaves of one of the files above if killed mid-write
 TEMP_FILE = re.compile(
-    r"^\.(sweep\.json|spec\.toml|chunk-\d{9}\.parquet|(pareto|responses|heatmap-.+)\.png)"
-    r"\..+\.tmp$"
+    rf"^\.(sweep\.json|spec\.toml|chunk-\d{{9}}\.parquet|{PLOT_NAMES})\..+\.tmp$"
 )
 
 
