@@ -65,8 +65,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     from bioimp import bench
 
-    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    given = args.backends is not None
+    names = args.backends if given else ",".join(bench.BENCH_BACKENDS)
+    backends = [b.strip() for b in names.split(",") if b.strip()]
     bench.check_names("--backends", backends, bench.BENCH_BACKENDS)
+    # the suite times the JAX backends named (default MJX alone)
+    jax_backends = tuple(b for b in backends if b in bench.JAX_BENCH_BACKENDS)
+    if args.suite and not given:
+        jax_backends = bench.SUITE_BACKENDS
+    elif args.suite and not jax_backends:
+        raise BioimpError(
+            "--backends: with --suite, name the JAX backends to time, from "
+            + ", ".join(bench.JAX_BENCH_BACKENDS)
+        )
     if args.batch < 1 or args.steps < 1:
         raise BioimpError("--batch and --steps: must be positive integers")
     if args.markdown and not args.suite:
@@ -111,6 +122,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         profile_dir=args.profile_dir,
         profile_steps=args.profile_steps,
         log=log,
+        jax_backends=jax_backends,
     )
     if args.json:
         bench.write_json(result, args.json)
@@ -389,9 +401,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     )
     precision = meta["environment"]["jax_precision"]
     for label in ("initial", "fitted"):
-        c, m = ev[label]["mujoco"], ev[label]["mjx"]
+        c, m = ev[label]["mujoco"], ev[label][meta["backend"]]
         print(
-            f"  {label:>7}: loss {m['loss']:.6g} (MJX {precision}), {c['loss']:.6g} (C float64); "
+            f"  {label:>7}: loss {m['loss']:.6g} ({meta['backend']} {precision}), "
+            f"{c['loss']:.6g} (C float64); "
             f"rmse {c['rmse']:.4g} rad, effort {c['effort']:.4g} (N m)^2"
         )
     for name, value in meta["fitted_values"].items():
@@ -493,9 +506,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--backend",
-        choices=("mjx", "mujoco"),
+        choices=("chain", "mjx", "mujoco"),
         default=None,
-        help="physics backend (default: mjx with a GPU, else mujoco)",
+        help="physics backend (default: with a GPU chain for a serial-chain arm, else mjx; "
+        "mujoco on a CPU)",
     )
     demo.set_defaults(func=_cmd_demo)
     from bioimp import bench as benchmarks
@@ -515,9 +529,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--backends",
-        default=",".join(benchmarks.BENCH_BACKENDS),
-        help="comma-separated: mjx, mujoco, naive, physics (mujoco.batch steps alone, no "
-        "controller), rollout (mujoco.rollout alone: the ceiling of mujoco)",
+        default=None,
+        help="comma-separated: chain, mjx, mujoco, naive, physics (mujoco.batch steps "
+        "alone, no controller), rollout (mujoco.rollout alone: the ceiling of mujoco); "
+        "default all; with --suite the JAX backends (chain, mjx) the parts time, default mjx",
     )
     bench.add_argument(
         "--json",
@@ -591,9 +606,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--backend",
-        choices=("mjx", "mujoco"),
+        choices=("chain", "mjx", "mujoco"),
         default=None,
-        help="physics backend (default: mjx with a GPU, else mujoco)",
+        help="physics backend (default: with a GPU chain for a serial-chain arm, else mjx; "
+        "mujoco on a CPU)",
     )
     rep.add_argument(
         "--overwrite",
@@ -629,9 +645,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sw.add_argument(
         "--backend",
-        choices=("mjx", "mujoco"),
+        choices=("chain", "mjx", "mujoco"),
         default=None,
-        help="physics backend (default: the spec's, else mjx with a GPU, else mujoco)",
+        help="physics backend (default: the spec's, else with a GPU chain for a serial-chain "
+        "arm or mjx, else mujoco)",
     )
     sw.add_argument(
         "--chunk-size",
@@ -695,9 +712,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     se.add_argument(
         "--backend",
-        choices=("mjx", "mujoco"),
+        choices=("chain", "mjx", "mujoco"),
         default=None,
-        help="physics backend (default: the spec's, else mjx with a GPU, else mujoco)",
+        help="physics backend (default: the spec's, else with a GPU chain for a serial-chain "
+        "arm or mjx, else mujoco)",
     )
     se.add_argument(
         "--overwrite", action="store_true", help="replace an earlier study in --out"

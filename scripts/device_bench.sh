@@ -42,6 +42,12 @@
 #   bash scripts/device_bench.sh "$OUT" quickstart-profile  # where a warm quickstart process's
 #                                                  # time goes: imports (-X importtime) and
 #                                                  # cProfile, after a cold run fills the cache
+#   bash scripts/device_bench.sh "$OUT" chain      # the chain backend beside MJX in one call:
+#                                                  # forward 4,096 and 32,768 x 2000, gradient
+#                                                  # 4,096, kernels per step, chain on the device
+#                                                  # against C, a kernel profile of its step, the
+#                                                  # fit against the sweep (chain the default);
+#                                                  # everything packed into $OUT/chain.tar.gz
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -272,6 +278,54 @@ print('rows identical across runs:', all(r == runs[0] for r in runs), [len(r) fo
       --json "$out/r4_cpu.json"
     bench --suite --parts compile --steps 2000 --json "$out/r4.json"
     ;;
+  chain)
+    # every GPU measurement of the chain backend, most needed first; the rows land in
+    # $out/chain.json.partial.jsonl as measured (chain.json holds the last stage's), the fit
+    # against the sweep in $out/chain_fit_vs_sweep.json, and after each stage the rest
+    # (wall times, manifests, HLO, traces) is packed into $out/chain.tar.gz: five files in all,
+    # and a call stopped midway returns what it measured
+    t_chain=$(date +%s)
+    pack() {
+      tar -czf /tmp/chain.tar.gz -C /tmp/chain_out . && mv /tmp/chain.tar.gz "$out/chain.tar.gz"
+    }
+    rm -rf /tmp/chain_out && mkdir -p /tmp/chain_out
+    # 1. forward, chain beside MJX at 4,096 and 32,768 x 2000 (each size's two rows one after the
+    #    other), the gradient at 4,096 x 2000; each row has its compiled loop's kernels per step
+    bench --suite --backends chain,mjx --parts forward,gradient-variants --variants '[{}]' \
+      --batches 4096,32768 --grad-batch 4096 --steps 2000 --json "$out/chain.json"
+    pack
+    # 2. chain on the device against the C oracle; a kernel profile of its forward at 32,768
+    #    and its gradient at 4,096 (200 steps), with their optimised HLO
+    bench --suite --backends chain --parts parity,profile --batches 32768 --grad-batch 4096 \
+      --profile-steps 200 --profile-dir /tmp/chain_prof --json "$out/chain.json"
+    python3 - "$out/chain.json.partial.jsonl" /tmp/chain_out <<'PY'
+import json, os, shutil, sys
+for line in open(sys.argv[1]):
+    row = json.loads(line)
+    if row.get("mode", "").startswith("profile-"):
+        mode = row["mode"].removeprefix("profile-")
+        shutil.copy(row["hlo"], os.path.join(sys.argv[2], f"hlo_chain_{mode}.txt.gz"))
+        if os.path.getsize(row["trace"]) < 6e6:
+            shutil.copy(row["trace"], os.path.join(sys.argv[2], f"trace_chain_{mode}.json.gz"))
+PY
+    pack
+    # 3. the pouring fit against the 4,096-configuration Sobol sweep of the same 14 parameters,
+    #    each from a cold process, on the default backend (chain); the fit gets what is left
+    #    of ~9 minutes
+    rm -rf /tmp/chain_sweep14 /tmp/chain_fit
+    timed /tmp/chain_out/sweep14.s python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
+      --out /tmp/chain_sweep14 --no-progress
+    left=$((540 - $(date +%s) + t_chain))
+    [ "$left" -lt 60 ] && left=60
+    timed /tmp/chain_out/fit.s timeout -s INT "$left" python3 -m bioimp.cli fit fits/pouring.toml \
+      --out /tmp/chain_fit --no-progress
+    cp /tmp/chain_sweep14/sweep.json /tmp/chain_out/sweep14.json 2>/dev/null
+    cp /tmp/chain_fit/fit.json /tmp/chain_out/fit.json 2>/dev/null
+    python3 scripts/fit_vs_sweep.py /tmp/chain_sweep14 /tmp/chain_fit \
+      --sweep-wall "$(cat /tmp/chain_out/sweep14.s)" --fit-wall "$(cat /tmp/chain_out/fit.s)" \
+      --json "$out/chain_fit_vs_sweep.json"
+    pack
+    ;;
   profile)
     # where the default programs' time goes (kernels by kind and by CUDA graph) and each step's
     # memory traffic against the card's bandwidth: the forward at 32,768, the gradient at 4,096
@@ -292,7 +346,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: chain, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

@@ -4,7 +4,7 @@
 
 SWEEP_DIR is `bioimp sweep sweeps/pouring_14.toml`'s output, FIT_DIR `bioimp fit
 fits/pouring.toml`'s; the wall times are each command's own, process start to exit, measured by
-the caller in the same run. Both scores are the sweep's: tracking * rmse + effort * effort on MJX,
+the caller in the same run. Both scores are the sweep's: tracking * rmse + effort * effort on the fit's JAX backend,
 a configuration failing (inf) where a motor sits at its torque limit in more than
 ``max_saturation`` of the steps. Prints one JSON object: the published gains' score (the fit's
 first start at iteration 0), the sweep's best, the fit's fitted score, the controller-steps each
@@ -47,7 +47,8 @@ def main() -> None:
     first = (h["iteration"] == 0) & (h["start"] == 0)
     published_score = float(h["loss"][first][0])
     published_saturation = float(h["saturation"][first][0])
-    fitted = fit["evaluation"]["fitted"]["mjx"]
+    backend = fit.get("backend", "mjx")  # the fit's JAX backend
+    fitted = fit["evaluation"]["fitted"][backend]
     fitted_score = (
         float(fitted["loss"])
         if float(fitted["saturation"]) <= max_sat
@@ -69,6 +70,7 @@ def main() -> None:
         "published_score": published_score,
         "published_saturation": published_saturation,
         "sweep": {
+            "backend": sweep_meta.get("backend"),
             "configurations": n_configs,
             "best_score": sweep_best,
             "wall_s": args.sweep_wall,
@@ -77,6 +79,7 @@ def main() -> None:
             "wall_s_reported": sweep_meta.get("wall_s"),
         },
         "fit": {
+            "backend": backend,
             "gradient": fit["spec"].get("gradient"),
             "starts": fit["spec"]["starts"],
             "iterations": fit["iterations"],

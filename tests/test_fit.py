@@ -380,13 +380,15 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     assert not (out / "checkpoint.npz").exists()  # a finished fit keeps no checkpoint
     meta = json.loads((out / "fit.json").read_text())
     assert meta["loss"]["fitted"] <= meta["loss"]["initial"]
+    assert meta["backend"] == "chain"  # the built-in arm's default JAX backend
     for label in ("initial", "fitted"):
-        mjx, c = meta["evaluation"][label]["mjx"], meta["evaluation"][label]["mujoco"]
+        fitted_on = meta["evaluation"][label][meta["backend"]]
+        c = meta["evaluation"][label]["mujoco"]
         np.testing.assert_allclose(
-            mjx["loss"], c["loss"], rtol=1e-3
+            fitted_on["loss"], c["loss"], rtol=1e-3
         )  # float32 vs float64
     np.testing.assert_allclose(
-        meta["evaluation"]["fitted"]["mjx"]["loss"], meta["loss"]["fitted"], rtol=1e-5
+        meta["evaluation"]["fitted"]["chain"]["loss"], meta["loss"]["fitted"], rtol=1e-5
     )
     assert meta["no_gradient"] == ["beta.S0"]  # S0's K stays at K_min over 0.1 s
     history = pq.read_table(out / "history.parquet")
@@ -790,24 +792,27 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
         drawn["model.payload_mass"]
     )
     for label in ("initial", "fitted"):
-        for backend in ("mjx", "mujoco"):
+        for backend in (meta["backend"], "mujoco"):
             got = meta["evaluation"][label][backend]
             per = np.asarray(got["loss_per_plant"])
             assert per.shape == (2,) and per[0] != per[1]
             np.testing.assert_allclose(got["loss"], per.max())
         np.testing.assert_allclose(
-            meta["evaluation"][label]["mjx"]["loss"],
+            meta["evaluation"][label][meta["backend"]]["loss"],
             meta["evaluation"][label]["mujoco"]["loss"],
             rtol=1e-3,
         )
     np.testing.assert_allclose(
-        meta["evaluation"]["fitted"]["mjx"]["loss"], meta["loss"]["fitted"], rtol=1e-5
+        meta["evaluation"]["fitted"][meta["backend"]]["loss"],
+        meta["loss"]["fitted"],
+        rtol=1e-5,
     )
 
 
-def test_a_fit_under_jax_enable_x64_runs_mjx_in_float64(tmp_path):
-    """With JAX in double precision a fit builds its MJX inputs in float64 (the model's), says
-    so, and its MJX re-evaluation then agrees with the C engine's to float64 rounding."""
+def test_a_fit_under_jax_enable_x64_runs_its_jax_backend_in_float64(tmp_path):
+    """With JAX in double precision a fit builds its inputs in float64 (the model's), says
+    so, and its re-evaluation on its JAX backend then agrees with the C engine's to float64
+    rounding."""
     import jax
 
     from bioimp.fit import run
@@ -822,7 +827,9 @@ def test_a_fit_under_jax_enable_x64_runs_mjx_in_float64(tmp_path):
     assert np.isfinite(meta["loss"]["fitted"])
     for label in ("initial", "fitted"):
         ev = meta["evaluation"][label]
-        np.testing.assert_allclose(ev["mjx"]["loss"], ev["mujoco"]["loss"], rtol=1e-6)
+        np.testing.assert_allclose(
+            ev[meta["backend"]]["loss"], ev["mujoco"]["loss"], rtol=1e-6
+        )
 
 
 def test_fitted_toml_carries_the_specs_own_fixed_gains(tmp_path):

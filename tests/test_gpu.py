@@ -39,7 +39,8 @@ def _gains(n, seed=0):
 
 
 def test_defaults_on_a_gpu(baxter):
-    assert bioimp.sim.default_backend() == "mjx"
+    # the built-in arm is a serial chain: the chain backend (any other model: MJX)
+    assert bioimp.sim.default_backend(baxter) == "chain"
     assert bioimp.sim.device_name().startswith("gpu:")
     assert bioimp.sim.mjx_backend.static_indexing("auto") == "slices"
 
@@ -107,7 +108,7 @@ def test_a_sweep_on_the_gpu(tmp_path):
         "pi = { range = [0.8, 1.6] }\n'beta.scale' = { range = [0.25, 4.0], scale = 'log' }\n"
     )
     meta = execute.run(spec.load(path), tmp_path / "out", progress=False)
-    assert meta["backend"] == "mjx" and meta["status"] == "complete"
+    assert meta["backend"] == "chain" and meta["status"] == "complete"
     assert meta["events"][-1]["environment"]["jax_backend"] == "gpu"
     table = results.load(tmp_path / "out")
     assert table.num_rows == 512 and not any(table["diverged"].to_pylist())

@@ -66,9 +66,11 @@ def test_the_nominal_plant_gives_todays_results(pouring):
         )
 
 
-def test_parity_mjx_vs_c_with_random_plants(pouring):
-    """Every plant field perturbed at random, one plant per configuration: MJX (float32) against
-    the C engine (float64), as strict as the nominal parity test (1e-3 relative)."""
+@pytest.mark.parametrize("backend", ("mjx", "chain"))
+def test_parity_mjx_vs_c_with_random_plants(pouring, backend):
+    """Every plant field perturbed at random, one plant per configuration: each JAX backend
+    (float32) against the C engine (float64), as strict as the nominal parity test (1e-3
+    relative)."""
     model, ref, gains = pouring
     kwargs = _random_plants(model)
     g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)
@@ -86,7 +88,7 @@ def test_parity_mjx_vs_c_with_random_plants(pouring):
         ref,
         g32,
         n_steps=STEPS,
-        backend="mjx",
+        backend=backend,
         plant=sim.plant_params(model, (B,), **kwargs, dtype=np.float32),
     ).metrics
     nominal = sim.simulate(model, ref, g, n_steps=STEPS, backend="mujoco").metrics

@@ -154,9 +154,12 @@ def test_gains_edited_by_hand_get_the_checks_make_gives(change, message):
         value = np.asarray(gains.k_max) + 1
     else:
         value = np.full(np.shape(getattr(gains, name)), value)
+    bad = dataclasses.replace(gains, **{name: value})
     with pytest.raises(BioimpError, match=message):
-        adaptation.check_values(dataclasses.replace(gains, **{name: value}))
+        adaptation.check_values(bad)
     adaptation.check_values(gains)  # the gains as made pass
+    with pytest.raises(BioimpError, match=message):  # and simulate runs the check
+        sim.simulate(robots.load(), np.zeros(7), bad, n_steps=2, backend="mujoco")
 
 
 def test_a_nan_anywhere_in_the_command_is_diverged_even_with_a_finite_state():

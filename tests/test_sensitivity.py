@@ -739,7 +739,7 @@ def test_a_bad_backend_from_code_leaves_a_finished_study_whole(tmp_path):
     sensitivity.run(spec, out, backend="mujoco", progress=False, evaluator=_ishigami)
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     with pytest.raises(
-        BioimpError, match="backend: 'MuJoCo' is not one of mjx, mujoco"
+        BioimpError, match="backend: 'MuJoCo' is not one of chain, mjx, mujoco"
     ):
         sensitivity.run(spec, out, backend="MuJoCo", overwrite=True, progress=False)
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

@@ -17,6 +17,7 @@ from bioimp.sim import _remat, mjx_backend
 from .conftest import DT, NEUTRAL, REACH
 
 ONE_SECOND = 2000  # control steps at 2000 Hz
+JAX_BACKENDS = ("mjx", "chain")  # held to the C backend by the same tests
 # A torque that chatters at its limit: the share of steps at the limit agrees across backends
 # to this (20 of 400 steps; float32 and float64 MJX each differ from C by 7-9 net steps there)
 SATURATION_ATOL = 0.05
@@ -66,12 +67,17 @@ def _saw_force(n_steps, amplitude=20.0, hz=0.5):
     return f
 
 
-def test_parity_mjx_vs_c(baxter, reach_dmp):
+# chain's float32 parity at this tolerance runs by default in tests/test_plant.py (random
+# plants) and its float64 parity in tests/test_chain_backend.py; with traces here, under -m slow
+@pytest.mark.parametrize(
+    "backend", ["mjx", pytest.param("chain", marks=pytest.mark.slow)]
+)
+def test_parity_mjx_vs_c(baxter, reach_dmp, backend):
     gains = _random_gains(6)
     kwargs = dict(n_steps=ONE_SECOND, force=_saw_force(ONE_SECOND), trace_every=100)
     c = bioimp.simulate(baxter, reach_dmp, gains, backend="mujoco", **kwargs)
-    x = bioimp.simulate(baxter, reach_dmp, gains, backend="mjx", **kwargs)
-    assert (c.backend, x.backend) == ("mujoco", "mjx")
+    x = bioimp.simulate(baxter, reach_dmp, gains, backend=backend, **kwargs)
+    assert (c.backend, x.backend) == ("mujoco", backend)
     assert not np.any(np.asarray(c.metrics["diverged"]))
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
     for name in bioimp.sim.TRACE_FIELDS:
@@ -85,9 +91,12 @@ def test_parity_mjx_vs_c(baxter, reach_dmp):
         )
 
 
-def test_per_configuration_conditions_parity_and_single_runs(baxter, reach_dmp):
-    """Goals, taus and force-profile mixes that differ per configuration: MJX agrees with C, and
-    each batched row equals its configuration simulated alone."""
+@pytest.mark.parametrize("backend", JAX_BACKENDS)
+def test_per_configuration_conditions_parity_and_single_runs(
+    baxter, reach_dmp, backend
+):
+    """Goals, taus and force-profile mixes that differ per configuration: each JAX backend
+    agrees with C, and each batched row equals its configuration simulated alone."""
     n = 3
     gains = _random_gains(n, seed=5)
     goal = np.asarray(reach_dmp.goal) + np.array([[0.0], [0.05], [-0.05]])
@@ -98,7 +107,7 @@ def test_per_configuration_conditions_parity_and_single_runs(baxter, reach_dmp):
         n_steps=1000, goal=goal, tau=tau, force=profiles, force_weights=weights
     )
     c = bioimp.simulate(baxter, reach_dmp, gains, backend="mujoco", **kwargs)
-    x = bioimp.simulate(baxter, reach_dmp, gains, backend="mjx", **kwargs)
+    x = bioimp.simulate(baxter, reach_dmp, gains, backend=backend, **kwargs)
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
     for b in range(n):
         one = bioimp.simulate(
@@ -129,10 +138,14 @@ def test_parity_gravity_compensation_and_original_law(baxter, reach_dmp):
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F32)
 
 
-def test_parity_float64(baxter, reach_dmp):
+# chain's float64 parity over the paper's tasks runs by default (tests/test_chain_backend.py)
+@pytest.mark.parametrize(
+    "backend", ["mjx", pytest.param("chain", marks=pytest.mark.slow)]
+)
+def test_parity_float64(baxter, reach_dmp, backend):
     # put on the device in float32 first: the float64 run gets its own plant
     model = baxter
-    bioimp.simulate(model, reach_dmp, _random_gains(1), backend="mjx", n_steps=2)
+    bioimp.simulate(model, reach_dmp, _random_gains(1), backend=backend, n_steps=2)
     with jax.enable_x64(True):
         params = jax.tree_util.tree_map(
             lambda a: jnp.asarray(a, jnp.float64), reach_dmp
@@ -140,7 +153,7 @@ def test_parity_float64(baxter, reach_dmp):
         gains = _random_gains(3, seed=3, dtype=jnp.float64)
         kwargs = dict(n_steps=ONE_SECOND, trace_every=100)
         c = bioimp.simulate(model, params, gains, backend="mujoco", **kwargs)
-        x = bioimp.simulate(model, params, gains, backend="mjx", **kwargs)
+        x = bioimp.simulate(model, params, gains, backend=backend, **kwargs)
         assert x.metrics["rmse"].dtype == jnp.float64
     _assert_metrics_close(x.metrics, c.metrics, PARITY_RTOL_F64)
     for (
@@ -292,8 +305,10 @@ def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
 
 
 @pytest.mark.slow  # every field, along random directions, runs in CI below
-def test_gradient_matches_finite_differences(baxter, reach_dmp):
-    """jax.grad through bioimp.simulate (MJX), against central differences, in float64."""
+@pytest.mark.parametrize("backend", JAX_BACKENDS)
+def test_gradient_matches_finite_differences(baxter, reach_dmp, backend):
+    """jax.grad through bioimp.simulate (each JAX backend), against central differences, in
+    float64."""
     with jax.enable_x64(True):
         model = bioimp.robots.load("baxter_left")
         params = jax.tree_util.tree_map(
@@ -303,7 +318,7 @@ def test_gradient_matches_finite_differences(baxter, reach_dmp):
 
         def loss(beta_scale):
             g = dataclasses.replace(base, beta=base.beta * beta_scale)
-            m = bioimp.simulate(model, params, g, n_steps=1000, backend="mjx").metrics
+            m = bioimp.simulate(model, params, g, n_steps=1000, backend=backend).metrics
             return m["rmse"] + 1e-3 * m["effort"]
 
         grad = jax.grad(loss)(1.0)
@@ -314,9 +329,10 @@ def test_gradient_matches_finite_differences(baxter, reach_dmp):
 
 
 def test_default_backend_follows_the_device(baxter):
-    """The C engine where JAX sees only CPUs, MJX where it has an accelerator."""
-    want = "mujoco" if jax.default_backend() == "cpu" else "mjx"
-    assert bioimp.sim.default_backend() == want
+    """The C engine where JAX sees only CPUs; on an accelerator the chain backend for the arm
+    (a serial chain)."""
+    want = "mujoco" if jax.default_backend() == "cpu" else "chain"
+    assert bioimp.sim.default_backend(baxter) == want
     r = bioimp.simulate(baxter, NEUTRAL, adaptation.paper("sawing"), n_steps=10)
     assert r.backend == want
     assert r.device == (
@@ -449,7 +465,12 @@ def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
     first = jax.jit(run)(gains)
     again = jax.jit(lambda g: run(g))(gains)
     eager = run(gains)
-    np.testing.assert_allclose(np.asarray(first["rmse"]), np.asarray(again["rmse"]))
+    # two traces, two compiles: equal to float32 rounding, not necessarily bitwise
+    np.testing.assert_allclose(
+        np.asarray(first["rmse"]),
+        np.asarray(again["rmse"]),
+        rtol=8 * np.finfo(np.float32).eps,
+    )
     np.testing.assert_allclose(
         np.asarray(first["rmse"]), np.asarray(eager["rmse"]), rtol=1e-6
     )

@@ -2,8 +2,8 @@
 
 The workload is the built-in Baxter left arm at 2000 Hz following a DMP fitted to a 3 s reach
 with a detour that moves every joint, under the pouring gains (paper Sec. 4.1) with their
-stiffness rate scaled per configuration. The programs are the MJX forward run (its metrics) and
-`jax.grad` of the mean score a gain fit would minimise.
+stiffness rate scaled per configuration. The programs are a JAX backend's forward run (its
+metrics) and `jax.grad` of the mean score a gain fit would minimise.
 """
 
 from __future__ import annotations
@@ -98,22 +98,23 @@ def workload(batch: int, seed: int = 0) -> Workload:
     return Workload(model, params, gains(model.nu, batch, seed))
 
 
-def loss(model, params, steps: int, **options):
+def loss(model, params, steps: int, backend: str = "mjx", **options):
     """The scalar a gain fit would minimise: mean tracking RMSE plus weighted mean effort.
 
     Args:
       model: the robot.
       params: the DMP reference.
       steps: control steps.
+      backend: the JAX backend (`bioimp.sim.JAX_BACKENDS`).
       **options: extra `bioimp.simulate` options.
 
     Returns:
-      A function of the gains to a scalar (MJX backend, differentiable).
+      A function of the gains to a scalar (differentiable).
     """
 
     def score(g):
         m = sim.simulate(
-            model, params, g, n_steps=steps, backend="mjx", **options
+            model, params, g, n_steps=steps, backend=backend, **options
         ).metrics
         return jax.numpy.mean(m["rmse"]) + LOSS_EFFORT_WEIGHT * jax.numpy.mean(
             m["effort"]
@@ -122,13 +123,14 @@ def loss(model, params, steps: int, **options):
     return score
 
 
-def forward_fn(model, params, steps: int, **options):
-    """The compiled MJX forward run: gains -> metrics.
+def forward_fn(model, params, steps: int, backend: str = "mjx", **options):
+    """The compiled forward run of a JAX backend: gains -> metrics.
 
     Args:
       model: the robot.
       params: the DMP reference.
       steps: control steps.
+      backend: the JAX backend (`bioimp.sim.JAX_BACKENDS`).
       **options: extra `bioimp.simulate` options.
 
     Returns:
@@ -137,22 +139,23 @@ def forward_fn(model, params, steps: int, **options):
     return jax.jit(
         lambda g: (
             sim.simulate(
-                model, params, g, n_steps=steps, backend="mjx", **options
+                model, params, g, n_steps=steps, backend=backend, **options
             ).metrics
         )
     )
 
 
-def gradient_fn(model, params, steps: int, **options):
+def gradient_fn(model, params, steps: int, backend: str = "mjx", **options):
     """The compiled gradient of `loss` with respect to every gain.
 
     Args:
       model: the robot.
       params: the DMP reference.
       steps: control steps.
+      backend: the JAX backend (`bioimp.sim.JAX_BACKENDS`).
       **options: extra `bioimp.simulate` options.
 
     Returns:
       A `jax.jit`-wrapped function of the gains to gains-shaped gradients.
     """
-    return jax.jit(jax.grad(loss(model, params, steps, **options)))
+    return jax.jit(jax.grad(loss(model, params, steps, backend, **options)))

@@ -1,8 +1,9 @@
 """One fresh process's first result: the child process of the compile-cache rows.
 
-    python -m bioimp.bench.first_result --batch 4096 --steps 2000 --cache-dir DIR
+    python -m bioimp.bench.first_result --batch 4096 --steps 2000 --cache-dir DIR [--backend B]
 
-turns on JAX's persistent compilation cache in ``DIR``, runs the MJX forward of the benchmark
+turns on JAX's persistent compilation cache in ``DIR``, runs a JAX backend's (default MJX's)
+forward of the benchmark
 workload twice and prints one JSON line: when the first result was ready (``result_at``, the
 epoch time, so the parent can count from the process launch), the first call and the second,
 warm call. Run twice on one cache, the first process compiles and the second reads the cache.
@@ -22,13 +23,14 @@ from bioimp import sim
 from bioimp.bench._workload import workload
 
 
-def measure(batch: int, steps: int, cache_dir: str) -> dict:
-    """Time the first and a second MJX forward run of the workload in this process.
+def measure(batch: int, steps: int, cache_dir: str, backend: str = "mjx") -> dict:
+    """Time the first and a second forward run of the workload in this process.
 
     Args:
       batch: configurations.
       steps: control steps.
       cache_dir: the persistent compilation cache's directory.
+      backend: the JAX backend.
 
     Returns:
       ``result_at`` (epoch seconds when the first result was ready), ``first_call_s`` and
@@ -37,7 +39,7 @@ def measure(batch: int, steps: int, cache_dir: str) -> dict:
     bioimp.enable_compilation_cache(cache_dir)
     model, params, gains = workload(batch)
     run = lambda: jax.block_until_ready(
-        sim.simulate(model, params, gains, n_steps=steps, backend="mjx").metrics
+        sim.simulate(model, params, gains, n_steps=steps, backend=backend).metrics
     )
     t0 = time.perf_counter()
     run()
@@ -49,7 +51,8 @@ def measure(batch: int, steps: int, cache_dir: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Parse ``--batch``, ``--steps``, ``--cache-dir``; print `measure`'s dict as JSON."""
+    """Parse ``--batch``, ``--steps``, ``--cache-dir``, ``--backend``; print `measure`'s dict
+    as JSON."""
     ap = argparse.ArgumentParser(
         prog="python -m bioimp.bench.first_result",
         description=__doc__.splitlines()[0],
@@ -57,8 +60,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, required=True)
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--cache-dir", required=True)
+    ap.add_argument("--backend", choices=sim.JAX_BACKENDS, default="mjx")
     args = ap.parse_args(argv)
-    print(json.dumps(measure(args.batch, args.steps, args.cache_dir)), flush=True)
+    result = measure(args.batch, args.steps, args.cache_dir, args.backend)
+    print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

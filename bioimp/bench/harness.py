@@ -212,7 +212,7 @@ def simulate_row(
       params: the DMP reference.
       batch: configurations.
       steps: control steps.
-      backend: ``"mjx"`` or ``"mujoco"``.
+      backend: ``"chain"``, ``"mjx"`` or ``"mujoco"``.
       plant: give every configuration its own simulated arm (`random_plants`), compensated
         with the nominal model (mode ``forward-plant``).
 
@@ -222,7 +222,7 @@ def simulate_row(
     g = gains(model.nu, batch)
     extra = {}
     if plant:
-        dtype = np.float32 if backend == "mjx" else np.float64
+        dtype = np.float32 if backend in sim.JAX_BACKENDS else np.float64
         extra["plant"] = random_plants(model, batch, dtype)
     run = lambda: (
         sim.simulate(model, params, g, n_steps=steps, backend=backend, **extra).metrics
@@ -306,27 +306,34 @@ def physics_row(model, batch: int, steps: int) -> dict:
     return _row("physics", "forward", batch, steps, time.perf_counter() - t0)
 
 
-def forward_row(model, params, batch: int, steps: int, **options) -> dict:
-    """MJX forward throughput (median of `warm_runs`), with XLA's memory analysis.
+def forward_row(
+    model, params, batch: int, steps: int, backend: str = "mjx", **options
+) -> dict:
+    """A JAX backend's forward throughput (median of `warm_runs`), with XLA's memory analysis
+    and the compiled loop's kernels per step (`profiling.loop_kernels`).
 
     Args:
       model: the robot.
       params: the DMP reference.
       batch: configurations.
       steps: control steps.
+      backend: ``"mjx"`` or ``"chain"``.
       **options: extra `bioimp.simulate` options.
 
     Returns:
       A forward row with ``runs_s``, ``bytes_per_config_step`` (XLA's temporary bytes per
-      configuration-step), ``memory`` and ``peak_device_bytes``.
+      configuration-step), ``memory``, ``peak_device_bytes``, ``kernels_per_step`` and
+      ``loops``.
     """
     g = gains(model.nu, batch)
-    fn = forward_fn(model, params, steps, **options)
+    fn = forward_fn(model, params, steps, backend, **options)
     metrics, compile_s, run_s, runs = warm_runs(fn, g)
     _check_not_diverged(metrics)
-    mem = compiled_memory(fn.lower(g).compile())  # a compilation-cache hit
+    compiled = fn.lower(g).compile()  # a compilation-cache hit
+    mem = compiled_memory(compiled)
+    kernels = profiling.loop_kernels(compiled.as_text(), steps)
     return _row(
-        "mjx",
+        backend,
         "forward",
         batch,
         steps,
@@ -337,11 +344,19 @@ def forward_row(model, params, batch: int, steps: int, **options) -> dict:
         bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
         memory=mem,
         peak_device_bytes=_peak_device_bytes(),
+        kernels_per_step=kernels["kernels_per_step"],
+        loops=kernels["loops"],
     )
 
 
 def gradient_row(
-    model, params, batch: int, steps: int, run: bool = True, **options
+    model,
+    params,
+    batch: int,
+    steps: int,
+    run: bool = True,
+    backend: str = "mjx",
+    **options,
 ) -> dict:
     """`jax.grad` of the mean score w.r.t. every gain: configuration-steps/s and memory.
 
@@ -355,14 +370,16 @@ def gradient_row(
       batch: configurations.
       steps: control steps.
       run: False to only compile and analyse the program (for settings that would not fit).
+      backend: ``"mjx"`` or ``"chain"``.
       **options: extra `bioimp.simulate` options.
 
     Returns:
-      A gradient row; with ``run`` also ``run_s``, ``runs_s``, ``steps_per_s``,
+      A gradient row with the compiled loops' ``kernels_per_step`` and ``loops``
+      (`profiling.loop_kernels`: the forward and the backward sweep); with ``run`` also ``run_s``, ``runs_s``, ``steps_per_s``,
       ``gradient_finite`` and ``peak_device_bytes``.
     """
     g = gains(model.nu, batch)
-    grad = gradient_fn(model, params, steps, **options)
+    grad = gradient_fn(model, params, steps, backend, **options)
     if run:
         out, compile_s, run_s, runs = warm_runs(grad, g)
         compiled = grad.lower(g).compile()  # a compilation-cache hit
@@ -371,8 +388,9 @@ def gradient_row(
         compiled = grad.lower(g).compile()
         compile_s = time.perf_counter() - t0
     mem = compiled_memory(compiled)
+    kernels = profiling.loop_kernels(compiled.as_text(), steps)
     row = dict(
-        backend="mjx",
+        backend=backend,
         mode="gradient",
         batch=batch,
         steps=steps,
@@ -380,6 +398,8 @@ def gradient_row(
         compile_s=compile_s,
         bytes_per_config_step=mem.get("temp_bytes", 0) / (batch * steps),
         memory=mem,
+        kernels_per_step=kernels["kernels_per_step"],
+        loops=kernels["loops"],
     )
     if run:
         leaves = jax.tree.leaves(out)
@@ -393,7 +413,7 @@ def gradient_row(
     return row
 
 
-def fit_problem(steps: int, gradient: str = "reverse"):
+def fit_problem(steps: int, gradient: str = "reverse", backend: str | None = None):
     """The fit rows' problem: alpha and beta of every joint of the pouring task (log scale in
     `FIT_BOUNDS`), from the published gains, scored as the quickstart sweep scores.
 
@@ -413,7 +433,9 @@ def fit_problem(steps: int, gradient: str = "reverse"):
             fit_params.append(FitParam(param, lo, hi, "log"))
             init.append(float(np.asarray(task.gains[field])[i]))
     weights = loss.weights({"effort": FIT_EFFORT_WEIGHT})
-    problem = Problem(task, tuple(fit_params), {}, weights, steps, gradient=gradient)
+    problem = Problem(
+        task, tuple(fit_params), {}, weights, steps, gradient=gradient, backend=backend
+    )
     return problem, np.asarray(init)
 
 
@@ -448,7 +470,12 @@ def fit_host_row(batch: int, iterations: int = 12) -> dict:
     return row
 
 
-def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
+def fit_rows(
+    batch: int,
+    steps: int,
+    gradients: Sequence[str] = FIT_GRADIENTS,
+    backend: str | None = None,
+):
     """The gain fit's throughput, per gradient mode: the compiled step alone (``fit-gradient``:
     the loss and its gradient through `bioimp.simulate`, the program the fit runs) and the fit's
     loop (``fit``: that step, the host's bookkeeping and the optax update) over
@@ -462,7 +489,7 @@ def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
     from bioimp.fit import fit as run_fit
 
     for gradient in gradients:
-        problem, published = fit_problem(steps, gradient)
+        problem, published = fit_problem(steps, gradient, backend)
         rng = np.random.default_rng(0)
         init = published * np.exp(rng.uniform(-0.5, 0.5, (batch, len(published))))
         init = np.clip(
@@ -472,7 +499,14 @@ def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
         _, compile_s, run_s, runs = warm_runs(problem.step, z)
         options = {"gradient": gradient, "task": FIT_TASK, "parameters": len(published)}
         yield _row(
-            "mjx", "fit-gradient", batch, steps, run_s, compile_s, options, runs_s=runs
+            problem.backend,
+            "fit-gradient",
+            batch,
+            steps,
+            run_s,
+            compile_s,
+            options,
+            runs_s=runs,
         )
         result = run_fit(
             problem,
@@ -483,7 +517,7 @@ def fit_rows(batch: int, steps: int, gradients: Sequence[str] = FIT_GRADIENTS):
         elapsed = np.unique(result.columns()["elapsed_s"])
         per_iteration = np.diff(elapsed)
         yield _row(
-            "mjx",
+            problem.backend,
             "fit",
             batch,
             steps,
@@ -522,8 +556,15 @@ def relative_errors(got: dict, ref: dict) -> dict:
     return rel
 
 
-def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_STEPS):
-    """MJX on this device against the MuJoCo C oracle (float64) on the same configurations.
+def parity_row(
+    model,
+    params,
+    batch: int = PARITY_BATCH,
+    steps: int = DEFAULT_STEPS,
+    backend: str = "mjx",
+):
+    """A JAX backend (``backend``) on this device against the MuJoCo C oracle (float64) on the
+    same configurations.
 
     The test suite checks parity on the CPU; this row checks it where the numbers are made (a
     GPU's arithmetic differs: fused multiply-adds, reduction order, library kernels).
@@ -533,6 +574,7 @@ def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_ST
       params: the DMP reference.
       batch: configurations.
       steps: control steps.
+      backend: ``"mjx"`` or ``"chain"``.
 
     Returns:
       A parity row: ``device``, ``rel_error`` (`relative_errors` per metric), its maximum
@@ -540,13 +582,13 @@ def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_ST
     """
     g = gains(model.nu, batch)
     runs = {
-        backend: sim.simulate(model, params, g, n_steps=steps, backend=backend).metrics
-        for backend in ("mjx", "mujoco")
+        name: sim.simulate(model, params, g, n_steps=steps, backend=name).metrics
+        for name in (backend, "mujoco")
     }
-    rel = relative_errors(runs["mjx"], runs["mujoco"])
+    rel = relative_errors(runs[backend], runs["mujoco"])
     worst = max(rel.values())
     return dict(
-        backend="mjx",
+        backend=backend,
         mode="parity",
         batch=batch,
         steps=steps,
@@ -560,7 +602,14 @@ def parity_row(model, params, batch: int = PARITY_BATCH, steps: int = DEFAULT_ST
 
 
 def profile_rows(
-    model, params, batch: int, steps: int, log_dir: str, forward_batch=None, **options
+    model,
+    params,
+    batch: int,
+    steps: int,
+    log_dir: str,
+    forward_batch=None,
+    backend: str = "mjx",
+    **options,
 ):
     """Kernel-level profiles (`bioimp.bench.profiling`) of the forward and gradient programs,
     each with its step's memory traffic against the device's bandwidth.
@@ -572,6 +621,7 @@ def profile_rows(
       steps: control steps of the traced programs.
       log_dir: where the traces go.
       forward_batch: the forward's configurations (default ``batch``).
+      backend: ``"mjx"`` or ``"chain"``.
       **options: extra `bioimp.simulate` options.
 
     Returns:
@@ -586,16 +636,17 @@ def profile_rows(
         ("gradient", gradient_fn, batch),
     ):
         g = gains(model.nu, size)
-        compiled = make(model, params, steps, **options).lower(g).compile()
+        compiled = make(model, params, steps, backend, **options).lower(g).compile()
         path = profiling.trace(compiled, (g,), log_dir)
         hlo = compiled.as_text()
         hlo_path = os.path.join(os.path.dirname(path), profiling.HLO_FILE)
         with gzip.open(hlo_path, "wt") as f:
             f.write(hlo)
         summary = profiling.summarize(path, steps, hlo=hlo)
+        summary["loops"] = profiling.loop_kernels(hlo, steps)
         cost = profiling.step_cost(
             lambda unroll, make=make: make(
-                model, params, steps, **{**options, "unroll": unroll}
+                model, params, steps, backend, **{**options, "unroll": unroll}
             ),
             (g,),
         )
@@ -604,7 +655,7 @@ def profile_rows(
         )
         rows.append(
             dict(
-                backend="mjx",
+                backend=backend,
                 mode=f"profile-{mode}",
                 batch=size,
                 steps=steps,
@@ -624,7 +675,9 @@ def _temporary_dir(prefix: str) -> str:
     return path
 
 
-def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
+def compile_cache_rows(
+    batch: int, steps: int, cache_dir: str, backend: str = "mjx"
+) -> list[dict]:
     """Time to a first result of two fresh processes on one persistent cache: cold, then warm.
 
     Each process runs `bioimp.bench.first_result`; ``start_to_result_s`` counts from its
@@ -633,7 +686,9 @@ def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
     Args:
       batch: configurations.
       steps: control steps.
-      cache_dir: the persistent compilation cache the two processes share (empty at first).
+      cache_dir: the persistent compilation cache the two processes share (empty at first;
+        a folder per backend below it).
+      backend: the JAX backend.
 
     Returns:
       A ``compile-cold`` and a ``compile-warm`` row.
@@ -642,7 +697,8 @@ def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
       RuntimeError: a child process failed (its stderr's end in the message).
     """
     argv = [sys.executable, "-m", FIRST_RESULT_MODULE, "--batch", str(batch)]
-    argv += ["--steps", str(steps), "--cache-dir", cache_dir]
+    cache_dir = os.path.join(cache_dir, backend)
+    argv += ["--steps", str(steps), "--cache-dir", cache_dir, "--backend", backend]
     rows = []
     for label in ("cold", "warm"):
         launched = time.time()
@@ -654,7 +710,7 @@ def compile_cache_rows(batch: int, steps: int, cache_dir: str) -> list[dict]:
         r = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append(
             _row(
-                "mjx",
+                backend,
                 f"compile-{label}",
                 batch,
                 steps,
@@ -795,44 +851,68 @@ def _suite_rows(
     cache_dir,
     profile_dir,
     profile_steps,
+    jax_backends,
 ) -> Iterator[dict]:
-    """The suite's rows in order, each as soon as it is measured."""
+    """The suite's rows in order, each as soon as it is measured; the JAX backends' rows of a
+    size one after the other."""
     if "parity" in parts:
-        yield parity_row(model, params, PARITY_BATCH, steps)
+        for backend in jax_backends:
+            yield parity_row(model, params, PARITY_BATCH, steps, backend)
     if "compile" in parts:
-        yield from compile_cache_rows(min(batches[0], COMPILE_BATCH), steps, cache_dir)
+        for backend in jax_backends:
+            yield from compile_cache_rows(
+                min(batches[0], COMPILE_BATCH), steps, cache_dir, backend
+            )
     if "forward" in parts:
         for batch in batches:
-            yield forward_row(model, params, batch, steps)
+            for backend in jax_backends:
+                yield forward_row(model, params, batch, steps, backend)
     if "forward-variants" in parts:
         for options in variants:
             if set(options) != {"checkpoint_every"}:  # blocks change reverse mode only
-                yield forward_row(model, params, variant_batch, steps, **options)
+                for backend in jax_backends:
+                    yield forward_row(
+                        model, params, variant_batch, steps, backend, **options
+                    )
     if "gradient" in parts:
-        yield gradient_row(model, params, grad_batch, steps)
-        yield gradient_row(
-            model, params, grad_batch, steps, run=False, checkpoint_every=None
-        )
-    if "gradient-variants" in parts:
-        for options in variants:
-            yield gradient_row(model, params, grad_batch, steps, **options)
-    if "profile" in parts:
-        for options in variants or ({},):
-            yield from profile_rows(
+        for backend in jax_backends:
+            yield gradient_row(model, params, grad_batch, steps, backend=backend)
+            yield gradient_row(
                 model,
                 params,
                 grad_batch,
-                profile_steps,
-                profile_dir,
-                forward_batch=batches[0],
-                **options,
+                steps,
+                run=False,
+                backend=backend,
+                checkpoint_every=None,
             )
+    if "gradient-variants" in parts:
+        for options in variants:
+            for backend in jax_backends:
+                yield gradient_row(
+                    model, params, grad_batch, steps, backend=backend, **options
+                )
+    if "profile" in parts:
+        for options in variants or ({},):
+            for backend in jax_backends:
+                yield from profile_rows(
+                    model,
+                    params,
+                    grad_batch,
+                    profile_steps,
+                    profile_dir,
+                    forward_batch=batches[0],
+                    backend=backend,
+                    **options,
+                )
     if "fit" in parts:
-        yield from fit_rows(grad_batch, steps)
+        for backend in jax_backends:
+            yield from fit_rows(grad_batch, steps, backend=backend)
     if "fit-host" in parts:
         yield fit_host_row(grad_batch)
     if "plant" in parts:  # nominal and per-configuration plants, each beside the other
-        for backend, batch in (("mujoco", c_batch), ("mjx", batches[0])):
+        sizes = [("mujoco", c_batch)] + [(b, batches[0]) for b in jax_backends]
+        for backend, batch in sizes:
             yield simulate_row(model, params, batch, steps, backend)
             yield simulate_row(model, params, batch, steps, backend, plant=True)
     if "cpu" in parts:  # this host's CPUs: MuJoCo C with the controller, naive, engine
@@ -853,10 +933,12 @@ def suite(
     profile_dir: str | None = None,
     profile_steps: int = PROFILE_STEPS,
     log: Callable[[dict], None] | None = None,
+    jax_backends: Sequence[str] = ("mjx",),
 ) -> dict:
     """The full benchmark in one process on one machine (see BENCHMARKS.md).
 
-    Parts (`SUITE_PARTS`): ``parity`` (MJX against the C oracle), ``compile`` (cold and warm
+    Parts (`SUITE_PARTS`), each over ``jax_backends`` where it times a JAX backend:
+    ``parity`` (the JAX backend against the C oracle), ``compile`` (cold and warm
     persistent cache in fresh processes), ``forward`` (MJX over ``batches``), ``gradient``
     (at ``grad_batch``, and the program without checkpoints compiled only), ``cpu`` (the C
     backend, the naive loop and the engine alone at ``c_batch``), ``forward-variants`` and
@@ -887,6 +969,8 @@ def suite(
       profile_dir: where the profiles' traces go (default: a new temporary folder).
       profile_steps: control steps of the profiled programs.
       log: called with each row as soon as it is measured.
+      jax_backends: the JAX backends whose rows the parts measure (``"mjx"``, ``"chain"``),
+        each size's rows one backend after the other.
 
     Returns:
       ``{"environment": provenance.environment(), "results": [row, ...]}``.
@@ -926,6 +1010,7 @@ def suite(
         cache_dir=cache_dir,
         profile_dir=profile_dir,
         profile_steps=profile_steps,
+        jax_backends=jax_backends,
     )
     for row in rows_in_order:
         if "XLA_FLAGS" in os.environ:

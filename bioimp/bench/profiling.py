@@ -149,6 +149,113 @@ def kernels_of(hlo: str) -> dict[str, dict]:
     return out
 
 
+_COMPUTATION = re.compile(r"^(?:ENTRY )?%(?P<name>[\w.\-]+) .*\{\s*$")
+# instructions that launch nothing: they name, group or reinterpret buffers
+_FREE_OPS = ("parameter", "get-tuple-element", "tuple", "constant", "bitcast")
+
+
+def _computations(hlo: str) -> tuple[dict, str | None]:
+    """The HLO text's computations, name -> [(op, rest of the line)], and the entry's name."""
+    comps, entry, current = {}, None, None
+    for line in hlo.splitlines():
+        head = _COMPUTATION.match(line)
+        if head:
+            current = head["name"]
+            comps[current] = []
+            if line.startswith("ENTRY"):
+                entry = current
+            continue
+        if line.startswith("}"):
+            current = None
+            continue
+        m = _INSTRUCTION.match(line)
+        if m and current is not None:
+            comps[current].append((m["op"], m["rest"]))
+    return comps, entry
+
+
+def _called(rest: str, *keys: str) -> list[str]:
+    """The computations an instruction names under ``keys`` (``body=%b``, ``to_apply=%f``,
+    ``branch_computations={%t, %f}``)."""
+    names = []
+    for key in keys:
+        m = re.search(key + r"=(\{[^}]*\}|%?[\w.\-]+)", rest)
+        if m:
+            names += [n.lstrip("%") for n in re.findall(r"%?[\w.\-]+", m.group(1))]
+    return names
+
+
+def loop_kernels(hlo: str, steps: int | None = None) -> dict:
+    """Kernels per iteration of the compiled program's loops, from its optimised HLO text.
+
+    A kernel is an instruction of a loop body that launches work: a fusion, a custom call, a
+    copy, or an unfused op (XLA:CPU leaves many ops unfused), not a parameter, tuple or
+    bitcast. A loop nested in a body counts its own body's kernels once (its trip count is
+    not in the text) and is counted under ``nested_loops``; a conditional counts its largest
+    branch.
+
+    Args:
+      hlo: ``jax.jit(f).lower(...).compile().as_text()``.
+      steps: the run's control steps: only the loops that XLA knows run this many times are
+        the step's (XLA hoists small loops out of the step, to run once); None for all.
+
+    Returns:
+      ``{"loops": [{"body", "trips", "kernels", "nested_loops"}, ...]`` (the outermost while
+      loops in program order: a run's scan, and under `jax.grad` its forward and backward
+      sweeps; ``trips`` XLA's known trip count or None), ``"kernels_per_step"`` (the sum over
+      the step's loops: one iteration of each per control step)}.
+    """
+    comps, entry = _computations(hlo)
+
+    def count(name: str, seen: tuple) -> tuple[int, int]:
+        kernels = nested = 0
+        for op, rest in comps.get(name, ()):
+            if op == "while":
+                for body in _called(rest, "body"):
+                    if body not in seen:
+                        k, m = count(body, seen + (body,))
+                        kernels, nested = kernels + k, nested + 1 + m
+            elif op == "conditional":
+                branches = _called(
+                    rest, "branch_computations", "true_computation", "false_computation"
+                )
+                sizes = [count(b, seen + (b,)) for b in branches if b not in seen]
+                if sizes:
+                    k, m = max(sizes)
+                    kernels, nested = kernels + k + 1, nested + m
+            elif op == "call":
+                for callee in _called(rest, "to_apply"):
+                    k, m = count(callee, seen + (callee,))
+                    kernels, nested = kernels + k, nested + m
+            elif op not in _FREE_OPS:
+                kernels += 1
+        return kernels, nested
+
+    loops = []
+
+    def outer(name: str, seen: tuple) -> None:
+        for op, rest in comps.get(name, ()):
+            if op == "while":
+                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', rest)
+                trips = int(trips.group(1)) if trips else None
+                for body in _called(rest, "body"):
+                    k, m = count(body, seen + (body,))
+                    loops.append(
+                        {"body": body, "trips": trips, "kernels": k, "nested_loops": m}
+                    )
+            elif op == "call":
+                for callee in _called(rest, "to_apply"):
+                    if callee not in seen:
+                        outer(callee, seen + (callee,))
+
+    if entry is not None:
+        outer(entry, (entry,))
+    per_step = sum(
+        x["kernels"] for x in loops if steps is None or x["trips"] in (steps, None)
+    )
+    return {"loops": loops, "kernels_per_step": per_step}
+
+
 def _cost(compiled) -> dict:
     cost = compiled.cost_analysis()
     if isinstance(cost, (list, tuple)):  # older jax: one dict per module

@@ -85,13 +85,16 @@ def row_line(row: dict) -> str:
         )
     if "profile" in row:
         return (
-            f"{row['mode']} batch {row['batch']} x {row['steps']} steps {_options(row)}\n"
-            + profiling.format_summary(row["profile"])
+            f"{row['backend']} {row['mode']} batch {row['batch']} x {row['steps']} steps "
+            f"{_options(row)}\n" + profiling.format_summary(row["profile"])
         )
+    kernels = row.get("kernels_per_step")
     return (
         f"{row['backend']:<8} {row['mode']:<14} {row['batch']:>7} {row['steps']:>5} "
         f"{row.get('compile_s', 0.0):>8.2f} {_number(row.get('steps_per_s'), ',.0f'):>14} "
-        f"{_number(row.get('bytes_per_config_step'), ',.1f'):>10} {_options(row)}"
+        f"{_number(row.get('bytes_per_config_step'), ',.1f'):>10} "
+        + (f"{kernels} kernels/step " if kernels is not None else "")
+        + _options(row)
     )
 
 
@@ -108,8 +111,9 @@ def markdown(result: dict) -> str:
     lines = [
         _device_line(result["environment"], mjx=True),
         "",
-        "| backend | mode | batch | steps | compile s | steps/s | B per config-step | options |",
-        "|---|---|---|---|---|---|---|---|",
+        "| backend | mode | batch | steps | compile s | steps/s | B per config-step | "
+        "kernels per step | options |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     rows = result["results"]
     for r in rows:
@@ -118,7 +122,8 @@ def markdown(result: dict) -> str:
         lines.append(
             f"| {r['backend']} | {r['mode']} | {r['batch']:,} | {r['steps']} | "
             f"{r.get('compile_s', 0.0):.2f} | {_number(r.get('steps_per_s'), ',.0f')} | "
-            f"{_number(r.get('bytes_per_config_step'), ',.1f')} | {_options(r, ', ')} |"
+            f"{_number(r.get('bytes_per_config_step'), ',.1f')} | "
+            f"{_number(r.get('kernels_per_step'), ',.0f')} | {_options(r, ', ')} |"
         )
     for r in rows:
         if r["mode"] == "parity":
@@ -126,7 +131,8 @@ def markdown(result: dict) -> str:
     for r in rows:
         if "profile" in r:
             title = (
-                f"{r['mode']}, {r['batch']:,} x {r['steps']} steps {_options(r, ', ')}"
+                f"{r['backend']} {r['mode']}, {r['batch']:,} x {r['steps']} steps "
+                f"{_options(r, ', ')}"
             )
             lines += ["", title, "```", profiling.format_summary(r["profile"]), "```"]
     return "\n".join(lines)

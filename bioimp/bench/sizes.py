@@ -1,7 +1,10 @@
 """The benchmark's names and default sizes, apart from the code that runs it (no JAX import), so
 the command line can offer them as defaults without loading the simulator."""
 
-BENCH_BACKENDS = ("mjx", "mujoco", "naive", "physics", "rollout")
+BENCH_BACKENDS = ("chain", "mjx", "mujoco", "naive", "physics", "rollout")
+# the backends whose rows the suite times (`bioimp.sim.JAX_BACKENDS`), and its default
+JAX_BENCH_BACKENDS = ("chain", "mjx")
+SUITE_BACKENDS = ("mjx",)
 DEFAULT_BATCH = 64
 DEFAULT_STEPS = 2000  # 1 s at the arm's 2000 Hz
 SUITE_PARTS = (

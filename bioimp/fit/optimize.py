@@ -42,7 +42,9 @@ GRADIENTS = ("reverse", "forward")
 class Problem:
     """What a fit evaluates: a task's model and reference, the fixed gains, the fitted
     parameters, the loss weights and the horizon; with ``robust``, each start's loss is
-    aggregated over a fixed sample of plants (`bioimp.fit.robust`)."""
+    aggregated over a fixed sample of plants (`bioimp.fit.robust`). ``backend`` is the JAX
+    backend the loss and its gradient run on (`bioimp.sim.JAX_BACKENDS`; default
+    `bioimp.sim.jax_backend` of the task's model: the chain backend where it runs it)."""
 
     task: object
     fit_params: tuple
@@ -52,8 +54,17 @@ class Problem:
     gradient: str = "reverse"
     truncate_every: int | None = None
     robust: object = None  # a `bioimp.fit.robust.Robust`: the loss over sampled plants
+    backend: str | None = None
 
     def __post_init__(self):
+        if self.backend is not None and self.backend not in sim.JAX_BACKENDS:
+            raise BioimpError(
+                f"backend: a fit differentiates through a JAX backend, one of "
+                f"{', '.join(sim.JAX_BACKENDS)}; got {self.backend!r}"
+            )
+        model = self.task.model()
+        backend = self.backend or sim.jax_backend(model)
+        object.__setattr__(self, "backend", sim.check_backend(backend, model))
         if self.gradient not in GRADIENTS:
             raise BioimpError(
                 f"gradient: {self.gradient!r} is not one of {', '.join(GRADIENTS)}"
@@ -340,7 +351,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
             reference,
             gains,
             n_steps=problem.n_steps,
-            backend="mjx",
+            backend=problem.backend,
             force=wrench,
             truncate_every=problem.truncate_every,
             plant=plant,
@@ -707,8 +718,9 @@ def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
 
 
 def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
-    """The metrics and loss of (S, P) values by the forward simulator: ``"mjx"`` (as fitted:
-    `bioimp._fields.mjx_dtype`) or ``"mujoco"`` (the C engine, float64). With sampled plants
+    """The metrics and loss of (S, P) values by the forward simulator: a JAX backend (the
+    problem's is as fitted, in `bioimp._fields.mjx_dtype`) or ``"mujoco"`` (the C engine,
+    float64). With sampled plants
     the metrics are their mean over the plants, ``loss`` the aggregate, and ``loss_per_plant``
     (S, M) each plant's."""
     _check_init(problem, values, "values")  # (S, P), finite, inside the bounds

@@ -291,7 +291,7 @@ def _run_locked(
                 k: np.asarray(v)[0]
                 for k, v in optimize.evaluate(problem, values, backend).items()
             }
-            for backend in ("mjx", "mujoco")
+            for backend in (problem.backend, "mujoco")
         }
     fitted = fitted_fields(problem, result.values[best])
     history = result.columns()
@@ -305,6 +305,7 @@ def _run_locked(
         "seed": spec.seed,
         "task": problem.task.settings(),
         "n_steps": problem.n_steps,
+        "backend": problem.backend,  # the fit's; the evaluation adds the C engine
         "started": started,
         "ended": store.now(),
         "iterations": result.iterations,
@@ -317,7 +318,7 @@ def _run_locked(
         ),
         "fitted_gains": fitted,
         # both as the fit's own program computed them (the evaluation below re-runs both
-        # with the forward simulator, on MJX and on the C engine)
+        # with the forward simulator, on the fit's backend and on the C engine)
         "loss": {
             "initial": float(history["loss"][first][0]),
             "fitted": float(result.losses[best]),

@@ -49,7 +49,7 @@ import os
 import numpy as np
 
 from bioimp import _fields as fields
-from bioimp import params, robots
+from bioimp import params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 
@@ -136,11 +136,17 @@ class FitSpec:
 
     def hash(self) -> str:
         """SHA-256 (16 hex digits) of the resolved spec, the task's file digests, bioimp's
-        version and, in float64 (``JAX_ENABLE_X64``), the precision: a checkpoint of one
-        precision is not resumed in the other. A float32 fit's hash has no precision entry."""
+        version, the JAX backend the fit differentiates through (`bioimp.sim.jax_backend` of
+        the task's robot) and, in float64 (``JAX_ENABLE_X64``), the precision: a checkpoint of
+        one backend or precision is not resumed in another. A float32 fit's hash has no
+        precision entry."""
+        backend = sim.jax_backend(self.loaded_task.model()) if self.loaded_task else None
         return fields.digest(
             fields.identity(
-                self.to_json(), self.inputs, precision=fields.mjx_precision()
+                self.to_json(),
+                self.inputs,
+                backend=backend,
+                precision=fields.mjx_precision(),
             )
         )
 

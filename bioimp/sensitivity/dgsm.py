@@ -1,4 +1,4 @@
-"""Derivative-based global sensitivity measures (DGSM), the derivatives by autodiff (MJX).
+"""Derivative-based global sensitivity measures (DGSM), the derivatives by autodiff (a JAX backend).
 
 Sobol' and Kucherenko (2009): for a parameter u_i uniform on [0, 1] (the study's unit cube:
 linear in the value, or in its logarithm for a log-scaled parameter, `bioimp.sensitivity.methods`),
@@ -10,7 +10,7 @@ The samples are ``base_samples`` points of a scrambled Sobol' sequence (`SALib.s
 generator family, here `scipy.stats.qmc.Sobol` seeded by the spec's seed), evaluated as a sweep of
 points (chunked, vmapped, sharded, one verified Parquet file per chunk, resumable); each chunk's
 derivatives are one forward-mode run (`jax.jvp`, one tangent per parameter, vmapped) through
-`bioimp.simulate` on MJX, written beside the metrics as columns ``d(<metric>)/d(<parameter>)``
+`bioimp.simulate` on a JAX backend, written beside the metrics as columns ``d(<metric>)/d(<parameter>)``
 (`column`, in unit-cube coordinates). The estimator is ours: SALib's `SALib.analyze.dgsm` takes
 its derivatives by finite differences of its own perturbed sample (`SALib.sample.finite_diff`),
 which is what autodiff replaces here; the formulas are those above. The 95 % half-widths are
@@ -109,7 +109,7 @@ def evaluator(spec):
                 plan.reference,
                 gains,
                 n_steps=plan.n_steps,
-                backend="mjx",
+                backend=plan.backend,
                 force=plan.profiles,
                 force_weights=force_weights,
                 goal=goal,
@@ -138,10 +138,10 @@ def evaluator(spec):
         return pushed
 
     def evaluate_chunk(plan, chunk):
-        if plan.backend != "mjx":
+        if plan.backend not in sim.JAX_BACKENDS:
             raise BioimpError(
-                "backend: DGSM's derivatives come from autodiff through MJX; give "
-                "--backend mjx (or leave it out)"
+                "backend: DGSM's derivatives come from autodiff through a JAX backend; give "
+                f"--backend {' or '.join(sim.JAX_BACKENDS)} (or leave it out)"
             )
         ids = chunk.ids
         rows = ids

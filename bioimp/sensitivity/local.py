@@ -1,9 +1,9 @@
-"""Local elasticities by forward-mode autodiff through the closed loop (MJX).
+"""Local elasticities by forward-mode autodiff through the closed loop (a JAX backend).
 
 At the nominal point (the task's gains with the spec's [fixed] applied; a ``.scale`` factor at 1),
 the elasticity of metric m to parameter p is d(log m) / d(log p) = (p / m) dm/dp: the relative
 change of the metric per relative change of the parameter. Each parameter is one `jax.jvp`
-tangent, p e_p, pushed through one MJX run; the P tangents are vmapped, so the nominal run is
+tangent, p e_p, pushed through one run of a JAX backend (the chain where it runs the model); the P tangents are vmapped, so the nominal run is
 computed once and no reverse pass or checkpoint is needed. Gains, and the plant parameters whose
 nominal value is positive (``model.mass_scale`` at 1, ``model.damping`` and ``model.armature``
 at the model's values): the plant differs from the compensated model by the tangent only. A task
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bioimp import _fields, adaptation, params, robots, sim
+from bioimp import _fields, adaptation, params, robots, sim, tasks
 from bioimp.errors import BioimpError
 
 
@@ -90,13 +90,27 @@ def _nominal(sweep) -> dict:
     return out
 
 
-def metric_function(spec, dtype=None, model=None):
-    """``theta (P,) -> {metric: value}`` at one configuration, differentiable (MJX), in
-    ``dtype`` (default `bioimp._fields.mjx_dtype`: float32, or float64 under JAX_ENABLE_X64)."""
+def jax_backend(spec, backend=None, model=None) -> str:
+    """The JAX backend the derivatives go through: ``backend``, else the spec's, else the
+    task model's own (`bioimp.sim.jax_backend`: the chain backend where it runs the model)."""
+    chosen = backend or spec.sweep.backend
+    if chosen is not None:
+        return chosen
+    task = spec.sweep.loaded_task
+    if task is None:
+        task = tasks.get(spec.sweep.task)
+    return sim.jax_backend(model if model is not None else task.model())
+
+
+def metric_function(spec, dtype=None, model=None, backend=None):
+    """``theta (P,) -> {metric: value}`` at one configuration, differentiable (through
+    ``backend``, default `jax_backend`), in ``dtype`` (default `bioimp._fields.mjx_dtype`:
+    float32, or float64 under JAX_ENABLE_X64)."""
     dtype = dtype or _fields.mjx_dtype()
     sweep = spec.sweep
     task = sweep.loaded_task
     model = model if model is not None else task.model()
+    backend = jax_backend(spec, backend, model)
     joints = robots.joint_names(model)
     reference = task.reference()
     if dtype == jnp.float64:
@@ -133,7 +147,7 @@ def metric_function(spec, dtype=None, model=None):
             reference,
             gains,
             n_steps=n_steps,
-            backend="mjx",
+            backend=backend,
             force=wrench,
             plant=plant,
             checkpoint_every=None,  # forward mode keeps no residuals to checkpoint
@@ -148,13 +162,13 @@ def metric_function(spec, dtype=None, model=None):
     return metrics_of, n_steps
 
 
-def elasticities(spec, dtype=None, model=None) -> tuple[list, dict]:
+def elasticities(spec, dtype=None, model=None, backend=None) -> tuple[list, dict]:
     """Rows ``{"metric", "parameter", "index": "elasticity", "value", "conf": None}`` and the
-    nominal metric values."""
+    nominal metric values, through ``backend`` (default `jax_backend`)."""
     dtype = dtype or _fields.mjx_dtype()
     nominal = nominal_values(spec)
     theta = jnp.asarray([nominal[n] for n in spec.names], dtype)
-    fn, _ = metric_function(spec, dtype, model)
+    fn, _ = metric_function(spec, dtype, model, backend)
     tangents = jnp.diag(theta)  # d/d(log p) = p d/dp
 
     @jax.jit

@@ -46,6 +46,7 @@ from bioimp.errors import BioimpError
 from bioimp.sensitivity import methods
 from bioimp.sensitivity.spec import SensitivitySpec
 from bioimp.sweep import execute, results, store
+from bioimp.sweep.spec import JAX_BACKENDS
 
 SAMPLES = "samples"
 OWNED = (
@@ -59,7 +60,6 @@ OWNED = (
     "tornado.png",
     "spec.toml",
 )
-
 
 # what `provenance.write_bytes` leaves of one of the files above if killed mid-write
 TEMP_FILE = re.compile(r"^\.(" + "|".join(map(re.escape, OWNED)) + r")\..+\.tmp$")
@@ -322,12 +322,13 @@ def run(
     out_dir = os.path.abspath(os.fspath(out_dir))
     local = spec.method == "local"
     _check_dir(out_dir, overwrite, local)
-    if spec.method in ("local", "dgsm"):  # autodiff through MJX
-        if backend not in (None, "mjx"):
+    if spec.method in ("local", "dgsm"):  # autodiff through a JAX backend
+        if backend not in (None, *JAX_BACKENDS):
             what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[spec.method]
             raise BioimpError(
-                f"backend: {what} come from autodiff through MJX; {backend!r} cannot give "
-                'them (use "mjx" or leave it out)'
+                f"backend: {what} come from autodiff through a JAX backend; {backend!r} "
+                f"cannot give them (use {' or '.join(map(repr, JAX_BACKENDS))} or leave "
+                "it out)"
             )
     created = store.make_dir(out_dir)
     try:
@@ -336,7 +337,7 @@ def run(
             _check_dir(out_dir, overwrite, local)
             _remove_temporary_files(out_dir)
             if local:
-                return _run_local(spec, out_dir, plots)
+                return _run_local(spec, out_dir, plots, backend)
             return _run_sampled(
                 spec, out_dir, backend, overwrite, progress, plots, evaluator, log
             )
@@ -348,9 +349,9 @@ def run(
 def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, log):
     t0 = time.perf_counter()
     if spec.method == "dgsm":
-        from bioimp.sensitivity import dgsm
+        from bioimp.sensitivity import dgsm, local
 
-        backend = "mjx"
+        backend = local.jax_backend(spec, backend)
         evaluator = evaluator or dgsm.evaluator(spec)
     manifest = execute.run(
         spec.sweep,
@@ -385,10 +386,10 @@ def _run_sampled(spec, out_dir, backend, overwrite, progress, plots, evaluator, 
     return _write(spec, out_dir, rows, meta, plots)
 
 
-def _run_local(spec, out_dir, plots) -> dict:
+def _run_local(spec, out_dir, plots, backend=None) -> dict:
     with contextlib.ExitStack() as stack:
         samples = _held_samples(out_dir, stack)
-        meta, rows = _local(spec)
+        meta, rows = _local(spec, backend)
         _remove_own_files(out_dir)
         if samples is not None:  # those of the sampled study this one replaces
             store.clear(samples)
@@ -398,15 +399,16 @@ def _run_local(spec, out_dir, plots) -> dict:
     return _write(spec, out_dir, rows, meta, plots)
 
 
-def _local(spec) -> tuple[dict, list]:
+def _local(spec, backend=None) -> tuple[dict, list]:
     from bioimp.sensitivity import local
 
     t0 = time.perf_counter()
-    rows, nominal = local.elasticities(spec)
+    backend = local.jax_backend(spec, backend)
+    rows, nominal = local.elasticities(spec, backend=backend)
     rows = [{**r, "non_finite": 0} for r in rows]
-    _, n_steps = local.metric_function(spec)
+    _, n_steps = local.metric_function(spec, backend=backend)
     meta = {
-        "spec_hash": spec.hash("mjx"),
+        "spec_hash": spec.hash(backend),
         "spec": spec.to_json(),
         "inputs": spec.sweep.inputs,
         "method": "local",
@@ -414,7 +416,7 @@ def _local(spec) -> tuple[dict, list]:
         "nominal_values": local.nominal_values(spec),
         "nominal_metrics": nominal,
         "samples": 0,
-        "backend": "mjx",
+        "backend": backend,
         "n_steps": n_steps,
         "metrics": {m: {"status": "analysed", "non_finite": 0} for m in spec.metrics},
         "evaluation_wall_s": time.perf_counter() - t0,

@@ -4,7 +4,7 @@
     task = "pouring"
     duration = 1.0                 # optional, as in a sweep spec; so are seed, chunk_size, backend
     method = "morris"              # morris | sobol (`bioimp.sensitivity.methods`) | dgsm
-                                   # (`bioimp.sensitivity.dgsm`: autodiff through MJX) | local
+                                   # (`bioimp.sensitivity.dgsm`: autodiff through a JAX backend) | local
                                    # (`bioimp.sensitivity.local`: elasticities at the nominal point)
     metrics = ["rmse", "effort", "score"]   # default: rmse, effort, max_abs_error, score
     max_diverged = 0.0             # the fraction of samples a metric may lose (`bioimp.sensitivity`)
@@ -46,6 +46,7 @@ from bioimp.errors import BioimpError
 from bioimp.sensitivity import methods
 from bioimp.sweep import design
 from bioimp.sweep import spec as sweep_spec
+from bioimp.sweep.spec import JAX_BACKENDS
 
 OWN_KEYS = {"method", "metrics", "max_diverged", "morris", "sobol", "dgsm"}
 METHODS = methods.METHODS + ("local",)
@@ -90,10 +91,10 @@ class SensitivitySpec:
     def hash(self, backend: str | None = None) -> str:
         """SHA-256 (16 hex digits) of the study's identity: the resolved spec, its inputs, the
         backend that evaluates it (``backend``, else the spec's, else ``"default"``) and, for an
-        MJX study in float64 (``JAX_ENABLE_X64``), the precision: two studies whose results may
-        differ never share it."""
+        JAX backend's study in float64 (``JAX_ENABLE_X64``), the precision: two studies whose
+        results may differ never share it."""
         backend = backend or self.sweep.backend or "default"
-        precision = fields.mjx_precision() if backend == "mjx" else None
+        precision = fields.mjx_precision() if backend in JAX_BACKENDS else None
         return fields.digest(
             fields.identity(
                 self.to_json(), self.sweep.inputs, backend=backend, precision=precision
@@ -186,11 +187,12 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         from bioimp.sensitivity import dgsm
 
         dgsm.check_params(sweep.axes)
-    if method in ("dgsm", "local") and sweep.backend not in (None, "mjx"):
+    if method in ("dgsm", "local") and sweep.backend not in (None, *JAX_BACKENDS):
         what = {"local": "elasticities", "dgsm": "DGSM's derivatives"}[method]
         raise BioimpError(
-            f"backend: {what} come from autodiff through MJX; {sweep.backend!r} cannot "
-            'give them (use "mjx" or leave it out)'
+            f"backend: {what} come from autodiff through a JAX backend; "
+            f"{sweep.backend!r} cannot give them (use {' or '.join(map(repr, JAX_BACKENDS))} "
+            "or leave it out)"
         )
     names = [a.name for a in sweep.axes]
     if method == "local":  # no samples: one forward-mode run at the nominal point

@@ -6,12 +6,20 @@ trajectory), the errors e, e_dot (Eqs. 10-11), the law's new K and u and the tor
 motors' limits, an optional external wrench at the end effector (the J^T F of Eq. 7), and one
 physics step at the model's timestep. Metrics accumulate in the loop (`bioimp.metrics`).
 
-Two backends sit behind `simulate`:
+Three backends sit behind `simulate`:
 
-- ``"mjx"``: MuJoCo MJX, the whole run one `lax.scan`, vmapped over the gains, compiled once per
-  (model, options, batch shape); differentiable (``jax.grad`` through `simulate` works).
+- ``"chain"``: the serial-chain dynamics written directly in JAX (`bioimp.sim._chain`), for
+  models that are a chain of hinge joints without contacts (the built-in arms and users' MJCF
+  of that shape); the default on an accelerator wherever it applies.
+- ``"mjx"``: MuJoCo MJX, for any model MJX runs (joint-limit constraints included).
 - ``"mujoco"``: the MuJoCo C engine through `mujoco.batch`, multi-threaded, float64; the default
-  when JAX sees no accelerator, and the oracle for the MJX path.
+  when JAX sees no accelerator, and the oracle for the JAX backends.
+
+The two JAX backends share one closed loop (`bioimp.sim._loop`): the whole run one `lax.scan`,
+vmapped over the gains, compiled once per (backend, model, options, batch shape) and
+differentiable (``jax.grad`` and ``jax.jvp`` through `simulate` work). Each is one module that
+prepares a model (``Plant``) and supplies its physics step; one registry maps their names
+(`JAX_BACKENDS`) to those modules.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import numpy as np
 
 from bioimp import _fields, adaptation, dmp, robots
 from bioimp.errors import BioimpError
-from bioimp.sim import _plant, _programs, mjx_backend, mujoco_backend
+from bioimp.sim import _plant, _programs, chain_backend, mjx_backend, mujoco_backend
 from bioimp.sim._control import TRACE_FIELDS
 from bioimp.sim._inputs import (
     check_dmp_reference,
@@ -46,9 +54,13 @@ from bioimp.sim._options import (
 )
 from bioimp.sim._plant import FRICTION_VELOCITY, PlantParams, plant_params
 
-BACKENDS = ("mjx", "mujoco")
+# the JAX backends: name -> module with ``Plant(model, joint_limits)`` and ``batched``
+_JAX_MODULES = {"chain": chain_backend, "mjx": mjx_backend}
+JAX_BACKENDS = tuple(_JAX_MODULES)
+BACKENDS = (*JAX_BACKENDS, "mujoco")
 __all__ = [
     "BACKENDS",
+    "JAX_BACKENDS",
     "COMPENSATIONS",
     "FRICTION_VELOCITY",
     "JOINT_LIMITS",
@@ -59,6 +71,8 @@ __all__ = [
     "check_backend",
     "default_backend",
     "device_name",
+    "is_chain",
+    "jax_backend",
     "physics_model",
     "plant_params",
     "simulate",
@@ -71,11 +85,11 @@ class SimResult:
 
     Attributes:
       metrics: name -> array of shape ``batch`` (or ``batch + (n_joints,)`` for per-joint ones); see
-        `bioimp.metrics`. JAX arrays from the MJX backend (so they can be differentiated), numpy
-        from the C backend.
+        `bioimp.metrics`. JAX arrays from the JAX backends (so they can be differentiated),
+        numpy from the C backend.
       traces: None, or name -> ``batch + (n_steps / trace_every, n_joints)`` arrays (`TRACE_FIELDS`)
         sampled at t = i * trace_every * dt: the compliant profile Omega of Eq. 15.
-      backend: the backend that ran.
+      backend: the backend that ran (one of `BACKENDS`).
       device: where it ran, e.g. ``"cpu:cpu"`` or ``"gpu:NVIDIA H100 80GB HBM3"``.
       dt: the control period, s.
     """
@@ -88,20 +102,55 @@ class SimResult:
 
 
 def device_name() -> str:
-    """Where MJX runs, e.g. ``"gpu:NVIDIA H100 80GB HBM3"`` or ``"cpu:cpu"``."""
+    """Where the JAX backends run, e.g. ``"gpu:NVIDIA H100 80GB HBM3"`` or ``"cpu:cpu"``."""
     return mjx_backend.device_name()
 
 
-def check_backend(backend) -> str:
-    """``backend`` if it is one of `BACKENDS`, else a named error."""
+def check_backend(backend, model=None) -> str:
+    """``backend`` if it is one of `BACKENDS` (and, given ``model``, runs it: the chain backend
+    only runs serial chains, `is_chain`), else a named error."""
     if backend not in BACKENDS:
         raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "chain" and model is not None and not is_chain(model):
+        try:
+            chain_backend.check_model(model)
+        except BioimpError as err:
+            raise BioimpError(
+                f'backend: "chain" does not run this model ({err}); use backend="mjx"'
+            ) from None
     return backend
 
 
-def default_backend() -> str:
-    """``"mjx"`` when JAX has an accelerator, else ``"mujoco"`` (the C engine is faster on CPUs)."""
-    return "mjx" if jax.default_backend() != "cpu" else "mujoco"
+_CHAINS: dict = {}  # model content -> whether the chain backend runs it
+
+
+def is_chain(model) -> bool:
+    """Whether the ``"chain"`` backend runs ``model``: a serial chain of hinge joints without
+    contacts (`bioimp.sim._chain.from_model` accepts it)."""
+    content = robots.content_sha256(model)
+    if content not in _CHAINS:
+        try:
+            chain_backend.check_model(model)
+            _CHAINS[content] = True
+        except BioimpError:
+            _CHAINS[content] = False
+    return _CHAINS[content]
+
+
+def jax_backend(model=None) -> str:
+    """The JAX (differentiable) backend for ``model``: ``"chain"`` where it runs the model
+    (`is_chain`), else ``"mjx"``; without a model, the one for a chain (the built-in arms)."""
+    return "chain" if model is None or is_chain(model) else "mjx"
+
+
+def default_backend(model=None) -> str:
+    """The backend `simulate` runs when none is named: on an accelerator the JAX backend for the
+    model (`jax_backend`: ``"chain"`` for a chain, else ``"mjx"``); on a CPU the C engine
+    (``"mujoco"``): float64, and on a small CPU about as fast as the chain backend once that
+    is compiled, without the compile, so a run's wall time is lower (BENCHMARKS.md)."""
+    if jax.default_backend() != "cpu":
+        return jax_backend(model)
+    return "mujoco"
 
 
 _PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -116,23 +165,24 @@ def _dmp_rollout_batched(params, n_steps, dt, scheme):
     return jax.vmap(roll, in_axes=(_dmp_batch_axes(),))(params)
 
 
-def _plant_and_cache(model, joint_limits):
-    """The MJX plant of a model, its caches of compiled runs and of programs read back from
-    disk (`_programs`), and the key they are cached under (joint limits, precision, content),
-    built once per model object, content and JAX precision: a model edited in place (its
-    gravity, a mass, the time step) is put on the device again, and one put there in float32
-    is not one of float64."""
+def _plant_and_cache(model, joint_limits, backend="mjx"):
+    """A JAX backend's prepared plant of a model, its caches of compiled runs and of programs
+    read back from disk (`_programs`), and the key they are cached under (backend, joint limits,
+    precision, content), built once per model object, content, backend and JAX precision: a
+    model edited in place (its gravity, a mass, the time step) is prepared again, and one
+    prepared in float32 is not one of float64."""
     content = robots.content_sha256(model)
     plants = _PLANTS.setdefault(model, {})
-    key = (joint_limits, _fields.mjx_precision(), content)
+    key = (backend, joint_limits, _fields.mjx_precision(), content)
     if key not in plants:
         # the plants of the model's earlier content go
-        for old in [k for k in plants if k[2] != content]:
+        for old in [k for k in plants if k[3] != content]:
             del plants[old]
         # concrete device arrays even when the first call is traced (simulate inside jax.jit or
         # jax.grad): the plant is cached, and a cached tracer would leak into later traces
         with jax.ensure_compile_time_eval():
-            plants[key] = (mjx_backend.Plant(model, joint_limits), {}, {}, key)
+            plant = _JAX_MODULES[backend].Plant(model, joint_limits)
+            plants[key] = (plant, {}, {}, key)
     return plants[key]
 
 
@@ -154,6 +204,8 @@ def _check_gains(gains, n_joints):
                 f"gains.{name}: has shape {got}, but the gains' batch shape (that of pi) "
                 f"makes it {want}; adaptation.make builds consistent gains"
             )
+    # values too: gains edited with dataclasses.replace skip adaptation.make's checks
+    adaptation.check_values(gains)
 
 
 def simulate(
@@ -162,7 +214,7 @@ def simulate(
     gains: adaptation.Gains,
     *,
     n_steps: int | None = None,
-    backend: Literal["mjx", "mujoco"] | None = None,
+    backend: Literal["chain", "mjx", "mujoco"] | None = None,
     compensation: str = "bias",
     law: str = "biomimetic",
     force=None,
@@ -190,7 +242,7 @@ def simulate(
       gains: `bioimp.adaptation.Gains`; leading batch axes run as one compiled, vmapped call.
       n_steps: control steps; default: the explicit reference's length (required for DMPs and
         postures).
-      backend: ``"mjx"`` or ``"mujoco"``; default `default_backend()`.
+      backend: ``"chain"``, ``"mjx"`` or ``"mujoco"``; default `default_backend` of the model.
       compensation: ``"bias"`` (default), ``"gravity"`` or ``"none"``.
       law: ``"biomimetic"`` (default, Eqs. 22, 25, 26) or ``"original"`` (Eqs. 22-23).
       force: optional (n_steps, 3) force or (n_steps, 6) wrench (N, N m), world frame, at the
@@ -203,13 +255,16 @@ def simulate(
       max_qvel: |q_dot| (rad/s) beyond which a run is flagged ``diverged``.
       dmp_scheme: the DMP reference's integration scheme.
       joint_limits: ``"off"`` (default; differentiable, the ``out_of_range`` metric flags runs that
-        leave the joints' range) or ``"on"`` (MuJoCo's joint-limit constraints; see `SimOptions`).
-      checkpoint_every: MJX: steps per `jax.checkpoint`ed block, bounding the memory of
+        leave the joints' range) or ``"on"`` (MuJoCo's joint-limit constraints, MJX and C
+        backends only; see `SimOptions`).
+      checkpoint_every: JAX backends: steps per `jax.checkpoint`ed block, bounding the memory of
         `jax.grad` through the run (see `SimOptions`); no effect on the values.
-      unroll: MJX: loop steps per compiled iteration (`jax.lax.scan` unroll).
-      static_indexing: MJX: ``"auto"``, ``"slices"`` or ``"gathers"`` (see `SimOptions`).
-      damping_solve: MJX: ``"unrolled"`` or ``"mjx"`` (see `SimOptions`).
-      truncate_every: MJX: truncated backpropagation, the loop state's gradient cut every this
+      unroll: JAX backends: loop steps per compiled iteration (`jax.lax.scan` unroll).
+      static_indexing: MJX: ``"auto"``, ``"slices"`` or ``"gathers"`` (see `SimOptions`); no
+        effect on the other backends.
+      damping_solve: MJX: ``"unrolled"`` or ``"mjx"`` (see `SimOptions`); no effect on the
+        other backends.
+      truncate_every: JAX backends: truncated backpropagation, the loop state's gradient cut every this
         many steps (see `SimOptions`); no effect on the values.
       plant: None (the simulated arm is ``model``, which the controller compensates exactly), or
         the simulated arm's parameters, `PlantParams` with the gains' batch shape
@@ -223,7 +278,11 @@ def simulate(
     Raises:
       BioimpError: a reference, gains or force that do not fit the model, or a bad option.
     """
-    backend = check_backend(default_backend() if backend is None else backend)
+    if backend is None:
+        backend = default_backend(model)
+        if backend == "chain" and joint_limits == "on":
+            backend = "mjx"  # the joint-limit constraints are MJX's (and C's)
+    backend = check_backend(backend)
     if backend == "mujoco":
         given = dict(
             reference=reference,
@@ -238,7 +297,12 @@ def simulate(
         if names:
             raise BioimpError(
                 f"backend: JAX traces this call's {', '.join(names)} (jax.grad, jax.jit or "
-                'jax.vmap), and the C backend ("mujoco") runs outside JAX; use backend="mjx"'
+                'jax.vmap), and the C backend ("mujoco") runs outside JAX; use '
+                + " or ".join(
+                    f'backend="{b}"'
+                    for b in JAX_BACKENDS
+                    if b != "chain" or is_chain(model)
+                )
             )
     n = model.nu
     _check_gains(gains, n)
@@ -281,9 +345,9 @@ def simulate(
     ref, ref_batched = _with_conditions(ref, goal, tau, batch_shape, n)
     if plant is not None:
         _plant.check(plant, model, batch_shape)
-    if backend == "mjx":
-        return _simulate_mjx(
-            model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
+    if backend in _JAX_MODULES:
+        return _simulate_jax(
+            backend, model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
         )
     return _simulate_mujoco(
         model, opts, gains, ref, ref_batched, wrench, weights, dt, nthread, plant
@@ -331,9 +395,11 @@ def _dmp_batch_axes():
     return dmp.DMPParams(**{**axes, "goal": 0, "tau": 0})
 
 
-def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, plant):
-    mjx_plant, compiled, programs, plant_key = _plant_and_cache(
-        model, opts.joint_limits
+def _simulate_jax(
+    backend, model, opts, gains, ref, ref_batched, wrench, weights, dt, plant
+):
+    prepared, compiled, programs, plant_key = _plant_and_cache(
+        model, opts.joint_limits, backend
     )
     batch_ndim = len(gains.batch_shape)
     per_config_mix = weights is not None and weights.ndim > 1
@@ -349,8 +415,8 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, pla
     )
     if key not in compiled:
         compiled[key] = jax.jit(
-            mjx_backend.batched(
-                mjx_plant,
+            _JAX_MODULES[backend].batched(
+                prepared,
                 opts,
                 batch_ndim,
                 _dmp_batch_axes() if ref_batched else None,
@@ -373,7 +439,7 @@ def _simulate_mjx(model, opts, gains, ref, ref_batched, wrench, weights, dt, pla
         )
     else:
         metrics, traces = compiled[key](*args)
-    return SimResult(metrics, traces, "mjx", mjx_backend.device_name(), dt)
+    return SimResult(metrics, traces, backend, device_name(), dt)
 
 
 def _dmp_reference_f64(ref, ref_batched, opts, dt):

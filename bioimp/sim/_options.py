@@ -11,7 +11,7 @@ COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
 STATIC_INDEXING = ("auto", "slices", "gathers")
 DAMPING_SOLVES = ("unrolled", "mjx")
-# Steps per `jax.checkpoint`ed block of the MJX scan under reverse mode: each step alone stores
+# Steps per `jax.checkpoint`ed block of the JAX backends' scan under reverse mode: each step alone stores
 # the loop state every step and recomputes each step without stacking its residuals (the fastest
 # gradient measured, within the memory goal; BENCHMARKS.md).
 DEFAULT_CHECKPOINT_EVERY = 1
@@ -34,19 +34,19 @@ class SimOptions:
       joint_limits: ``"off"`` (default) simulates without the model's joint-limit constraints and
         flags any run whose joints leave their range (metric ``out_of_range``); ``"on"`` keeps them,
         so MJX runs MuJoCo's iterative constraint solver, whose while-loop `jax.grad` cannot
-        differentiate. The paper's movements stay inside the limits, where both agree exactly.
-      checkpoint_every: MJX only, without traces: run the scan in `jax.checkpoint`ed blocks of this
+        differentiate (the chain backend refuses it: it simulates no constraints). The paper's movements stay inside the limits, where both agree exactly.
+      checkpoint_every: JAX backends, without traces: run the scan in `jax.checkpoint`ed blocks of this
         many steps (a tuple nests blocks, outer to inner), so `jax.grad` stores the loop state once
         per block instead of every step's residuals; None stores all. A block of 1 stores the
         state every step and recomputes each step alone, without stacking its residuals (see
         `bioimp.sim._remat.checkpointed_scan`). Forward values unchanged.
-      unroll: MJX only: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
-      static_indexing: MJX only: how MJX's static tree indexing is traced (`_mjx_static_index`):
+      unroll: JAX backends: steps per iteration of the compiled loop (`jax.lax.scan`'s ``unroll``).
+      static_indexing: MJX only (no effect on the chain backend): how MJX's static tree indexing is traced (`_mjx_static_index`):
         ``"slices"``, ``"gathers"`` (MJX's own) or ``"auto"`` (slices unless JAX's default backend
         is the CPU). The same values either way.
-      damping_solve: MJX only: Euler's implicit-damping solve ``"unrolled"`` here for small arms
+      damping_solve: MJX only (no effect on the chain backend): Euler's implicit-damping solve ``"unrolled"`` here for small arms
         (`bioimp.sim._linalg`) or MJX's own (``"mjx"``). The same values to rounding.
-      truncate_every: MJX only: truncated backpropagation through time. Every this many steps
+      truncate_every: JAX backends: truncated backpropagation through time. Every this many steps
         the loop state (the arm's position and velocity, the law's K and u) passes through
         `jax.lax.stop_gradient`, so a gain's derivative only follows its effect on the state
         over the last ``truncate_every`` steps or fewer; the metrics still sum every step. None

@@ -1,16 +1,18 @@
-"""MJX programs kept on disk as exported StableHLO, so a later process does not trace them again.
+"""The JAX backends' programs kept on disk as exported StableHLO, so a later process does not
+trace them again.
 
 JAX's persistent compilation cache (`bioimp.enable_compilation_cache`) spares a second process
 XLA's compile, but not the tracing: the cache's key is the lowered program, so each process
 traces the vmapped loop again before it can look the program up, which is seconds (most of a
 warm sweep's wait for its first chunk, BENCHMARKS.md). Where that cache is enabled and has a
-local directory, `bioimp.simulate` also keeps its MJX program, exported with `jax.export`, in
+local directory, `bioimp.simulate` also keeps its program (chain or MJX), exported with
+`jax.export`, in
 the directory's ``bioimp-programs`` folder. A later process with the same key reads the program
 back (milliseconds) and calls it; its compile is then a hit in the compilation cache wherever
 JAX stored the compile (it stores those above its time threshold).
 
-The key holds everything the traced program depends on: the model's content, the run's static
-options, the inputs' tree, shapes and dtypes, the platform and device kind, JAX's precision and
+The key holds everything the traced program depends on: the backend, the model's content, the
+run's static options, the inputs' tree, shapes and dtypes, the platform and device kind, JAX's precision and
 promotion settings, the versions of the packages (`bioimp.provenance.versions`) and a digest of
 bioimp's own source files. Each file holds a checksum of its program; a file that fails it, or
 that JAX cannot read back, is exported again and replaced (atomically, so processes sharing the
@@ -142,7 +144,7 @@ def _program(fn, tree, leaves, path: str):
         except Exception as err:
             _warn_once(
                 "export",
-                f"the MJX program could not be kept on disk ({type(err).__name__}: "
+                f"the simulation program could not be kept on disk ({type(err).__name__}: "
                 f"{err}); each process traces it again",
             )
             return flat
@@ -153,7 +155,7 @@ def _program(fn, tree, leaves, path: str):
         except OSError as err:
             _warn_once(
                 "write",
-                f"the MJX program could not be written to {os.path.dirname(path)} "
+                f"the simulation program could not be written to {os.path.dirname(path)} "
                 f"({err}); later processes trace it again",
             )
     return jax.jit(program.call)

@@ -1,7 +1,8 @@
-"""The MJX backend: DMP step, adaptation law and physics step fused in one `lax.scan` body.
+"""The MJX backend: the closed loop of `bioimp.sim._loop` on MuJoCo MJX's physics step.
 
-This is the differentiable path: `rollout` is a pure function of (gains, reference, force), so
-`jax.vmap`, `jax.jit` and `jax.grad` apply to it. The physics step is MuJoCo's ``mj_step`` split as
+The general differentiable path (any model MJX runs, joint limits as constraints included):
+`rollout` is a pure function of (gains, reference, force), so `jax.vmap`, `jax.jit` and
+`jax.grad` apply to it. The physics step is MuJoCo's ``mj_step`` split as
 ``mj_step1``/``mj_step2`` are in C: position and velocity stages at the current state (so the
 controller sees the current ``qfrc_bias`` and end-effector pose), then the controls, then actuation,
 acceleration, constraint solve where the model has constraint rows, and the Euler integrator with
@@ -24,14 +25,12 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from bioimp import adaptation, dmp, metrics, robots
+from bioimp import robots
 from bioimp.errors import BioimpError
-from bioimp.sim import _linalg, _mjx_static_index
-from bioimp.sim._control import account, command, wrench_at_site
+from bioimp.sim import _linalg, _loop, _mjx_static_index
+from bioimp.sim._loop import Observation
 from bioimp.sim._model import joint_range, physics_model
 from bioimp.sim._options import SimOptions
-from bioimp.sim._plant import FRICTION_VELOCITY
-from bioimp.sim._remat import checkpointed_scan
 
 MATMUL_PRECISION = "highest"  # true float32 products on every device (see `rollout`)
 
@@ -272,6 +271,7 @@ class Plant:
         self.limits = robots.torque_limits(model)
         self.site = robots.end_effector_site(model)
         self.body = None if self.site is None else int(model.site_bodyid[self.site])
+        self.timestep = self.mx.opt.timestep
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
         self.d0 = mjx.put_data(model, data)
@@ -290,6 +290,11 @@ class Plant:
                     disableflags=opt.disableflags | mjx.DisableBit.EULERDAMP
                 )
             )
+
+    def physics(self, plant_params, dtype, opts: SimOptions) -> _Physics:
+        """One configuration's physics for `bioimp.sim._loop.rollout` (``dtype`` is the
+        device model's own)."""
+        return _Physics(self, plant_params, opts)
 
 
 def rollout(
@@ -330,155 +335,71 @@ def rollout(
         jax.default_matmul_precision(MATMUL_PRECISION),
         _mjx_static_index.patched(opts.static_indexing),
     ):
-        return _rollout(
+        return _loop.rollout(
             plant, opts, gains, reference, force, force_weights, plant_params
         )
 
 
-def _rollout(plant, opts, gains, reference, force, force_weights, plant_params):
-    mx, limits = plant.mx, jnp.asarray(plant.limits, gains.alpha.dtype)
-    if plant_params is None:
-        mx_plant, mx_advance = mx, plant.mx_advance
-    else:
-        mx_plant, mx_advance = plant_model(plant, plant_params)
-    q_range = jnp.asarray(plant.q_range, gains.alpha.dtype)
-    use_dmp = isinstance(reference, dmp.DMPParams)
-    dtype = gains.alpha.dtype
-    if use_dmp:
-        ref_state = dmp.initial_state(reference)
-        q0 = reference.x0
-        xs = {}
-    else:
-        ref_state = None
-        q0 = reference[0][0]
-        xs = {
-            "x_r": jnp.asarray(reference[0], dtype),
-            "x_r_dot": jnp.asarray(reference[1], dtype),
-        }
-    if force is not None:
-        if plant.site is None:
-            raise BioimpError("force: the model has no site to apply it at")
-        xs["force"] = jnp.asarray(force, dtype)
-        mix = (
-            jnp.ones(force.shape[1], dtype)
-            if force_weights is None
-            else jnp.asarray(force_weights, dtype)
-        )
-    if opts.truncate_every is not None:
-        xs["k"] = jnp.arange(opts.n_steps, dtype=jnp.int32)
-    d0 = plant.d0
-    # The scan carries only the state the next step needs, not MJX's whole Data: the position,
-    # velocity, time, and the solver's warm start where a constraint solver runs. Everything else
-    # in Data is recomputed from them at the start of each step (as mj_step1 would).
-    physics = _PhysicsState.of(
-        d0.replace(qpos=jnp.asarray(q0, d0.qpos.dtype)), plant.has_constraints
-    )
-    carry = (
-        physics,
-        ref_state,
-        adaptation.initial_state(gains),
-        metrics.init(gains.alpha, jnp),
-    )
+class _Physics:
+    """One configuration's MJX physics for `bioimp.sim._loop.rollout`: the state is
+    `_PhysicsState`, and each step starts from the nominal data with it (as mj_step1 would)."""
 
-    def step(carry, x):
-        physics, ref_state, adapt, acc = carry
-        x = x or {}
-        if (
-            "k" in x
-        ):  # truncated backpropagation: the state's gradient stops at a window start
-            cut = (x["k"] % opts.truncate_every == 0) & (x["k"] > 0)
-            physics, adapt = jax.tree_util.tree_map(
-                lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), (physics, adapt)
-            )
-        d = d0.replace(qpos=physics.qpos, qvel=physics.qvel, time=physics.time)
+    def __init__(self, plant: Plant, plant_params, opts: SimOptions):
+        self.plant = plant
+        self.plant_params = plant_params
+        self.damping_solve = opts.damping_solve
+        if plant_params is None:
+            self.mx_plant, self.mx_advance = plant.mx, plant.mx_advance
+        else:
+            self.mx_plant, self.mx_advance = plant_model(plant, plant_params)
+
+    def initial(self, q0) -> _PhysicsState:
+        # The scan carries only the state the next step needs, not MJX's whole Data: the
+        # position, velocity, time, and the solver's warm start where a constraint solver runs.
+        # Everything else in Data is recomputed from them at the start of each step.
+        d0 = self.plant.d0
+        return _PhysicsState.of(
+            d0.replace(qpos=jnp.asarray(q0, d0.qpos.dtype)), self.plant.has_constraints
+        )
+
+    def observe(self, physics: _PhysicsState, compensation: str) -> Observation:
+        plant, mx_plant = self.plant, self.mx_plant
+        d = plant.d0.replace(qpos=physics.qpos, qvel=physics.qvel, time=physics.time)
         if plant.has_constraints:
             d = d.replace(qacc_warmstart=physics.warmstart)
         d = mjx.fwd_velocity(mx_plant, mjx.fwd_position(mx_plant, d))
-        if use_dmp:
-            x_r, x_r_dot = ref_state.x, dmp.velocity(reference, ref_state)
-            ref_state = dmp.step(
-                reference, ref_state, mx.opt.timestep, scheme=opts.dmp_scheme
-            )
-        else:
-            x_r, x_r_dot = x["x_r"], x["x_r_dot"]
-        qfrc = None
-        if plant_params is not None:  # the controller knows only the nominal model
-            comp = _nominal_compensation(mx, d, opts.compensation)
-            qfrc = -jnp.asarray(plant_params.friction, d.qvel.dtype) * jnp.tanh(
-                d.qvel / FRICTION_VELOCITY
-            )
-        elif opts.compensation == "bias":
+        mx = plant.mx
+        if self.plant_params is not None:  # the controller knows only the nominal model
+            comp = _nominal_compensation(mx, d, compensation)
+        elif compensation == "bias":
             comp = d.qfrc_bias
-        elif opts.compensation == "gravity":
+        elif compensation == "gravity":
             comp = _bias_force(mx, d, velocity=False)
         else:
             comp = jnp.zeros_like(d.qfrc_bias)
-        q, q_dot = d.qpos, d.qvel
-        cmd = command(gains, adapt, q, q_dot, x_r, x_r_dot, comp, limits, opts.law, jnp)
-        wrench = None
-        if "force" in x:
-            wrench = wrench_at_site(
-                mix @ x["force"], d.site_xpos[plant.site], d.xipos[plant.body], jnp
-            )
+        site, body = plant.site, plant.body
+        return Observation(
+            q=d.qpos,
+            q_dot=d.qvel,
+            compensation=comp,
+            site_pos=None if site is None else d.site_xpos[site],
+            body_com=None if body is None else d.xipos[body],
+            aux=d,
+        )
+
+    def advance(self, obs: Observation, tau, wrench, qfrc):
+        d = obs.aux
         d = _physics_step(
-            plant,
-            mx_plant,
-            mx_advance,
+            self.plant,
+            self.mx_plant,
+            self.mx_advance,
             d,
-            cmd.tau.astype(d.ctrl.dtype),
+            tau.astype(d.ctrl.dtype),
             wrench,
             qfrc,
-            opts.damping_solve,
+            self.damping_solve,
         )
-        physics = _PhysicsState.of(d, plant.has_constraints)
-        acc, record = account(
-            acc,
-            cmd,
-            q=q,
-            q_dot=q_dot,
-            x_r=x_r,
-            x_r_dot=x_r_dot,
-            q_next=d.qpos,
-            q_dot_next=d.qvel,
-            limits=limits,
-            opts=opts,
-            q_range=q_range,
-            xp=jnp,
-        )
-        return (physics, ref_state, cmd.adapt, acc), record
-
-    if opts.trace_every is None:
-        carry = checkpointed_scan(
-            lambda c, x: step(c, x)[0],
-            carry,
-            xs,
-            opts.n_steps,
-            opts.checkpoint_every,
-            opts.unroll,
-        )
-        traces = None
-    else:
-        every = opts.trace_every
-        blocks = jax.tree_util.tree_map(
-            lambda a: a.reshape((-1, every) + a.shape[1:]), xs
-        )
-
-        def block(carry, xb):
-            first = jax.tree_util.tree_map(lambda a: a[0], xb)
-            rest = jax.tree_util.tree_map(lambda a: a[1:], xb)
-            carry, record = step(carry, first)
-            carry, _ = jax.lax.scan(
-                lambda c, x: (step(c, x)[0], None),
-                carry,
-                rest or None,
-                length=every - 1,
-            )
-            return carry, record
-
-        carry, traces = jax.lax.scan(
-            block, carry, blocks or None, length=opts.n_steps // every
-        )
-    return metrics.finalize(carry[3], jnp), traces
+        return _PhysicsState.of(d, self.plant.has_constraints), d.qpos, d.qvel
 
 
 def batched(
@@ -500,9 +421,7 @@ def batched(
     fn = lambda gains, reference, force, weights, plant_params: rollout(
         plant, opts, gains, reference, force, weights, plant_params
     )
-    for _ in range(batch_ndim):
-        fn = jax.vmap(fn, in_axes=(0, reference_axes, None, weights_axis, plant_axis))
-    return fn
+    return _loop.vmapped(fn, batch_ndim, reference_axes, weights_axis, plant_axis)
 
 
 def static_indexing(mode: str = "auto") -> str:

@@ -17,6 +17,7 @@ import socket
 import time
 
 from bioimp.errors import BioimpError
+from bioimp.sweep.spec import JAX_BACKENDS
 
 MAX_RETRIES = 3
 CONNECT_TIMEOUT_S = 10.0
@@ -33,10 +34,11 @@ def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash, precisio
     t = time.perf_counter()
     plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
     if plan.spec_hash != spec_hash:
-        here = fields.mjx_precision() if backend == "mjx" else None
+        here = fields.mjx_precision() if backend in JAX_BACKENDS else None
         if here != precision:  # float32 is None: MJX's default
             raise BioimpError(
-                f"--ray: a worker on {socket.gethostname()} runs MJX in {here or 'float32'}, "
+                f"--ray: a worker on {socket.gethostname()} runs "
+                f"{'MJX' if backend == 'mjx' else backend} in {here or 'float32'}, "
                 f"the driver in {precision or 'float32'}; set JAX_ENABLE_X64 alike on every "
                 "node (its rows would not mix with the driver's)"
             )
@@ -86,7 +88,7 @@ class Cluster:
         from bioimp import _fields as fields
 
         spec = dataclasses.replace(plan.spec)  # a plain, picklable copy
-        precision = fields.mjx_precision() if plan.backend == "mjx" else None
+        precision = fields.mjx_precision() if plan.backend in JAX_BACKENDS else None
         pending = [
             task.remote(
                 spec,

@@ -25,13 +25,13 @@ def evaluate_chunk(plan: planning.Plan, chunk: planning.Chunk) -> pa.Table:
 
 
 def launch(plan: planning.Plan, chunk: planning.Chunk):
-    """Start simulating ``chunk``; returns ``finish() -> rows``. On MJX the call returns once
-    the program is dispatched and ``finish`` waits for its results, so a caller can prepare and
-    dispatch the next chunk before it writes this one (`bioimp.sweep.execute`); on the C backend
+    """Start simulating ``chunk``; returns ``finish() -> rows``. On a JAX backend the call
+    returns once the program is dispatched and ``finish`` waits for its results, so a caller
+    can prepare and dispatch the next chunk before it writes this one (`bioimp.sweep.execute`); on the C backend
     the work is done before it returns."""
-    pad = plan.backend == "mjx"
+    pad = plan.backend in sim.JAX_BACKENDS
     ids, gains, goal, tau, weights, plant = planning.chunk_inputs(plan, chunk, pad=pad)
-    if plan.backend == "mjx":
+    if pad:
         gains, goal, tau, weights, plant = _devices.shard(
             (gains, goal, tau, weights, plant)
         )

@@ -4,7 +4,7 @@ The output directory's layout and rules are `bioimp.sweep.store`'s. A run, in or
 sweep and check every value of the design (`bioimp.sweep.plan`); ask the directory whether it may
 be used (nothing is written before it is accepted); take its lock; verify the chunks already
 there; compute the configurations that no verified chunk holds; record the invocation as an event
-in sweep.json. On the MJX backend every chunk has the same shape (the last is padded), so the
+in sweep.json. On a JAX backend (chain, MJX) every chunk has the same shape (the last is padded), so the
 program compiles once; JAX's persistent compilation cache is on, so a second run does not compile
 at all; and with several local devices each chunk's configuration axis is sharded over all of them.
 """
@@ -24,7 +24,7 @@ from bioimp.errors import BioimpError, Interrupted
 from bioimp.sweep import plan as planning
 from bioimp.sweep import store
 from bioimp.sweep.evaluate import evaluate_chunk, launch
-from bioimp.sweep.spec import SweepSpec
+from bioimp.sweep.spec import JAX_BACKENDS, SweepSpec
 
 MANIFEST_FORMAT = 2
 
@@ -59,7 +59,7 @@ def run(
       log: where messages go (default: a line on stderr).
       evaluator: ``(plan, chunk) -> rows`` in place of `evaluate_chunk` (local runs only): a
         model function standing in for the simulator, which checks an analysis end to end.
-      pipeline: on MJX, dispatch each chunk before the one before it is read and written
+      pipeline: on a JAX backend, dispatch each chunk before the one before it is read and written
         (the default); False runs them one after the other (the same files, tested).
       on_accepted: called once the directory is accepted under its lock, before anything in it
         changes (a study removes its own files of an earlier study there).
@@ -127,7 +127,7 @@ def _run_locked(
     pipeline=True,
     on_accepted=None,
 ):
-    if plan.backend == "mjx":
+    if plan.backend in JAX_BACKENDS:
         _xla.ensure_compilation_cache()
     # again under the lock: another process may have written here since the first look
     state = store.inspect(out_dir, plan.spec_hash, identity, overwrite, copy)
@@ -181,10 +181,12 @@ def _run_locked(
     try:
         if cluster is None:
             chunks = todo if stop_after is None else todo[:stop_after]
-            # the simulator's own chunks on MJX overlap: chunk i+1 is prepared and dispatched
+            # the simulator's own chunks on a JAX backend overlap: chunk i+1 is prepared and dispatched
             # before chunk i's results are read, turned into rows and written (tests hold the
             # files equal to those of the serial loop)
-            overlap = pipeline and evaluate is evaluate_chunk and plan.backend == "mjx"
+            overlap = (
+                pipeline and evaluate is evaluate_chunk and plan.backend in JAX_BACKENDS
+            )
             start = launch if overlap else (lambda p, c: lambda: evaluate(p, c))
             pending, t = None, time.perf_counter()
             for chunk in [*chunks, None]:

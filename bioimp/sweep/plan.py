@@ -114,7 +114,9 @@ def make(
     spec: SweepSpec, backend: str | None = None, chunk_size: int | None = None
 ) -> Plan:
     # checked here, before a directory is accepted or cleared for it
-    backend = sim.check_backend(backend or spec.backend or sim.default_backend())
+    backend = backend or spec.backend
+    if backend is not None:
+        sim.check_backend(backend)
     task = spec.loaded_task
     if task is None:  # a spec built without loading its task: read it now
         task = tasks.get(spec.task)
@@ -122,6 +124,9 @@ def make(
     if spec.duration is not None:
         task = _shortened(task, spec.duration)
     model = task.model()
+    # the default for this model (the chain backend where it runs it), or the named one
+    # checked against the model
+    backend = sim.check_backend(backend or sim.default_backend(model), model)
     values = design.expand(spec)
     n_configs = len(next(iter(values.values())))
     n_steps = task.n_steps
@@ -135,8 +140,10 @@ def make(
     ):
         raise BioimpError(f"chunk_size: must be a positive integer, got {chunk_size!r}")
     chunk = chunk_size or spec.chunk_size or default_chunk_size(backend, n_configs)
-    chunk = min(int(chunk), n_configs)  # a padded MJX chunk never outgrows the design
-    if backend == "mjx":  # a multiple of the devices the chunk is sharded over
+    chunk = min(int(chunk), n_configs)  # a padded JAX chunk never outgrows the design
+    if (
+        backend in sim.JAX_BACKENDS
+    ):  # a multiple of the devices the chunk is sharded over
         from bioimp.sim import _devices
 
         chunk = _devices.padded(chunk)
@@ -272,8 +279,9 @@ def chunk_inputs(plan: Plan, chunk: Chunk, pad: bool):
         rows = np.concatenate([ids, np.full(plan.chunk_size - len(ids), ids[-1])])
     c, n = len(rows), len(plan.joint_names)
     fields = gain_fields(plan, rows)
-    # MJX runs in JAX's default float (float32, or float64 under JAX_ENABLE_X64), C in float64
-    if plan.backend == "mjx":
+    # the JAX backends run in JAX's default float (float32, or float64 under JAX_ENABLE_X64),
+    # C in float64
+    if plan.backend in sim.JAX_BACKENDS:
         dtype = np.float64 if mjx_precision() else np.float32
         gains = adaptation.make(n, **fields, batch_shape=(c,), dtype=dtype)
     else:

@@ -7,7 +7,7 @@
     seed = 0
     duration = 3.0                 # optional: run the task for this long (s)
     chunk_size = 64                # optional: configurations per compiled call (default: auto)
-    backend = "mujoco"             # optional: mjx | mujoco (the CLI's --backend wins)
+    backend = "mujoco"             # optional: chain | mjx | mujoco (the CLI's --backend wins)
 
     [fixed]                        # gain overrides for every configuration (any `Gains` field)
     a = 0.05
@@ -54,7 +54,10 @@ from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
 SCALES = ("linear", "log")
-BACKENDS = ("mjx", "mujoco")
+# `bioimp.sim.BACKENDS` and `bioimp.sim.JAX_BACKENDS` (whose precision is JAX's), named here
+# without importing JAX
+BACKENDS = ("chain", "mjx", "mujoco")
+JAX_BACKENDS = ("chain", "mjx")
 TOP_KEYS = {
     "name",
     "task",
@@ -150,12 +153,12 @@ class SweepSpec:
         }
 
     def identity(self, backend: str) -> dict:
-        """`bioimp._fields.identity` of the resolved spec, the backend and, for an MJX run in
-        float64 (``JAX_ENABLE_X64``), the precision. The chunking is not part of it: rows are
+        """`bioimp._fields.identity` of the resolved spec, the backend and, for a JAX backend's
+        run in float64 (``JAX_ENABLE_X64``), the precision. The chunking is not part of it: rows are
         keyed by config id."""
         resolved = self.to_json()
         del resolved["chunk_size"]  # how the work is cut, not what it computes
-        precision = fields.mjx_precision() if backend == "mjx" else None
+        precision = fields.mjx_precision() if backend in JAX_BACKENDS else None
         return fields.identity(
             resolved, self.inputs, backend=backend, precision=precision
         )
