@@ -5,7 +5,8 @@ runs. That arithmetic is the same operations in the same order, except the expon
 Eq. 26 and the friction's tanh, which numpy evaluates with its own vectorised routines and the
 compiled loop with the C library's: the two can differ by a unit in the last place, so the loops
 agree to `RTOL` rather than bitwise. Where neither is evaluated (the original law, Eq. 23, no
-friction) they agree bitwise.
+friction) the arithmetic is the same, but the two are still two compiled programs (numba's and
+numpy's), so they are held to the same float64 tolerance.
 """
 
 import dataclasses
@@ -24,6 +25,8 @@ from .test_plant import _random_plants
 # float64 over 2000 steps of a stable closed loop: ulp-level differences in exp / tanh stay
 # near 1e-14 relative; this bound leaves two orders of magnitude
 RTOL = 1e-11
+# one step of the law, numba's scalar code against numpy's: a few float64 ulps
+LAW_RTOL = 2 * np.finfo(np.float64).eps
 STEPS = 600
 B = 5
 
@@ -107,14 +110,13 @@ def test_law_step_equals_the_law_on_random_inputs(law):
                 gains.mu[s], gains.alpha[s, j], gains.beta[s, j], gains.k_min[s, j],
                 gains.k_max[s, j],
             )  # fmt: skip
-    rtol = 0 if law == "original" else 4e-16
     for name, a, b in (
         ("k", got[0], state.k),
         ("u", got[1], state.u),
         ("v", got[2], v),
     ):
         np.testing.assert_allclose(
-            a, b, rtol=rtol, atol=rtol * np.abs(b).max(), err_msg=name
+            a, b, rtol=LAW_RTOL, atol=LAW_RTOL * np.abs(b).max(), err_msg=name
         )
     np.testing.assert_allclose(got[1] + got[2], tau_c, rtol=1e-15, atol=1e-13)
 
@@ -135,8 +137,7 @@ def test_law_step_equals_the_law_on_random_inputs(law):
 def test_compiled_loop_equals_the_numpy_loop(problem, options):
     model, gains, x_r, x_r_dot = problem
     got, want = _both(model, gains, x_r, x_r_dot, **options)
-    exact = options.get("law") == "original"
-    _assert_equal(got, want, 0 if exact else RTOL)
+    _assert_equal(got, want, RTOL)
     assert not np.any(got[0]["diverged"]) or options.get("max_qvel")
 
 

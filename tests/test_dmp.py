@@ -212,7 +212,12 @@ def test_jit_and_vmap_match_eager(smooth_demo):
     n = 2000
     eager = dmp.rollout(params, n, DT)
     jitted = jax.jit(dmp.rollout, static_argnums=1)(params, n, DT)
-    np.testing.assert_array_equal(np.asarray(eager[0]), np.asarray(jitted[0]))
+    # eager and jitted are two compiled programs: XLA may fuse and round each of the 2000
+    # float32 steps differently; an ulp a step, in a random walk, stays within ~sqrt(2000) ulps
+    rollout_tol = 64 * np.finfo(np.float32).eps
+    np.testing.assert_allclose(
+        np.asarray(eager[0]), np.asarray(jitted[0]), rtol=rollout_tol, atol=rollout_tol
+    )
     goals = np.asarray(params.goal) + np.linspace(-0.2, 0.2, 4)[:, None]
     batched, _ = jax.vmap(lambda g: dmp.rollout(params, n, DT, goal=g))(goals)
     for i, goal in enumerate(goals):

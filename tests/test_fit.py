@@ -430,13 +430,12 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     assert os.listdir(other) == ["data.csv"]
 
 
-def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
+def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path, tiny_problem):
     """The loop's state after iteration 1, resumed for iterations 2-3: the same values, losses
     and history as three iterations in one go (one compiled step serves both runs)."""
     from bioimp.fit import optimize, run
 
-    spec = fit_spec.load(_write(tmp_path, TINY))
-    problem = run.problem_of(spec)
+    spec, problem = tiny_problem
     init = fit_spec.initial_values(spec)
     opt = lambda: make_optimizer("adam", {"learning_rate": 0.2})
     states = []
@@ -498,6 +497,16 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path):
     assert x64_hash != spec.hash()  # a float32 hash has no precision entry
     path.write_bytes(path.read_bytes()[:-40])
     assert run._read_checkpoint(str(path), spec, print) is None and not path.exists()
+
+
+@pytest.fixture(scope="module")
+def tiny_problem(tmp_path_factory):
+    """The tiny spec and its problem, shared: its reverse-mode step is traced once for the
+    tests that run it in this process (tracing the loop's gradient takes seconds)."""
+    from bioimp.fit import run
+
+    spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), TINY))
+    return spec, run.problem_of(spec)
 
 
 def _frozen_problem(tmp_path, losses_of, text=TINY):
@@ -579,16 +588,13 @@ def test_a_stop_whose_exception_python_dropped_still_stops_the_fit(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def tiny_gradients(tmp_path_factory):
+def tiny_gradients(tiny_problem):
     """The tiny problem (200 steps): its z, and the reverse-mode gradient and losses. It is the
     program `test_a_tiny_fit_end_to_end` compiles, so in the same process (the module's
     xdist_group) it comes from the compilation cache."""
     import jax.numpy as jnp
 
-    from bioimp.fit import run
-
-    spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), TINY))
-    problem = run.problem_of(spec)
+    spec, problem = tiny_problem
     z = jnp.asarray(
         bounds.to_z(problem.fit_params, fit_spec.initial_values(spec)), jnp.float32
     )
@@ -596,35 +602,45 @@ def tiny_gradients(tmp_path_factory):
     return problem, z, np.asarray(per_start), np.asarray(grad)
 
 
+# the losses of two compiled programs over the same float32 rollout (forward- against reverse-
+# mode, truncated against whole): XLA may fuse and round them differently (one ulp seen on an AMD
+# EPYC host); 16 ulps leave room for a few of the 200 steps to round the other way
+F32_LOSS_RTOL = 16 * np.finfo(np.float32).eps
+
+
 def test_forward_mode_gives_the_reverse_mode_gradient(tiny_gradients):
     """`gradient = "forward"` (one jvp per parameter) against reverse mode, float32: the same
-    losses bitwise, the same gradient to float rounding."""
+    losses and the same gradient, each to float32 rounding of the other program."""
     import dataclasses
 
     problem, z, losses, grad = tiny_gradients
     forward = dataclasses.replace(problem, gradient="forward")
     (_, (per_start, _, _)), got = forward.step(z)
-    np.testing.assert_array_equal(np.asarray(per_start), losses)
+    np.testing.assert_allclose(
+        np.asarray(per_start), losses, rtol=F32_LOSS_RTOL, atol=0
+    )
     assert np.count_nonzero(grad) > grad.size // 2
     np.testing.assert_allclose(
         np.asarray(got), grad, rtol=1e-4, atol=1e-6 * abs(grad).max()
     )
 
 
-@pytest.mark.slow  # the test command's time budget; run with -m slow
 def test_truncated_backpropagation_keeps_the_values_and_cuts_the_gradient(
     tiny_gradients,
 ):
-    """A window of 50 steps (4 windows over 200): the losses are unchanged bitwise; the gradient
-    is finite and another one. (How far it is from the full gradient depends on the window
-    against the horizon; BENCHMARKS.md has the measured cosines.)"""
+    """A window of 50 steps (4 windows over 200): the losses are unchanged (to float32 rounding
+    of the other program); the gradient is finite and another one. (How far it is from the full
+    gradient depends on the window against the horizon; BENCHMARKS.md has the measured
+    cosines.)"""
     import dataclasses
 
     problem, z, losses, grad = tiny_gradients
     cut = dataclasses.replace(problem, truncate_every=50)
     (_, (per_start, _, _)), got = cut.step(z)
     got = np.asarray(got)
-    np.testing.assert_array_equal(np.asarray(per_start), losses)
+    np.testing.assert_allclose(
+        np.asarray(per_start), losses, rtol=F32_LOSS_RTOL, atol=0
+    )
     assert np.all(np.isfinite(got)) and np.count_nonzero(got) > got.size // 2
     assert not np.allclose(got, grad, rtol=0.05)
 
@@ -763,13 +779,12 @@ def test_a_robust_evaluation_reports_each_plants_loss_and_their_aggregate(tmp_pa
     assert problem.robust.plants.batch_shape == (3,)
 
 
-@pytest.mark.slow  # the test command's time budget (39 s); run with -m slow
 def test_a_robust_fit_end_to_end(tmp_path, capsys):
     """Two sampled plants (heavier links, an unmodelled payload), the worst case: the CLI fits,
     fit.json records the draws, and every reported loss is the worst of its per-plant losses, on
-    MJX and on the C engine alike."""
+    MJX and on the C engine alike. 40 steps: the cost is the one forward-mode compile."""
     text = (
-        TINY.replace("duration = 0.1", "duration = 0.05").replace(
+        TINY.replace("duration = 0.1", "duration = 0.02").replace(
             "iterations = 3", 'iterations = 2\ngradient = "forward"'
         )
         + '[robust]\nplants = 2\naggregate = "worst"\n'

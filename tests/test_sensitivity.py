@@ -445,10 +445,12 @@ def test_a_local_study_replaces_a_sampled_ones_samples_only_with_overwrite(tmp_p
     assert (out / "samples" / "sweep.json").exists()
 
 
-@pytest.mark.slow  # the test command's time budget; run with -m slow
 def test_a_local_study_writes_its_indices(tmp_path, capsys):
+    """`bioimp sensitivity` of a local study over a sampled one's directory: replaced with
+    --overwrite, its elasticities written and plotted. 20 steps: the cost is the one
+    forward-mode compile, and nothing here depends on the horizon."""
     out = tmp_path / "out"
-    path = _write(tmp_path, LOCAL)
+    path = _write(tmp_path, LOCAL.replace("duration = 0.3", "duration = 0.01"))
     sampled = sens_spec.load(_write(tmp_path, ISHIGAMI.replace("1024", "64"), "i.toml"))
     sensitivity.run(sampled, out, backend="mujoco", progress=False, evaluator=_ishigami)
     argv = ["sensitivity", str(path), "--out", str(out), "--no-progress"]
