@@ -199,11 +199,6 @@ def duration(raw: dict, task) -> float | None:
     value = number(value, "duration")
     if not value > 0:
         raise BioimpError(f"duration: must be positive (s), got {value}")
-    if round(value * task.control_rate) > task.n_steps:
-        raise BioimpError(
-            f"duration: {value:g} s is longer than the task ({task.duration:g} s); a task "
-            "file's own duration sets how long it runs"
-        )
     if round(value * task.control_rate) < 1:
         raise BioimpError(
             f"duration: {value:g} s is shorter than one control step "
@@ -214,6 +209,11 @@ def duration(raw: dict, task) -> float | None:
         f"duration: {value:g} s is",
         f" at {task.control_rate:g} Hz",
     )
+    if round(value * task.control_rate) > task.n_steps:
+        raise BioimpError(
+            f"duration: {value:g} s is longer than the task ({task.duration:g} s); a task "
+            "file's own duration sets how long it runs"
+        )
     return value
 
 

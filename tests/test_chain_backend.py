@@ -241,19 +241,21 @@ def test_the_default_backend_is_chain_on_an_accelerator_for_a_chain(
     assert sweep_spec.BACKENDS == sim.BACKENDS
     assert sweep_spec.JAX_BACKENDS == sim.JAX_BACKENDS == bench.JAX_BENCH_BACKENDS
     branched = _load(tmp_path, BRANCHED, "branched")
-    assert sim.is_chain(arm) and sim.jax_backend(arm) == "chain"
+    assert sim.is_chain(arm) and not sim.is_chain(branched)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert sim.default_backend(arm) == "chain"
-    assert sim.default_backend(branched) == "mjx"
+    assert sim.default_backend(arm) == sim.jax_backend(arm) == "chain"
+    assert sim.default_backend(branched) == sim.jax_backend(branched) == "mjx"
+    # on a CPU: the C engine forward, MJX for derivatives (its programs compile faster there)
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     assert sim.default_backend(arm) == sim.default_backend(branched) == "mujoco"
+    assert sim.jax_backend(arm) == sim.jax_backend(branched) == "mjx"
 
 
 def test_a_pouring_sweep_on_chain_matches_c_in_float64_and_records_it(tmp_path):
     """The pouring task as a sweep runs it, with a payload at the hand per configuration (the
     payload's weight as a profile mixed per configuration), on the chain backend in float64:
-    every row equals the C backend's to 1e-9 and the manifest records "chain". A fit defaults
-    to the chain backend for the built-in arm and records it."""
+    every row equals the C backend's to 1e-9 and the manifest records "chain". A fit takes the
+    chain backend by name, and refuses the C engine."""
     from bioimp.fit import FitParam, Problem, loss
     from bioimp.sweep import execute, results
     from bioimp.sweep import spec as sweep_spec
@@ -283,8 +285,11 @@ def test_a_pouring_sweep_on_chain_matches_c_in_float64_and_records_it(tmp_path):
     joints = bioimp.robots.joint_names(task.model())
     pi = bioimp.params.parse("pi", joints, "fit")
     fit_params = (FitParam(pi, 0.8, 1.5, "linear"),)
-    problem = Problem(task, fit_params, {}, loss.weights({}), 20)
+    problem = Problem(task, fit_params, {}, loss.weights({}), 20, backend="chain")
     assert problem.backend == "chain"
+    assert Problem(task, fit_params, {}, {}, 20).backend == sim.jax_backend(
+        task.model()
+    )
     with pytest.raises(BioimpError, match="backend: a fit differentiates"):
         Problem(task, fit_params, {}, {}, 20, backend="mujoco")
 

@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+import bioimp
 from bioimp import _fields as fields
 from bioimp import cli, params
 from bioimp.errors import BioimpError
@@ -380,7 +381,7 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     assert not (out / "checkpoint.npz").exists()  # a finished fit keeps no checkpoint
     meta = json.loads((out / "fit.json").read_text())
     assert meta["loss"]["fitted"] <= meta["loss"]["initial"]
-    assert meta["backend"] == "chain"  # the built-in arm's default JAX backend
+    assert meta["backend"] == bioimp.sim.jax_backend()  # chain on a GPU, MJX on a CPU
     for label in ("initial", "fitted"):
         fitted_on = meta["evaluation"][label][meta["backend"]]
         c = meta["evaluation"][label]["mujoco"]
@@ -388,7 +389,9 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
             fitted_on["loss"], c["loss"], rtol=1e-3
         )  # float32 vs float64
     np.testing.assert_allclose(
-        meta["evaluation"]["fitted"]["chain"]["loss"], meta["loss"]["fitted"], rtol=1e-5
+        meta["evaluation"]["fitted"][meta["backend"]]["loss"],
+        meta["loss"]["fitted"],
+        rtol=1e-5,
     )
     assert meta["no_gradient"] == ["beta.S0"]  # S0's K stays at K_min over 0.1 s
     history = pq.read_table(out / "history.parquet")

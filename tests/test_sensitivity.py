@@ -682,10 +682,13 @@ def test_bootstrap_intervals_repeat_for_every_seed_including_zero(method):
 def test_the_gradient_methods_refuse_the_c_backend_before_anything_runs(
     tmp_path, text, where
 ):
-    """Elasticities and DGSM need MJX's autodiff: the C backend, asked for by argument or in
-    the spec, is refused rather than silently replaced, and nothing is written."""
+    """Elasticities and DGSM need a JAX backend's autodiff: the C backend, asked for by
+    argument or in the spec, is refused rather than silently replaced, naming the JAX
+    backends, and nothing is written."""
     out = tmp_path / "out"
-    message = "backend: .* come from autodiff through MJX"
+    message = (
+        "backend: .* come from autodiff through a JAX backend; .*use 'chain' or 'mjx'"
+    )
     if where == "spec":  # refused as the spec loads
         text = text.replace('method = "', 'backend = "mujoco"\nmethod = "')
         with pytest.raises(BioimpError, match=message):

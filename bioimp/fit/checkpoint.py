@@ -48,7 +48,9 @@ def encode(state: dict, identity: dict) -> bytes:
         elif key == "history":
             columns = list(value[0]) if value else []
             for name in columns:
-                arrays[f"history.{name}"] = np.stack([np.asarray(r[name]) for r in value])
+                arrays[f"history.{name}"] = np.stack(
+                    [np.asarray(r[name]) for r in value]
+                )
             plain["history"] = {"columns": columns, "rows": len(value)}
         elif key == "frozen":  # {start: iteration}: JSON keys are strings
             plain["frozen"] = [[int(s), int(i)] for s, i in value.items()]
@@ -89,7 +91,8 @@ def decode(data: bytes) -> tuple[dict, dict]:
             shape = plain.pop("history")
             columns = {c: arrays[f"history.{c}"] for c in shape["columns"]}
             state["history"] = [
-                {c: columns[c][i] for c in shape["columns"]} for i in range(shape["rows"])
+                {c: columns[c][i] for c in shape["columns"]}
+                for i in range(shape["rows"])
             ]
         if "frozen" in plain:
             state["frozen"] = {int(s): int(i) for s, i in plain.pop("frozen")}

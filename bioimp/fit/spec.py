@@ -140,7 +140,9 @@ class FitSpec:
         the task's robot) and, in float64 (``JAX_ENABLE_X64``), the precision: a checkpoint of
         one backend or precision is not resumed in another. A float32 fit's hash has no
         precision entry."""
-        backend = sim.jax_backend(self.loaded_task.model()) if self.loaded_task else None
+        backend = (
+            sim.jax_backend(self.loaded_task.model()) if self.loaded_task else None
+        )
         return fields.digest(
             fields.identity(
                 self.to_json(),

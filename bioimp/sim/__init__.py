@@ -138,8 +138,15 @@ def is_chain(model) -> bool:
 
 
 def jax_backend(model=None) -> str:
-    """The JAX (differentiable) backend for ``model``: ``"chain"`` where it runs the model
-    (`is_chain`), else ``"mjx"``; without a model, the one for a chain (the built-in arms)."""
+    """The JAX (differentiable) backend fits, DGSM and local elasticities run on for
+    ``model``: on an accelerator ``"chain"`` where it runs the model (`is_chain`; without a
+    model, the one for a chain, the built-in arms), else ``"mjx"``; on a CPU ``"mjx"``. XLA:CPU
+    compiles the chain's unrolled step's derivatives 2-3x slower than MJX's (forward mode:
+    about 100 s against 38 s for the pouring task on the 2-core machine), which is most of a
+    CPU-sized study's or fit's wall time; ``backend="chain"`` by name still runs it there, at
+    about 12x MJX's gradient rate once compiled (BENCHMARKS.md)."""
+    if jax.default_backend() == "cpu":
+        return "mjx"
     return "chain" if model is None or is_chain(model) else "mjx"
 
 
