@@ -141,10 +141,11 @@ def jax_backend(model=None) -> str:
     """The JAX (differentiable) backend fits, DGSM and local elasticities run on for
     ``model``: on an accelerator ``"chain"`` where it runs the model (`is_chain`; without a
     model, the one for a chain, the built-in arms), else ``"mjx"``; on a CPU ``"mjx"``. XLA:CPU
-    compiles the chain's unrolled step's derivatives 2-3x slower than MJX's (forward mode:
-    about 100 s against 38 s for the pouring task on the 2-core machine), which is most of a
-    CPU-sized study's or fit's wall time; ``backend="chain"`` by name still runs it there, at
-    about 12x MJX's gradient rate once compiled (BENCHMARKS.md)."""
+    compiles the chain's unrolled step's forward-mode derivatives about 2x slower than MJX's
+    (DGSM and local elasticities of the pouring task: 77-100 s against 38-49 s on the 2-core
+    machine; reverse mode about the same), which is most of a CPU-sized study's or fit's wall
+    time; ``backend="chain"`` by name still runs it there, at 6.7x MJX's gradient rate once
+    compiled (BENCHMARKS.md)."""
     if jax.default_backend() == "cpu":
         return "mjx"
     return "chain" if model is None or is_chain(model) else "mjx"
@@ -153,8 +154,9 @@ def jax_backend(model=None) -> str:
 def default_backend(model=None) -> str:
     """The backend `simulate` runs when none is named: on an accelerator the JAX backend for the
     model (`jax_backend`: ``"chain"`` for a chain, else ``"mjx"``); on a CPU the C engine
-    (``"mujoco"``): float64, and on a small CPU about as fast as the chain backend once that
-    is compiled, without the compile, so a run's wall time is lower (BENCHMARKS.md)."""
+    (``"mujoco"``): float64, its loop compiled once and cached, where the chain backend's 10 s
+    compile costs more than it saves on a short run (it runs 1.6x faster once compiled on the
+    2-core machine; BENCHMARKS.md)."""
     if jax.default_backend() != "cpu":
         return jax_backend(model)
     return "mujoco"
