@@ -721,8 +721,8 @@ def _body_joints(model) -> list:
 
 
 def _scales(clip: Clip, data) -> Scales:
-    """Round 1-2-5 scales: the run's largest stiffness eigenvalue and force at about
-    `ELLIPSOID_REACH_M` and `ARROW_REACH_M`."""
+    """Scales of 1, 2 or 5 times a power of ten that draw the run's largest stiffness
+    eigenvalue and force at about `ELLIPSOID_REACH_M` and `ARROW_REACH_M`."""
     m = clip.model
     site = robots.end_effector_site(m)
     picks = np.unique(
