@@ -315,21 +315,8 @@ def rollout(
     MJX's static tree indexing is traced as slices rather than gathers (`_mjx_static_index`: the
     same values, far fewer scatter kernels in the reverse pass).
 
-    Args:
-      plant: the prepared model.
-      opts: static options.
-      gains: `bioimp.adaptation.Gains` without a batch prefix.
-      reference: a `bioimp.dmp.DMPParams` (rolled out inside the scan) or a pair (x_r, x_r_dot) of
-        (n_steps, n) arrays.
-      force: None or (n_steps, K, 6) world-frame wrench profiles at the end-effector site.
-      force_weights: None (each profile at weight 1) or (K,) weights of the profiles' mix.
-      plant_params: None (the plant is the nominal model), or the simulated arm's
-        `bioimp.sim._plant.PlantParams`: the physics steps with them, the compensation stays the
-        nominal model's at the measured state, and their friction acts at the joints.
-
-    Returns:
-      ``(metrics, traces)``: the dict of `bioimp.metrics.finalize` and, with ``opts.trace_every``,
-      a dict of (n_steps / trace_every, n) arrays named as `TRACE_FIELDS` (else None).
+    The arguments and the result are `bioimp.sim._loop.rollout`'s, with ``plant`` this
+    backend's `Plant`.
     """
     with (
         jax.default_matmul_precision(MATMUL_PRECISION),
