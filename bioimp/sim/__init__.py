@@ -35,7 +35,14 @@ import numpy as np
 
 from bioimp import _fields, adaptation, dmp, robots
 from bioimp.errors import BioimpError
-from bioimp.sim import _plant, _programs, chain_backend, mjx_backend, mujoco_backend
+from bioimp.sim import (
+    _chain_kernel,
+    _plant,
+    _programs,
+    chain_backend,
+    mjx_backend,
+    mujoco_backend,
+)
 from bioimp.sim._control import TRACE_FIELDS
 from bioimp.sim._inputs import (
     check_dmp_reference,
@@ -239,6 +246,7 @@ def simulate(
     static_indexing: str = "auto",
     damping_solve: str = "unrolled",
     truncate_every: int | None = None,
+    kernel: str = "auto",
     plant: PlantParams | None = None,
     nthread: int = 0,
 ) -> SimResult:
@@ -275,6 +283,8 @@ def simulate(
         other backends.
       truncate_every: JAX backends: truncated backpropagation, the loop state's gradient cut every this
         many steps (see `SimOptions`); no effect on the values.
+      kernel: chain backend: ``"auto"`` (default), ``"xla"`` or ``"pallas"``, how its forward
+        loop runs (see `SimOptions`); the values agree to float rounding.
       plant: None (the simulated arm is ``model``, which the controller compensates exactly), or
         the simulated arm's parameters, `PlantParams` with the gains' batch shape
         (`plant_params` builds them): the physics runs with them while the compensation stays
@@ -345,7 +355,13 @@ def simulate(
         static_indexing=static_indexing,
         damping_solve=damping_solve,
         truncate_every=truncate_every,
+        kernel=kernel,
     )
+    if opts.kernel == "pallas" and backend != "chain":
+        raise BioimpError(
+            f'kernel: "pallas" runs the chain backend\'s loop, not backend "{backend}"; give '
+            'kernel="auto" (or backend="chain")'
+        )
     wrench = external_force(force, opts.n_steps)
     batch_shape = gains.batch_shape
     weights = check_force_weights(
@@ -441,14 +457,48 @@ def _simulate_jax(
     if plant is not None:
         plant = jax.tree_util.tree_map(lambda a: jax.numpy.asarray(a, dtype), plant)
     args = (gains, ref, force, weights, plant)
+    if backend == "chain" and _runs_kernel(opts, ref_batched, args):
+        # one Pallas kernel for the whole run; not kept on disk (JAX does not export Triton
+        # programs), its compile is kept in the compilation cache
+        kernel_key = ("pallas", *key)
+        if kernel_key not in compiled:
+            compiled[kernel_key] = jax.jit(
+                _chain_kernel.batched(
+                    prepared,
+                    opts,
+                    batch_ndim,
+                    per_config_mix,
+                    plant is not None,
+                    interpret=jax.default_backend() != "gpu",
+                )
+            )
+        metrics, traces = compiled[kernel_key](*args)
     # kept on disk where a compilation cache is set: a later process reads it, untraced
-    if _programs.usable(args):
+    elif _programs.usable(args):
         metrics, traces = _programs.call(
             compiled[key], (plant_key, key), args, programs
         )
     else:
         metrics, traces = compiled[key](*args)
     return SimResult(metrics, traces, backend, device_name(), dt)
+
+
+def _runs_kernel(opts, ref_batched, args) -> bool:
+    """Whether the chain backend runs this call in its Pallas kernel (`SimOptions.kernel`);
+    a ``"pallas"`` it cannot run is a named error."""
+    if opts.kernel == "xla":
+        return False
+    why = _chain_kernel.unsupported(opts, ref_batched)
+    if opts.kernel == "pallas":
+        if why is not None:
+            raise BioimpError(
+                f'kernel: "pallas" runs forward values only and does not run {why}; give '
+                'kernel="auto" or "xla"'
+            )
+        return True  # under jax.jit too; a derivative of it is a named error
+    # "auto" cannot tell jax.jit from jax.grad by its tracers: only untraced calls
+    untraced = not any(traced(a) for a in args)
+    return why is None and untraced and jax.default_backend() == "gpu"
 
 
 def _dmp_reference_f64(ref, ref_batched, opts, dt):

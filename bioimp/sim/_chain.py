@@ -52,7 +52,9 @@ child is refused although MuJoCo would never collide them (disable contacts to r
 
 Public API: `Chain`, `from_model`, `ChainParams`, `nominal_params`, `params_of`, `Kinematics`,
 `kinematics`, `body_com`, `bias_force`, `mass_matrix`, `wrench_force`, `passive_force`, `euler`,
-`step`.
+`step`; and, for callers that keep every scalar apart (the fused kernel,
+`bioimp.sim._chain_kernel`), the same quantities as lists of scalars: `com_entries`,
+`bias_entries`, `mass_entries`, `wrench_entries`, `euler_entries`.
 """
 
 from __future__ import annotations
@@ -650,13 +652,18 @@ def kinematics(chain: Chain, q, _anchor_only: bool = False) -> Kinematics:
 
     Args:
       chain: the model.
-      q: (nv,) joint angles (``qpos``), rad; its dtype is the result's.
+      q: (nv,) joint angles (``qpos``), rad, or a sequence of nv scalar arrays; its dtype is
+        the result's.
 
     Returns:
       `Kinematics` (independent of the plant's parameters).
     """
     if _anchor_only:
         dtype = np.dtype(np.float64)
+    elif isinstance(
+        q, (tuple, list)
+    ):  # one scalar array per joint (the fused kernel's)
+        dtype = q[0].dtype
     else:
         q = jnp.asarray(q)
         dtype = q.dtype
@@ -703,7 +710,12 @@ def body_com(
     chain: Chain, params: ChainParams, kin: Kinematics, body: int
 ) -> jax.Array:
     """(3,) world position of ``body``'s centre of mass (``xipos``) with ``params``' ipos, m."""
-    return _stack(_com(chain, params, kin, body), kin.dtype, (3,))
+    return _stack(com_entries(chain, params, kin, body), kin.dtype, (3,))
+
+
+def com_entries(chain: Chain, params, kin: Kinematics, body: int) -> tuple:
+    """`body_com` as a tuple of 3 scalars."""
+    return _com(chain, params, kin, body)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -783,10 +795,15 @@ def bias_force(
       qvel: (nv,) joint velocities, rad/s (ignored where ``velocity`` is False).
       velocity: False for gravity alone (the bias force at zero velocity).
     """
-    values = _bias(
-        chain, _bodies(chain, params, kin), _cdof(chain, kin), qvel, velocity
-    )
-    return _vector(values, kin.dtype)
+    return _vector(bias_entries(chain, params, kin, qvel, velocity), kin.dtype)
+
+
+def bias_entries(
+    chain: Chain, params, kin: Kinematics, qvel, velocity: bool = True
+) -> list:
+    """`bias_force` as a list of nv scalars (a Python float where a term is the constant 0);
+    ``qvel`` a (nv,) array or a sequence of nv scalars."""
+    return _bias(chain, _bodies(chain, params, kin), _cdof(chain, kin), qvel, velocity)
 
 
 def _bias(chain, bodies, cdof, qvel, velocity):
@@ -855,8 +872,12 @@ def _mass_entries(chain, params, bodies, cdof):
 def mass_matrix(chain: Chain, params: ChainParams, kin: Kinematics) -> jax.Array:
     """(nv, nv) joint-space inertia (kg m^2; ``mj_fullM`` of ``qM``), armature included:
     the composite-rigid-body algorithm (``mj_crb``)."""
-    rows = _mass_entries(chain, params, _bodies(chain, params, kin), _cdof(chain, kin))
-    return _stack(rows, kin.dtype, (chain.nv, chain.nv))
+    return _stack(mass_entries(chain, params, kin), kin.dtype, (chain.nv, chain.nv))
+
+
+def mass_entries(chain: Chain, params, kin: Kinematics) -> list:
+    """`mass_matrix` as nested lists of scalars (nv x nv)."""
+    return _mass_entries(chain, params, _bodies(chain, params, kin), _cdof(chain, kin))
 
 
 def wrench_force(
@@ -869,7 +890,12 @@ def wrench_force(
       wrench: (6,) the body's ``xfrc_applied`` row: force (N) and torque (N m), world frame,
         acting at the body's centre of mass (with ``params``' ipos).
     """
-    return _vector(_wrench(chain, params, kin, wrench), kin.dtype)
+    return _vector(wrench_entries(chain, params, kin, wrench), kin.dtype)
+
+
+def wrench_entries(chain: Chain, params, kin: Kinematics, wrench) -> list:
+    """`wrench_force` as a list of nv scalars; ``wrench`` a (6,) array or 6 scalars."""
+    return _wrench(chain, params, kin, wrench)
 
 
 def _wrench(chain, params, kin, wrench):
@@ -932,15 +958,31 @@ def _rows(m, n):
     return [[m[i, j] for j in range(n)] for i in range(n)]
 
 
+def _damped(chain, params, rows):
+    """The Euler step's matrix: M + h diag(dof_damping) (M itself without Euler damping)."""
+    if not chain.eulerdamp:
+        return rows
+    rows = [list(r) for r in rows]
+    for i in range(chain.nv):
+        rows[i][i] = _add(rows[i][i], chain.timestep * params.dof_damping[i])
+    return rows
+
+
 def _euler(chain, params, rows, q, qvel, qfrc):
-    h, nv = chain.timestep, chain.nv
-    if chain.eulerdamp:
-        rows = [list(r) for r in rows]
-        for i in range(nv):
-            rows[i][i] = _add(rows[i][i], h * params.dof_damping[i])
-    qacc = _linalg.solve_spd(_Entries(rows), qfrc)
+    h = chain.timestep
+    qacc = _linalg.solve_spd(_Entries(_damped(chain, params, rows)), qfrc)
     qvel_next = qvel + h * qacc
     return q + h * qvel_next, qvel_next
+
+
+def euler_entries(chain: Chain, params, rows, q, qvel, qfrc) -> tuple[list, list]:
+    """`euler` on entries: ``rows`` the mass matrix as nested lists of scalars (nv x nv),
+    ``q``, ``qvel`` and ``qfrc`` sequences of nv scalars; returns (q_next, qvel_next) as lists
+    of scalars, each entry the arithmetic `euler` does for it."""
+    h = chain.timestep
+    qacc = _linalg.solve_spd_entries(_Entries(_damped(chain, params, rows)), qfrc)
+    qvel_next = [qvel[i] + h * qacc[i] for i in range(chain.nv)]
+    return [q[i] + h * qvel_next[i] for i in range(chain.nv)], qvel_next
 
 
 def step(

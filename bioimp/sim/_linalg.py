@@ -16,7 +16,14 @@ UNROLL_MAX_N = 16  # 16^3 / 3 ~ 1.4k scalar operations; beyond that, the library
 
 
 def solve_spd(a, b):
-    """x with ``a @ x = b`` for a symmetric positive definite ``a`` (n, n) and ``b`` (n,).
+    """x with ``a @ x = b`` for a symmetric positive definite ``a`` (n, n) and ``b`` (n,): the
+    entries of `solve_spd_entries` stacked into one (n,) array."""
+    return jnp.stack(solve_spd_entries(a, b))
+
+
+def solve_spd_entries(a, b) -> list:
+    """The entries of x with ``a @ x = b`` (a list of n scalars) for a symmetric positive
+    definite ``a`` (n, n) and ``b`` (n,), each indexable by ``[i, j]`` and ``[i]``.
 
     Cholesky ``a = L L^T`` (lower triangle of ``a`` read), then ``L y = b`` and ``L^T x = y``: the
     algorithm `jax.scipy.linalg.cho_solve` runs, unrolled over the static size n. No pivoting,
@@ -40,4 +47,4 @@ def solve_spd(a, b):
         x[i] = (
             y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), 0.0)
         ) * inv_diag[i]
-    return jnp.stack(x)
+    return x

@@ -11,6 +11,7 @@ COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
 STATIC_INDEXING = ("auto", "slices", "gathers")
 DAMPING_SOLVES = ("unrolled", "mjx")
+KERNELS = ("auto", "xla", "pallas")
 # Steps per `jax.checkpoint`ed block of the JAX backends' scan under reverse mode: each step alone stores
 # the loop state every step and recomputes each step without stacking its residuals (the fastest
 # gradient measured, within the memory goal; BENCHMARKS.md).
@@ -55,6 +56,14 @@ class SimOptions:
         on beyond the window (measured in BENCHMARKS.md against the full gradient). It bounds
         how far sensitivities compound over long horizons; it saves no compute or memory
         (reverse mode still runs every step).
+      kernel: the chain backend's forward loop: ``"xla"`` the `lax.scan` of the XLA-fused
+        step (every call; differentiable), ``"pallas"`` one Pallas kernel that runs every step
+        of a block of configurations with their state in the GPU's registers
+        (`bioimp.sim._chain_kernel`: forward values only, under `jax.jit` too, a derivative
+        through it a named error; no traces, one reference for the batch; on a CPU, Pallas's
+        interpreter), or ``"auto"`` (default): ``"pallas"`` on a GPU for a call it runs that
+        JAX does not trace (a sweep's chunk, a study's evaluation), else ``"xla"``. The values agree to float rounding. No effect on the other backends
+        (which refuse ``"pallas"``).
     """
 
     n_steps: int
@@ -69,6 +78,7 @@ class SimOptions:
     static_indexing: str = "auto"
     damping_solve: str = "unrolled"
     truncate_every: int | None = None
+    kernel: str = "auto"
 
     def __post_init__(self):
         if int(self.unroll) != self.unroll or self.unroll < 1:
@@ -123,6 +133,10 @@ class SimOptions:
         ):
             raise BioimpError(
                 f"truncate_every: must be None or a positive integer, got {every!r}"
+            )
+        if self.kernel not in KERNELS:
+            raise BioimpError(
+                f"kernel: {self.kernel!r} is not one of {', '.join(KERNELS)}"
             )
         if not self.max_qvel > 0:
             raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")

@@ -1,0 +1,248 @@
+"""The chain backend's Pallas kernel (`bioimp.sim._chain_kernel`) held to its XLA loop: every
+metric in float64 on the built-in arm (a plant and a force mix per configuration) and on a
+user's MJCF (both laws, the three compensations), float32 within its rounding, what
+``kernel="pallas"`` refuses by name, what ``"auto"`` picks, and the kernel's lowering for
+CUDA. On a CPU the kernel runs in Pallas's interpreter: short runs keep it quick."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import bioimp
+from bioimp import adaptation, demos, dmp, sim
+from bioimp.errors import BioimpError
+from bioimp.sim import _chain_kernel
+
+# the same float64 arithmetic term for term in another program (the kernel writes the joints'
+# sums out where the loop reduces arrays): a few dozen steps agree to rounding, ~1e-15 measured
+PARITY_RTOL_F64 = 1e-12
+# float32 (eps 1.2e-7): two programs round differently; over 100 steps of a stable closed loop
+# the metrics stay within a few hundred eps of each other
+PARITY_RTOL_F32 = 3e-5
+
+ARM = """
+<mujoco>
+  <option timestep="0.0005" integrator="Euler"><flag contact="disable"/></option>
+  <worldbody>
+    <body name="upper">
+      <joint name="shoulder" type="hinge" axis="0 1 0" damping="0.5" armature="0.01"/>
+      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1.2"/>
+      <body name="fore" pos="0.3 0 0">
+        <joint name="elbow" type="hinge" axis="0 1 0" damping="0.5" range="-2 2"/>
+        <geom type="capsule" fromto="0 0 0 0.25 0 0" size="0.025" mass="0.8"/>
+        <site name="ee" pos="0.25 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="shoulder" ctrlrange="-60 60"/>
+    <motor joint="elbow" ctrlrange="-1 1"/>
+  </actuator>
+</mujoco>
+"""
+METRICS = (
+    "rmse",
+    "max_error",
+    "effort",
+    "feedback_effort",
+    "feedforward_effort",
+    "mean_stiffness",
+    "final_stiffness",
+    "saturation",
+    "diverged",
+)
+
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory):
+    path = tmp_path_factory.mktemp("arm") / "arm.xml"
+    path.write_text(ARM)
+    return bioimp.robots.load(path)
+
+
+def _gains(n, batch, dtype, seed=0):
+    rng = np.random.default_rng(seed)
+    return adaptation.make(
+        n,
+        pi=rng.uniform(0.8, 1.5, batch),
+        delta=0.01,
+        alpha=rng.uniform(2, 8, (batch, n)),
+        beta=rng.uniform(0.5, 5, (batch, n)),
+        a=0.2,
+        b=10.0,
+        k_min=5.0,
+        k_max=rng.uniform(100.0, 300.0, (batch, n)),
+        batch_shape=(batch,),
+        dtype=dtype,
+    )
+
+
+def _reference(start, end, dtype):
+    demo = demos.minimum_jerk(start, end, 0.1, 0.0005)
+    ref = dmp.fit(demo, 0.0005)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), ref)
+
+
+def _both(model, ref, g, **kwargs):
+    """(kernel, XLA loop) metrics of one call."""
+    run = lambda kernel: sim.simulate(
+        model, ref, g, backend="chain", kernel=kernel, **kwargs
+    )
+    return run("pallas").metrics, run("xla").metrics
+
+
+def _assert_close(got, want, rtol):
+    names = [m for m in METRICS if m in want]
+    assert names and set(got) == set(want)
+    for name in names:
+        g, w = np.asarray(got[name], float), np.asarray(want[name], float)
+        np.testing.assert_allclose(
+            g, w, rtol=rtol, atol=rtol * np.abs(w).max(), err_msg=name
+        )
+
+
+def test_the_kernel_equals_the_xla_loop_on_baxter_with_plants_and_a_force_mix(baxter):
+    """5 configurations (a block padded with copies), each with its own plant and mix of two
+    wrench profiles at the end effector: every metric as the XLA loop's, float64."""
+    batch, steps = 5, 30
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        ref = _reference(np.zeros(7), np.full(7, 0.3), jnp.float64)
+        g = _gains(7, batch, jnp.float64)
+        plant = sim.plant_params(
+            baxter,
+            (batch,),
+            mass_scale=rng.uniform(0.8, 1.25, (batch, baxter.nbody)),
+            damping=rng.uniform(0.3, 1.5, (batch, 7)),
+            friction=rng.uniform(0.05, 0.5, (batch, 7)),
+            payload_mass=rng.uniform(0.2, 1.0, batch),
+        )
+        force = np.zeros((2, steps, 6))
+        force[0, :, 2] = -9.81
+        force[1, :, 0] = 4.0 * np.sin(np.linspace(0.0, 3.0, steps))
+        weights = rng.uniform(0.0, 1.0, (batch, 2))
+        got, want = _both(
+            baxter,
+            ref,
+            g,
+            n_steps=steps,
+            plant=plant,
+            force=force,
+            force_weights=weights,
+        )
+    assert got["rmse"].dtype == jnp.float64 and got["rmse"].shape == (batch,)
+    assert (
+        np.unique(np.asarray(want["rmse"])).size == batch
+    )  # the configurations differ
+    _assert_close(got, want, PARITY_RTOL_F64)
+
+
+@pytest.mark.parametrize(
+    "law, compensation",
+    [("biomimetic", "bias"), ("original", "gravity"), ("biomimetic", "none")],
+)
+def test_the_kernel_equals_the_xla_loop_on_a_users_mjcf(arm, law, compensation):
+    """A two-joint MJCF with a torque limit the law reaches and a joint range, a shared force
+    and a (2, 3) batch: both laws and the three compensations, float64."""
+    steps = 60
+    force = np.zeros((steps, 3))
+    force[:, 2] = 5.0
+    with jax.enable_x64(True):
+        ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
+        g = _gains(2, 6, jnp.float64, seed=1)
+        g = jax.tree_util.tree_map(lambda a: a.reshape((2, 3) + a.shape[1:]), g)
+        got, want = _both(
+            arm, ref, g, n_steps=steps, force=force, law=law, compensation=compensation
+        )
+    assert got["rmse"].shape == (2, 3)
+    if compensation == "bias":
+        assert np.asarray(want["saturation"]).max() > 0  # the limit is reached
+    _assert_close(got, want, PARITY_RTOL_F64)
+
+
+def test_the_kernel_in_float32_and_with_a_sampled_reference(arm):
+    """float32 gains (JAX's default) and a reference given as sampled (x_r, x_r_dot): the
+    metrics stay float32 and within float32 rounding of the XLA loop's."""
+    steps = 100
+    ref = dmp.rollout(_reference([0.0, 0.3], [0.4, -0.2], jnp.float32), steps, 0.0005)
+    g = _gains(2, 4, jnp.float32, seed=2)
+    got, want = _both(arm, ref, g, n_steps=steps)
+    assert got["rmse"].dtype == jnp.float32
+    _assert_close(got, want, PARITY_RTOL_F32)
+
+
+def test_what_the_kernel_refuses_is_named(arm, baxter):
+    ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
+    g = _gains(2, 2, jnp.float32)
+    run = lambda **kw: sim.simulate(arm, ref, g, n_steps=20, **kw)
+    with pytest.raises(BioimpError, match=r'kernel: "pallas" .*traces \(trace_every\)'):
+        run(backend="chain", kernel="pallas", trace_every=5)
+    with pytest.raises(BioimpError, match='kernel: "pallas" .* not backend "mjx"'):
+        run(backend="mjx", kernel="pallas")
+    with pytest.raises(
+        BioimpError, match="kernel: 'cuda' is not one of auto, xla, pallas"
+    ):
+        run(backend="chain", kernel="cuda")
+    with pytest.raises(BioimpError, match="a goal or tau per configuration"):
+        run(backend="chain", kernel="pallas", goal=np.tile(ref.goal, (2, 1)))
+
+    # a derivative through the kernel is refused by name, under jax.jit as outside
+    def loss_of_beta(beta):
+        h = dataclasses.replace(g, beta=beta)
+        m = sim.simulate(
+            arm, ref, h, n_steps=20, backend="chain", kernel="pallas"
+        ).metrics
+        return m["rmse"].sum()
+
+    with pytest.raises(BioimpError, match='kernel: "pallas" runs forward values only'):
+        jax.grad(loss_of_beta)(g.beta)
+    with pytest.raises(BioimpError, match='kernel: "pallas" runs forward values only'):
+        jax.jit(jax.grad(loss_of_beta))(g.beta)
+    # jax.jit over the kernel runs it
+    forward = jax.jit(loss_of_beta)(g.beta)
+    assert np.isfinite(float(forward))
+
+
+def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch):
+    """``"auto"``: the XLA loop on a CPU; on a GPU the kernel for an untraced call it runs,
+    the XLA loop under a trace (jax.grad cannot be told from jax.jit) or with traces."""
+    ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
+    args = (_gains(2, 2, jnp.float32), ref, None, None, None)
+    opts = sim.SimOptions(n_steps=20)
+    assert jax.default_backend() != "gpu" and not sim._runs_kernel(opts, False, args)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert sim._runs_kernel(opts, False, args)
+    assert not sim._runs_kernel(opts, True, args)
+    assert not sim._runs_kernel(sim.SimOptions(n_steps=20, trace_every=5), False, args)
+    assert not sim._runs_kernel(sim.SimOptions(n_steps=20, kernel="xla"), False, args)
+    seen = []
+    jax.jit(lambda g: seen.append(sim._runs_kernel(opts, False, (g, *args[1:]))) or 0)(
+        args[0]
+    )
+    assert seen == [False]
+
+
+def test_the_kernel_lowers_for_cuda(baxter):
+    """The kernel with plants and a per-configuration force mix lowers to a Triton program for
+    CUDA (checked on any host: a lowering error surfaces here, not first on a GPU)."""
+    prepared = sim._plant_and_cache(baxter, "off", "chain")[0]
+    opts = sim.SimOptions(n_steps=50)
+    fn = _chain_kernel.batched(prepared, opts, 1, True, True, interpret=False)
+    g = _gains(7, 64, jnp.float32)
+    ref = _reference(np.zeros(7), np.full(7, 0.3), jnp.float32)
+    plant = sim.plant_params(baxter, (64,), mass_scale=1.1, friction=0.2)
+    plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), plant)
+    force = jnp.zeros((50, 2, 6), jnp.float32)
+    weights = jnp.ones((64, 2), jnp.float32)
+    exported = jax.export.export(
+        jax.jit(fn),
+        platforms=["cuda"],
+        disabled_checks=[
+            jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
+        ],
+    )(g, ref, force, weights, plant)
+    text = exported.mlir_module()
+    assert "__gpu$xla.gpu.triton" in text and "bioimp_chain_loop" in text
