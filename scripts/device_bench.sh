@@ -48,6 +48,11 @@
 #                                                  # against C, a kernel profile of its step, the
 #                                                  # fit against the sweep (chain the default);
 #                                                  # everything packed into $OUT/chain.tar.gz
+#   bash scripts/device_bench.sh "$OUT" kernel     # the chain backend's Pallas kernel beside its
+#                                                  # XLA loop and MJX: forward 4,096 and 32,768 x
+#                                                  # 2000 in one run, the kernel against C on the
+#                                                  # device (float32 and float64), blocks of 64 and
+#                                                  # 128, a cold sweep (scripts/kernel_bench.py)
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -326,6 +331,28 @@ PY
       --json "$out/chain_fit_vs_sweep.json"
     pack
     ;;
+  kernel)
+    # the rows land in $out/kernel.jsonl as measured; the rest (the sweep's wall time and
+    # record) is packed into $out/kernel.tar.gz
+    rows="$out/kernel.jsonl"
+    kb() { python3 scripts/kernel_bench.py "$rows" "$@" 2>&1 | grep --line-buffered -v "import warp"; }
+    rm -rf /tmp/kernel_out && mkdir -p /tmp/kernel_out
+    # 1. forward at 4,096 and 32,768 x 2000: the kernel, the XLA loop and MJX at each size
+    kb forward --batches 4096,32768
+    # 2. the kernel against the C oracle on this device: float64, and bench's float32 parity
+    #    row (the chain default on a GPU is the kernel)
+    kb parity --batch 64 --steps 2000
+    bench --suite --backends chain --parts parity --json "$out/kernel_parity.json"
+    # 3. blocks of 64 and 128 configurations a program (2 and 4 warps), one process each
+    kb forward --backends pallas --block 64
+    kb forward --backends pallas --block 128
+    # 4. the 4,096-configuration Sobol sweep of the pouring task from a cold process
+    rm -rf /tmp/kernel_sweep
+    timed /tmp/kernel_out/sweep14.s python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
+      --out /tmp/kernel_sweep --no-progress
+    cp /tmp/kernel_sweep/sweep.json /tmp/kernel_out/sweep14.json 2>/dev/null
+    tar -czf "$out/kernel.tar.gz" -C /tmp/kernel_out .
+    ;;
   profile)
     # where the default programs' time goes (kernels by kind and by CUDA graph) and each step's
     # memory traffic against the card's bandwidth: the forward at 32,768, the gradient at 4,096
@@ -346,7 +373,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: chain, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: chain, kernel, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

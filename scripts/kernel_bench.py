@@ -1,0 +1,114 @@
+"""The chain backend's Pallas kernel beside its XLA loop and MJX, one row per line of JSONL.
+
+    python scripts/kernel_bench.py OUT.jsonl parity [--batch 64] [--steps 2000]
+        the kernel, the XLA loop and MuJoCo C in float64 on the same configurations with a
+        constant end-effector force: every metric's relative error, pairwise
+    python scripts/kernel_bench.py OUT.jsonl forward [--batches 4096,32768] [--steps 2000]
+        forward throughput (`bioimp.bench.harness.forward_row`): at each size the kernel, the
+        XLA loop and MJX one after the other
+    python scripts/kernel_bench.py OUT.jsonl forward --block 64 --backends pallas
+        the same with blocks of 64 configurations a program (2 warps; one size per process,
+        as the block is read when the kernel is built)
+
+Each row is appended to OUT.jsonl (and printed) as soon as it is measured.
+"""
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bioimp import sim
+from bioimp.bench import _workload, harness
+from bioimp.sim import _chain_kernel
+
+RUNS = {
+    "pallas": dict(backend="chain", kernel="pallas"),
+    "xla": dict(backend="chain", kernel="xla"),
+    "mjx": dict(backend="mjx"),
+}
+
+
+def _emit(path, row):
+    line = json.dumps(row, default=float)
+    print(line, flush=True)
+    with open(path, "a") as f:
+        f.write(line + "\n")
+
+
+def parity(path, batch, steps):
+    with jax.enable_x64(True):
+        model, params = _workload.reference()
+        f64 = lambda tree: jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), tree
+        )
+        g, params = f64(_workload.gains(model.nu, batch)), f64(params)
+        force = np.zeros((steps, 3))
+        force[:, 2] = -15.0
+        metrics, seconds = {}, {}
+        for name, kw in (
+            *((k, RUNS[k]) for k in ("pallas", "xla")),
+            ("c", {"backend": "mujoco"}),
+        ):
+            t0 = time.perf_counter()
+            metrics[name] = jax.block_until_ready(
+                sim.simulate(model, params, g, n_steps=steps, force=force, **kw).metrics
+            )
+            seconds[name] = time.perf_counter() - t0
+    worst = lambda a, b: max(harness.relative_errors(metrics[a], metrics[b]).values())
+    _emit(
+        path,
+        dict(
+            mode="parity-float64",
+            batch=batch,
+            steps=steps,
+            device=sim.device_name(),
+            pallas_vs_c=worst("pallas", "c"),
+            xla_vs_c=worst("xla", "c"),
+            pallas_vs_xla=worst("pallas", "xla"),
+            rel_error_pallas_vs_c=harness.relative_errors(
+                metrics["pallas"], metrics["c"]
+            ),
+            first_call_s=seconds,
+        ),
+    )
+
+
+def forward(path, batches, steps, backends, block):
+    if block:
+        _chain_kernel.BLOCK, _chain_kernel.NUM_WARPS = block, max(1, block // 32)
+    model, params = _workload.reference()
+    for batch in batches:
+        for name in backends:
+            kw = dict(RUNS[name])
+            row = harness.forward_row(
+                model, params, batch, steps, kw.pop("backend"), **kw
+            )
+            row.update(
+                kernel=name, block=_chain_kernel.BLOCK if name == "pallas" else None
+            )
+            _emit(path, row)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("out")
+    p.add_argument("what", choices=("parity", "forward"))
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--batches", default="4096,32768")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--backends", default="pallas,xla,mjx")
+    p.add_argument("--block", type=int, default=0)
+    a = p.parse_args()
+    if a.what == "parity":
+        parity(a.out, a.batch, a.steps)
+    else:
+        batches = [int(b) for b in a.batches.split(",")]
+        forward(a.out, batches, a.steps, a.backends.split(","), a.block)
+
+
+if __name__ == "__main__":
+    main()
