@@ -247,6 +247,42 @@ def test_the_c_engine_writes_no_log_file_into_the_current_directory(
     assert mujoco.MjLogConfig.get().logto_file  # the default again
 
 
+def test_overlapping_c_runs_in_two_threads_restore_the_log_setting():
+    """Two threads' C runs overlap (the first to start ends first): while either runs the log
+    file is off, and the user's setting comes back after the second ends, not the first's
+    quiet copy the second found."""
+    import threading
+
+    import mujoco
+
+    from bioimp.sim import mujoco_backend
+
+    assert mujoco.MjLogConfig.get().logto_file
+    entered, first_done, release_second = (threading.Event() for _ in range(3))
+    seen = []
+
+    def first():
+        with mujoco_backend._no_log_file():
+            entered.set()
+            release_second.wait(10)
+        first_done.set()
+
+    def second():
+        entered.wait(10)
+        with mujoco_backend._no_log_file():
+            release_second.set()
+            first_done.wait(10)
+            seen.append(mujoco.MjLogConfig.get().logto_file)
+
+    threads = [threading.Thread(target=f) for f in (first, second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    assert seen == [False]  # still quiet after the first run ended
+    assert mujoco.MjLogConfig.get().logto_file
+
+
 def test_videos_bioimp_plot_writes_are_the_directorys_own(tmp_path):
     """`bioimp plot OUT --video ...` writes into sweep and fit directories: an --overwrite of
     either replaces them rather than refusing them as someone else's files."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import threading
 import warnings
 
 import mujoco
@@ -115,24 +116,42 @@ def rollout(
         return _numpy_loop(*args, **context)
 
 
+class _LogState:
+    """The log setting `_no_log_file` replaced, kept while any C run is inside it: runs from
+    several Python threads overlap, and the last one out restores the setting the first one in
+    found (each restoring its own copy would leave the quiet setting behind)."""
+
+    lock = threading.Lock()
+    depth = 0
+    saved = None
+
+
 @contextlib.contextmanager
 def _no_log_file():
     """MuJoCo's warnings (an unstable simulation's "Nan, Inf or huge value in QACC") go to the
     console only while the C engine runs here: by default MuJoCo also appends them to
     MUJOCO_LOG.TXT in the current directory, outside any output directory. A run that
-    diverges says so in its ``diverged`` metric. The user's own setting comes back after."""
+    diverges says so in its ``diverged`` metric. The user's own setting comes back once the
+    last of the runs in progress (in any thread) ends."""
     config = getattr(mujoco, "MjLogConfig", None)
     if config is None:  # a MuJoCo without the logging configuration: its default
         yield
         return
-    before = config.get()
-    quiet = config.get()
-    quiet.logto_file = False
-    quiet.set()
+    with _LogState.lock:
+        if _LogState.depth == 0:
+            _LogState.saved = config.get()
+            quiet = config.get()
+            quiet.logto_file = False
+            quiet.set()
+        _LogState.depth += 1
     try:
         yield
     finally:
-        before.set()
+        with _LogState.lock:
+            _LogState.depth -= 1
+            if _LogState.depth == 0:
+                _LogState.saved.set()
+                _LogState.saved = None
 
 
 def _numpy_loop(
