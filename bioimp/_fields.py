@@ -1,5 +1,6 @@
-"""Reading the fields that every run spec shares (sweep and fit specs): numbers, strings,
-tables, the task and the digests of its files, the seed, the duration, the fixed gains, the name.
+"""Reading the fields that every run spec shares (sweep, fit and study specs): strings, tables,
+the task and the digests of its files, the seed, the duration, the fixed gains, the name (single
+values are checked by `bioimp._checks`).
 
 Each reader raises `BioimpError` naming the field and what is allowed.
 """
@@ -8,18 +9,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-import numbers
 import os
 import re
 
 import numpy as np
 
 from bioimp import adaptation, params, provenance
+from bioimp._checks import check_steps, choice, number
 from bioimp.errors import BioimpError
 
 MAX_SEED = 2**63 - 1
-MAX_STEPS = 10**8  # control steps of one run: 14 hours at 2000 Hz
 # A name becomes a directory (runs/<name>): one path component, no hidden or parent directory.
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 # characters of a run's name: it names a directory (runs/<name>), and file systems refuse names
@@ -41,46 +40,13 @@ def load(path, what: str, from_dict):
     return dataclasses.replace(spec, text=text)
 
 
-def known_keys(raw: dict, allowed, where: str = "spec") -> None:
-    extra = sorted(set(raw) - set(allowed))
-    if extra:
-        raise BioimpError(
-            f"{where}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}"
-        )
-
-
-def is_number(value) -> bool:
-    """A real number (int, float or a numpy scalar), not a boolean."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
-
-
-def is_integer(value) -> bool:
-    """An integer (int or a numpy integer), not a boolean."""
-    return isinstance(value, numbers.Integral) and not isinstance(
-        value, bool | np.bool_
-    )
-
-
-def number(value, where: str, integer: bool = False):
-    """A finite number (not a string, not a boolean) as float or int."""
-    if not is_number(value):
-        raise BioimpError(f"{where}: must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise BioimpError(f"{where}: must be finite, got {value!r}")
-    if integer and int(value) != value:
-        raise BioimpError(f"{where}: must be an integer, got {value!r}")
-    return int(value) if integer else float(value)
-
-
 def string(raw: dict, key: str, default=None, allowed=None) -> str | None:
     value = raw.get(key, default)
     if value is None:
         return None
     if not isinstance(value, str):
         raise BioimpError(f"{key}: must be a string, got {value!r}")
-    if allowed is not None and value not in allowed:
-        raise BioimpError(f"{key}: {value!r} is not one of {', '.join(allowed)}")
-    return value
+    return value if allowed is None else choice(value, allowed, key)
 
 
 def table(raw: dict, key: str, example: str) -> dict:
@@ -122,36 +88,6 @@ def digests(task) -> dict:
         "sha256": robots.content_sha256(robots.load(task.robot)),
     }
     return out
-
-
-def check_steps(steps: int, before: str, after: str = "") -> None:
-    """Raise if a run of ``steps`` control steps is longer than `MAX_STEPS`: the message is
-    ``before`` (the field and what made the steps), the count, then ``after``."""
-    if steps > MAX_STEPS:
-        raise BioimpError(
-            f"{before} {steps:,} control steps{after}, more than the {MAX_STEPS:,} one run "
-            "may take"
-        )
-
-
-def mjx_precision() -> str | None:
-    """``"float64"`` where JAX runs in double precision (``JAX_ENABLE_X64``), and so do MJX's
-    programs; None for MJX's default, float32."""
-    import jax
-
-    return "float64" if jax.config.jax_enable_x64 else None
-
-
-def jax_precision() -> str:
-    """``"float64"`` or ``"float32"``: JAX's precision as outputs record it."""
-    return mjx_precision() or "float32"
-
-
-def mjx_dtype():
-    """The float dtype of MJX's programs (`mjx_precision`): float64 or float32."""
-    import jax.numpy as jnp
-
-    return jnp.float64 if mjx_precision() else jnp.float32
 
 
 def identity(resolved: dict, inputs: dict, **extra) -> dict:

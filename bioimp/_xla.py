@@ -93,3 +93,23 @@ def ensure_compilation_cache() -> str:
     import jax
 
     return jax.config.jax_compilation_cache_dir or enable_compilation_cache()
+
+
+def mjx_precision() -> str | None:
+    """``"float64"`` where JAX runs in double precision (``JAX_ENABLE_X64``), and so do MJX's
+    programs; None for MJX's default, float32."""
+    import jax
+
+    return "float64" if jax.config.jax_enable_x64 else None
+
+
+def jax_precision() -> str:
+    """``"float64"`` or ``"float32"``: JAX's precision as outputs record it."""
+    return mjx_precision() or "float32"
+
+
+def mjx_dtype():
+    """The float dtype of MJX's programs (`mjx_precision`): float64 or float32."""
+    import jax.numpy as jnp
+
+    return jnp.float64 if mjx_precision() else jnp.float32

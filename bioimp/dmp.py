@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from bioimp import _fields
+from bioimp import _checks
 from bioimp.errors import BioimpError
 
 PAPER_TAU = 1.0  # s, Sec. 4.1
@@ -189,13 +189,6 @@ def _check_derivative(value, demo, name):
     return value
 
 
-def _choice(name, value, allowed):
-    if value not in allowed:
-        raise BioimpError(
-            f"{name}: {value!r} is not one of {', '.join(map(repr, allowed))}"
-        )
-
-
 def _positive(name, value):
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
@@ -255,8 +248,8 @@ def fit(
     demo, dt = _check_demo(demo, dt)
     velocities = _check_derivative(velocities, demo, "velocities")
     accelerations = _check_derivative(accelerations, demo, "accelerations")
-    _choice("centres", centres, CENTRES)
-    _choice("method", method, METHODS)
+    _checks.choice(centres, CENTRES, "centres", quoted=True)
+    _checks.choice(method, METHODS, "method", quoted=True)
     if int(n_basis) != n_basis or n_basis < 2:
         raise BioimpError(f"n_basis: must be an integer >= 2, got {n_basis!r}")
     if not 0.0 < overlap < 1.0:
@@ -407,11 +400,8 @@ def rollout(
       ``(x, x_dot)``: reference angles (rad) and velocities (rad/s), each (n_steps, n), sample i at
       time i * dt; sample 0 is the start at rest.
     """
-    if scheme not in SCHEMES:  # Python-level checks: scheme and n_steps are static
-        raise BioimpError(
-            f"scheme: {scheme!r} is not one of {', '.join(map(repr, SCHEMES))}"
-        )
-    if not (_fields.is_integer(n_steps) and n_steps >= 1):
+    _checks.choice(scheme, SCHEMES, "scheme", quoted=True)
+    if not (_checks.is_integer(n_steps) and n_steps >= 1):
         raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
     if not isinstance(dt, jax.core.Tracer) and not (np.isfinite(dt) and dt > 0):
         raise BioimpError(f"dt: must be a positive sample period in s, got {dt!r}")

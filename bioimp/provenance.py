@@ -12,6 +12,8 @@ import os
 import platform
 from importlib import metadata
 
+from bioimp import _xla
+
 PACKAGES = (
     "bioimp",
     "jax",
@@ -46,8 +48,7 @@ def environment() -> dict:
     dev = jax.devices()[0]
     return {
         "jax_backend": jax.default_backend(),
-        # as `bioimp._fields.jax_precision` says it (_fields imports this module)
-        "jax_precision": "float64" if jax.config.jax_enable_x64 else "float32",
+        "jax_precision": _xla.jax_precision(),
         "device": getattr(dev, "device_kind", dev.platform),
         "n_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),

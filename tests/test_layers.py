@@ -97,25 +97,74 @@ def test_videos_sit_at_the_top_beside_the_cli():
     assert [m for m in IMPORTS if _reaches(m, ["bioimp.video"])] == ["bioimp.cli"]
 
 
-def test_no_import_circles_between_modules():
-    """Package __init__ files re-export their modules and are left out of the walk."""
-    packages = {m for m, p in _modules() if p.endswith("__init__.py")}
-    graph = {
-        m: {t for t in ts if t in IMPORTS and t not in packages}
-        for m, ts in IMPORTS.items()
-        if m not in packages
-    }
+def _graph(paths):
+    """Module -> the bioimp modules its import statements run, packages included: ``from a
+    import b`` reaches the module a.b where there is one (the package a's __init__ runs first,
+    but a module of a package importing its sibling is no circle of the design), else a; a
+    name below a module (``from a.b import c``) reaches a.b."""
+
+    def resolve(name):
+        while name and name not in paths:
+            name = name.rpartition(".")[0]
+        return name
+
+    graph = {}
+    for mod, path in paths.items():
+        out = set()
+        for node in ast.walk(ast.parse(open(path).read())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                "bioimp"
+            ):
+                for a in node.names:
+                    sub = f"{node.module}.{a.name}"
+                    out.add(sub if sub in paths else resolve(node.module))
+            elif isinstance(node, ast.Import):
+                out.update(
+                    resolve(a.name) for a in node.names if a.name.startswith("bioimp")
+                )
+        graph[mod] = out - {mod, ""}
+    return graph
+
+
+def _circle(graph):
+    """One import circle of ``graph`` as a list of modules (first = last), or None."""
     state = {}
 
     def visit(m, path):
         if state.get(m) == "open":
-            raise AssertionError(" -> ".join(path[path.index(m) :] + [m]))
+            return path[path.index(m) :] + [m]
         if state.get(m) == "done":
-            return
+            return None
         state[m] = "open"
-        for t in graph.get(m, ()):
-            visit(t, path + [m])
+        for t in sorted(graph.get(m, ())):
+            found = visit(t, path + [m])
+            if found:
+                return found
         state[m] = "done"
+        return None
 
-    for m in graph:
-        visit(m, [])
+    for m in sorted(graph):
+        found = visit(m, [])
+        if found:
+            return found
+    return None
+
+
+GRAPH = _graph(dict(_modules()))
+
+
+def test_no_import_circles_between_modules():
+    """Transitively, every import statement (also those inside functions) and the packages'
+    __init__ files included: no module's imports lead back to it."""
+    circle = _circle(GRAPH)
+    assert circle is None, " -> ".join(circle)
+
+
+def test_an_injected_circle_is_found():
+    """The walk finds a circle that runs through a package and a function-level import: the
+    tasks package reading a spec field, as the DMP's integer check once led back to it."""
+    injected = {m: set(ts) for m, ts in GRAPH.items()}
+    injected["bioimp.dmp"].add("bioimp._fields")
+    assert "bioimp.tasks" in _circle(injected)  # _fields -> tasks -> _task -> dmp
+    assert _circle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _circle({"a": {"b"}, "b": set()}) is None

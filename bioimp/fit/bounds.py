@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bioimp import params
+from bioimp import _checks, params
 from bioimp.errors import BioimpError
 
 SCALES = ("linear", "log")
@@ -51,10 +51,7 @@ class FitParam:
                 f"{where}: only gains are fitted; a task condition or a plant parameter "
                 "(model.*) is fixed per fit (a [robust] table samples plants)"
             )
-        if self.scale not in SCALES:
-            raise BioimpError(
-                f"{where}.scale: {self.scale!r} is not one of linear, log"
-            )
+        _checks.choice(self.scale, SCALES, f"{where}.scale")
         if not (np.isfinite(self.lo) and np.isfinite(self.hi) and self.lo < self.hi):
             raise BioimpError(
                 f"{where}.bounds: needs finite lo < hi, got [{self.lo:g}, {self.hi:g}]"

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from bioimp import _fields as fields
+from bioimp import _checks
 from bioimp.errors import BioimpError
 
 TERMS = ("tracking", "effort", "max_error", "stiffness", "saturation")
@@ -29,7 +29,7 @@ def weights(given: dict | None) -> dict:
             f"loss: unknown term(s) {', '.join(extra)}; allowed: {', '.join(TERMS)}"
         )
     for name, w in out.items():
-        if not (fields.is_number(w) and 0 <= w < math.inf):
+        if not (_checks.is_number(w) and 0 <= w < math.inf):
             raise BioimpError(f"loss.{name}: must be a finite number >= 0, got {w!r}")
     if not any(out.values()):
         raise BioimpError("loss: the weights are all zero; set tracking = 1.0 at least")

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bioimp import _fields, adaptation, errors, params, robots, sim
+from bioimp import _checks, _fields, _xla, adaptation, errors, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 from bioimp.fit import robust as robust_mod
@@ -65,10 +65,7 @@ class Problem:
         model = self.task.model()
         backend = self.backend or sim.jax_backend(model)
         object.__setattr__(self, "backend", sim.check_backend(backend, model))
-        if self.gradient not in GRADIENTS:
-            raise BioimpError(
-                f"gradient: {self.gradient!r} is not one of {', '.join(GRADIENTS)}"
-            )
+        _checks.choice(self.gradient, GRADIENTS, "gradient")
         fit_params = tuple(self.fit_params)
         if not fit_params or not all(
             isinstance(p, bounds.FitParam) for p in fit_params
@@ -83,7 +80,7 @@ class Problem:
         )
         _fields.check_gain_names(self.fixed)
         n_task = self.task.n_steps
-        if not (_fields.is_integer(self.n_steps) and 1 <= self.n_steps <= n_task):
+        if not (_checks.is_integer(self.n_steps) and 1 <= self.n_steps <= n_task):
             raise BioimpError(
                 f"n_steps: must be an integer in [1, {n_task}] (the task's length), got "
                 f"{self.n_steps!r}"
@@ -338,7 +335,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
     plants = None
     if robust is not None:
         plants = jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, _fields.mjx_dtype()), robust.plants
+            lambda a: jnp.asarray(a, _xla.mjx_dtype()), robust.plants
         )
     # forward mode keeps no residuals: the steps' checkpoints would only add barriers
     checkpoints = {"checkpoint_every": None} if problem.gradient == "forward" else {}
@@ -478,21 +475,21 @@ def fit(
     Returns:
       A `FitResult`.
     """
-    if not (_fields.is_integer(iterations) and iterations >= 1):
+    if not (_checks.is_integer(iterations) and iterations >= 1):
         raise BioimpError(f"iterations: must be a positive integer, got {iterations!r}")
     iterations = int(iterations)
-    if clip is not None and not (_fields.is_number(clip) and clip > 0):
+    if clip is not None and not (_checks.is_number(clip) and clip > 0):
         raise BioimpError(f"clip: must be a number > 0 or None, got {clip!r}")
-    if patience is not None and not (_fields.is_integer(patience) and patience >= 1):
+    if patience is not None and not (_checks.is_integer(patience) and patience >= 1):
         raise BioimpError(
             f"patience: must be an integer >= 1 or None, got {patience!r}"
         )
-    if not (_fields.is_number(min_delta) and min_delta >= 0):
+    if not (_checks.is_number(min_delta) and min_delta >= 0):
         raise BioimpError(f"min_delta: must be a number >= 0, got {min_delta!r}")
     _check_init(problem, init)
     optimizer = optimizer or optax.adam(0.1)
     z = jnp.asarray(
-        bounds.to_z(problem.fit_params, np.asarray(init, float)), _fields.mjx_dtype()
+        bounds.to_z(problem.fit_params, np.asarray(init, float)), _xla.mjx_dtype()
     )
     state = optimizer.init(z)
     n_starts, n_params = z.shape
@@ -713,13 +710,13 @@ def gains_for(problem: Problem, values: np.ndarray, xp=np, dtype=None):
         len(joints),
         **fields,
         batch_shape=(len(values),),
-        dtype=dtype or _fields.mjx_dtype(),
+        dtype=dtype or _xla.mjx_dtype(),
     )
 
 
 def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
     """The metrics and loss of (S, P) values by the forward simulator: a JAX backend (the
-    problem's is as fitted, in `bioimp._fields.mjx_dtype`) or ``"mujoco"`` (the C engine,
+    problem's is as fitted, in `bioimp._xla.mjx_dtype`) or ``"mujoco"`` (the C engine,
     float64). With sampled plants
     the metrics are their mean over the plants, ``loss`` the aggregate, and ``loss_per_plant``
     (S, M) each plant's."""
@@ -735,7 +732,7 @@ def evaluate(problem: Problem, values: np.ndarray, backend: str) -> dict:
     robust = problem.robust
     plants = None
     if robust is not None:
-        dtype = np.float64 if backend == "mujoco" else _fields.mjx_dtype()
+        dtype = np.float64 if backend == "mujoco" else _xla.mjx_dtype()
         plants = jax.tree_util.tree_map(lambda a: xp.asarray(a, dtype), robust.plants)
     gains, plant = _with_plants(gains, plants, len(values), xp)
     m = sim.simulate(

@@ -24,8 +24,7 @@ import math
 
 import numpy as np
 
-from bioimp import _fields as fields
-from bioimp import params, robots, sim
+from bioimp import _checks, params, robots, sim
 from bioimp.errors import BioimpError
 
 AGGREGATES = ("mean", "cvar", "worst")
@@ -95,20 +94,17 @@ def from_table(table: dict, model, seed: int) -> Robust:
         raise BioimpError(
             'robust: must be a table, e.g. plants = 8, "model.mass_scale" = ...'
         )
-    n = fields.number(table.get("plants", 8), "robust.plants", integer=True)
+    n = _checks.number(table.get("plants", 8), "robust.plants", integer=True)
     if not 1 <= n <= MAX_PLANTS:
         raise BioimpError(f"robust.plants: must be in [1, {MAX_PLANTS}], got {n}")
     how = table.get("aggregate", "mean")
-    if how not in AGGREGATES:
-        raise BioimpError(
-            f"robust.aggregate: {how!r} is not one of {', '.join(AGGREGATES)}"
-        )
+    _checks.choice(how, AGGREGATES, "robust.aggregate")
     if "cvar_alpha" in table and how != "cvar":
         raise BioimpError(
             f'robust.cvar_alpha: applies to aggregate = "cvar" only, and aggregate is '
             f'{how!r}; drop cvar_alpha or set aggregate = "cvar"'
         )
-    alpha = fields.number(table.get("cvar_alpha", 0.25), "robust.cvar_alpha")
+    alpha = _checks.number(table.get("cvar_alpha", 0.25), "robust.cvar_alpha")
     if not 0 < alpha <= 1:
         raise BioimpError(f"robust.cvar_alpha: must be in (0, 1], got {alpha:g}")
     joint_names = robots.joint_names(model)
@@ -133,12 +129,11 @@ def from_table(table: dict, model, seed: int) -> Robust:
         r = spec["range"]
         if not isinstance(r, list) or len(r) != 2:
             raise BioimpError(f"{where}.range: must be [lo, hi]")
-        lo, hi = (fields.number(v, f"{where}.range") for v in r)
+        lo, hi = (_checks.number(v, f"{where}.range") for v in r)
         if not lo <= hi:
             raise BioimpError(f"{where}.range: needs lo <= hi, got [{lo:g}, {hi:g}]")
         scale = spec.get("scale", "linear")
-        if scale not in ("linear", "log"):
-            raise BioimpError(f"{where}.scale: {scale!r} is not one of linear, log")
+        _checks.choice(scale, ("linear", "log"), f"{where}.scale")
         if scale == "log" and lo <= 0:
             raise BioimpError(f"{where}.range: a log range needs lo > 0, got {lo:g}")
         param.check([lo, hi], f"{where}.range")

@@ -38,7 +38,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bioimp import _fields as fields
-from bioimp import figures, provenance, reproduce
+from bioimp import _xla, figures, provenance, reproduce
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import checkpoint, optimize
 from bioimp.fit.spec import (
@@ -371,7 +371,7 @@ def _run_locked(
 
 
 def _identity(spec: FitSpec) -> dict:
-    return {"spec_hash": spec.hash(), "precision": fields.jax_precision()}
+    return {"spec_hash": spec.hash(), "precision": _xla.jax_precision()}
 
 
 def _write_checkpoint(path: str, spec: FitSpec, state: dict) -> None:
@@ -396,7 +396,7 @@ def _read_checkpoint(path: str, spec: FitSpec, log, shape=None) -> dict | None:
         log(f"{path} is damaged ({why}); starting the fit from the beginning")
         os.unlink(path)
         return None
-    precision = fields.jax_precision()
+    precision = _xla.jax_precision()
     if identity.get("precision", "float32") != precision:
         raise BioimpError(
             f"out: {path} is an interrupted fit in {identity.get('precision', 'float32')}, "

@@ -48,8 +48,8 @@ import os
 
 import numpy as np
 
+from bioimp import _checks, _xla, params, robots, sim
 from bioimp import _fields as fields
-from bioimp import params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 
@@ -148,7 +148,7 @@ class FitSpec:
                 self.to_json(),
                 self.inputs,
                 backend=backend,
-                precision=fields.mjx_precision(),
+                precision=_xla.mjx_precision(),
             )
         )
 
@@ -159,15 +159,15 @@ def load(path) -> FitSpec:
 
 
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
-    fields.known_keys(raw, TOP_KEYS)
+    _checks.known_keys(raw, TOP_KEYS)
     task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
     duration = fields.duration(raw, task)
     seed = fields.seed(raw)
-    starts = fields.number(raw.get("starts", 4), "starts", integer=True)
+    starts = _checks.number(raw.get("starts", 4), "starts", integer=True)
     if not 1 <= starts <= MAX_STARTS:
         raise BioimpError(f"starts: must be in [1, {MAX_STARTS}], got {starts}")
-    iterations = fields.number(raw.get("iterations", 100), "iterations", integer=True)
+    iterations = _checks.number(raw.get("iterations", 100), "iterations", integer=True)
     if iterations < 1:
         raise BioimpError(f"iterations: must be >= 1, got {iterations}")
     init = fields.string(raw, "init")
@@ -182,10 +182,10 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
     gradient = fields.string(raw, "gradient", "reverse", optimize.GRADIENTS)
     truncate_every = raw.get("truncate_every")
     if truncate_every is not None:
-        truncate_every = fields.number(truncate_every, "truncate_every", integer=True)
+        truncate_every = _checks.number(truncate_every, "truncate_every", integer=True)
         if truncate_every < 1:
             raise BioimpError(f"truncate_every: must be >= 1, got {truncate_every}")
-    checkpoint_every = fields.number(
+    checkpoint_every = _checks.number(
         raw.get("checkpoint_every", 1), "checkpoint_every", integer=True
     )
     if checkpoint_every < 1:
@@ -217,18 +217,18 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> FitSpec:
         optimizer["learning_rate"] = 0.1
     # a string or a negative rate passes optax's constructor: refused here
     if "learning_rate" in optimizer:
-        rate = fields.number(optimizer["learning_rate"], "optimizer.learning_rate")
+        rate = _checks.number(optimizer["learning_rate"], "optimizer.learning_rate")
         if not rate > 0:
             raise BioimpError(
                 f"optimizer.learning_rate: must be > 0 (a negative one ascends), got {rate:g}"
             )
     for key in ("clip",):
         if key in optimizer:
-            optimizer[key] = fields.number(optimizer[key], f"optimizer.{key}")
+            optimizer[key] = _checks.number(optimizer[key], f"optimizer.{key}")
             if not optimizer[key] > 0:
                 raise BioimpError(f"optimizer.{key}: must be > 0")
     if "patience" in optimizer:
-        optimizer["patience"] = fields.number(
+        optimizer["patience"] = _checks.number(
             optimizer["patience"], "optimizer.patience", integer=True
         )
         if optimizer["patience"] < 1:
@@ -281,16 +281,16 @@ def _parameter(name: str, table, joint_names) -> bounds.FitParam:
     where = f"parameters.{name}"
     if not isinstance(table, dict):
         raise BioimpError(f"{where}: must be a table such as {{ bounds = [lo, hi] }}")
-    fields.known_keys(table, PARAM_KEYS, where)
+    _checks.known_keys(table, PARAM_KEYS, where)
     param = params.parse(name, joint_names, where)
     b = table.get("bounds")
     if not isinstance(b, list) or len(b) != 2:
         raise BioimpError(f"{where}.bounds: required, [lo, hi]")
-    lo, hi = (fields.number(v, f"{where}.bounds") for v in b)
+    lo, hi = (_checks.number(v, f"{where}.bounds") for v in b)
     scale = table.get("scale", param.natural_scale)
     init = table.get("init")
     if init is not None:
-        init = fields.number(init, f"{where}.init")
+        init = _checks.number(init, f"{where}.init")
     return bounds.FitParam(param, lo, hi, scale, init)
 
 

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from bioimp import _fields, adaptation, params, sim
+from bioimp import _xla, adaptation, params, sim
 from bioimp.errors import BioimpError
 from bioimp.sim import _devices
 from bioimp.sweep import evaluate
@@ -78,7 +78,7 @@ def evaluator(spec):
     axes = spec.sweep.axes
     names = [a.name for a in axes]
     param_list = [a.param for a in axes]
-    dtype = _fields.mjx_dtype()  # float32, or float64 under JAX_ENABLE_X64
+    dtype = _xla.mjx_dtype()  # float32, or float64 under JAX_ENABLE_X64
     compiled = {}
 
     def program(plan):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bioimp import _fields, adaptation, params, robots, sim, tasks
+from bioimp import _xla, adaptation, params, robots, sim, tasks
 from bioimp.errors import BioimpError
 
 
@@ -104,9 +104,9 @@ def jax_backend(spec, backend=None, model=None) -> str:
 
 def metric_function(spec, dtype=None, model=None, backend=None):
     """``theta (P,) -> {metric: value}`` at one configuration, differentiable (through
-    ``backend``, default `jax_backend`), in ``dtype`` (default `bioimp._fields.mjx_dtype`:
+    ``backend``, default `jax_backend`), in ``dtype`` (default `bioimp._xla.mjx_dtype`:
     float32, or float64 under JAX_ENABLE_X64)."""
-    dtype = dtype or _fields.mjx_dtype()
+    dtype = dtype or _xla.mjx_dtype()
     sweep = spec.sweep
     task = sweep.loaded_task
     model = model if model is not None else task.model()
@@ -165,7 +165,7 @@ def metric_function(spec, dtype=None, model=None, backend=None):
 def elasticities(spec, dtype=None, model=None, backend=None) -> tuple[list, dict]:
     """Rows ``{"metric", "parameter", "index": "elasticity", "value", "conf": None}`` and the
     nominal metric values, through ``backend`` (default `jax_backend`)."""
-    dtype = dtype or _fields.mjx_dtype()
+    dtype = dtype or _xla.mjx_dtype()
     nominal = nominal_values(spec)
     theta = jnp.asarray([nominal[n] for n in spec.names], dtype)
     fn, _ = metric_function(spec, dtype, model, backend)

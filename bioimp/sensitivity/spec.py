@@ -40,6 +40,7 @@ import dataclasses
 
 import numpy as np
 
+from bioimp import _checks, _xla
 from bioimp import _fields as fields
 from bioimp import metrics as loop_metrics
 from bioimp.errors import BioimpError
@@ -94,7 +95,7 @@ class SensitivitySpec:
         JAX backend's study in float64 (``JAX_ENABLE_X64``), the precision: two studies whose
         results may differ never share it."""
         backend = backend or self.sweep.backend or "default"
-        precision = fields.mjx_precision() if backend in JAX_BACKENDS else None
+        precision = _xla.mjx_precision() if backend in JAX_BACKENDS else None
         return fields.digest(
             fields.identity(
                 self.to_json(), self.sweep.inputs, backend=backend, precision=precision
@@ -113,7 +114,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
             raise BioimpError(
                 f"{key}: a sensitivity spec's samples come from its method; drop it"
             )
-    fields.known_keys(raw, (sweep_spec.TOP_KEYS - {"design", "samples"}) | OWN_KEYS)
+    _checks.known_keys(raw, (sweep_spec.TOP_KEYS - {"design", "samples"}) | OWN_KEYS)
     method = fields.string(raw, "method", None, METHODS)
     if method is None:
         raise BioimpError(f"method: required, one of {', '.join(METHODS)}")
@@ -146,7 +147,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SensitivitySp
         raise BioimpError(
             f"metrics: {', '.join(repeated)} given more than once; list each metric once"
         )
-    max_diverged = fields.number(raw.get("max_diverged", 0.0), "max_diverged")
+    max_diverged = _checks.number(raw.get("max_diverged", 0.0), "max_diverged")
     if not 0 <= max_diverged < 1:
         raise BioimpError(
             f"max_diverged: must be a fraction in [0, 1), got {max_diverged:g}"
@@ -309,7 +310,7 @@ def _settings(method: str, given: dict) -> dict:
                 raise BioimpError(f"{where}: must be true or false, got {value!r}")
             out[key] = value
             continue
-        out[key] = fields.number(value, where, integer=True)
+        out[key] = _checks.number(value, where, integer=True)
     if method == "morris":
         if out["trajectories"] < 2:
             raise BioimpError("morris.trajectories: must be >= 2")

@@ -33,7 +33,7 @@ import jax
 import mujoco
 import numpy as np
 
-from bioimp import _fields, adaptation, dmp, robots
+from bioimp import _checks, _xla, adaptation, dmp, robots
 from bioimp.errors import BioimpError
 from bioimp.sim import (
     _chain_kernel,
@@ -116,8 +116,7 @@ def device_name() -> str:
 def check_backend(backend, model=None) -> str:
     """``backend`` if it is one of `BACKENDS` (and, given ``model``, runs it: the chain backend
     only runs serial chains, `is_chain`), else a named error."""
-    if backend not in BACKENDS:
-        raise BioimpError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    _checks.choice(backend, BACKENDS, "backend")
     if backend == "chain" and model is not None and not is_chain(model):
         try:
             chain_backend.check_model(model)
@@ -189,7 +188,7 @@ def _plant_and_cache(model, joint_limits, backend="mjx"):
     prepared in float32 is not one of float64."""
     content = robots.content_sha256(model)
     plants = _PLANTS.setdefault(model, {})
-    key = (backend, joint_limits, _fields.mjx_precision(), content)
+    key = (backend, joint_limits, _xla.mjx_precision(), content)
     if key not in plants:
         # the plants of the model's earlier content go
         for old in [k for k in plants if k[3] != content]:
@@ -327,10 +326,10 @@ def simulate(
     _check_gains(gains, n)
     dt = float(model.opt.timestep)
     if n_steps is not None:  # checked before a reference of that length is built
-        if not (_fields.is_integer(n_steps) and n_steps >= 1):
+        if not (_checks.is_integer(n_steps) and n_steps >= 1):
             raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
-        _fields.check_steps(int(n_steps), "n_steps:")
-    if not (_fields.is_integer(nthread) and nthread >= 0):
+        _checks.check_steps(int(n_steps), "n_steps:")
+    if not (_checks.is_integer(nthread) and nthread >= 0):
         raise BioimpError(
             f"nthread: must be an integer >= 0 (0: all CPUs), got {nthread!r}"
         )

@@ -34,7 +34,7 @@ import numpy as np
 from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import scan as mjx_scan
 
-from bioimp.errors import BioimpError
+from bioimp import _checks
 
 INDEXING = ("auto", "slices", "gathers")
 # The replacements are checked (tests) against this release's private functions; on any other,
@@ -180,10 +180,7 @@ def wanted(mode: str = "auto") -> bool:
     ``auto`` asks `jax.default_backend`, not the device a computation is later placed on. Where
     `_fallback_reason` finds one, MJX's own code runs, with one warning per process.
     """
-    if mode not in INDEXING:
-        raise BioimpError(
-            f"static_indexing: {mode!r} is not one of {', '.join(INDEXING)}"
-        )
+    _checks.choice(mode, INDEXING, "static_indexing")
     if mode == "gathers" or (mode == "auto" and jax.default_backend() == "cpu"):
         return False
     reason = _fallback_reason()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from bioimp import adaptation
+from bioimp import _checks, adaptation
 from bioimp.errors import BioimpError
 
 COMPENSATIONS = ("bias", "gravity", "none")
@@ -89,14 +89,8 @@ class SimOptions:
             raise BioimpError(
                 f"n_steps: must be a positive integer, got {self.n_steps!r}"
             )
-        if self.compensation not in COMPENSATIONS:
-            raise BioimpError(
-                f"compensation: {self.compensation!r} is not one of {', '.join(COMPENSATIONS)}"
-            )
-        if self.law not in adaptation.LAWS:
-            raise BioimpError(
-                f"law: {self.law!r} is not one of {', '.join(adaptation.LAWS)}"
-            )
+        _checks.choice(self.compensation, COMPENSATIONS, "compensation")
+        _checks.choice(self.law, adaptation.LAWS, "law")
         if self.trace_every is not None:
             every = self.trace_every
             if int(every) != every or every < 1 or self.n_steps % every:
@@ -104,10 +98,7 @@ class SimOptions:
                     f"trace_every: must be a positive divisor of n_steps={self.n_steps}, "
                     f"got {every!r}"
                 )
-        if self.joint_limits not in JOINT_LIMITS:
-            raise BioimpError(
-                f"joint_limits: {self.joint_limits!r} is not one of {', '.join(JOINT_LIMITS)}"
-            )
+        _checks.choice(self.joint_limits, JOINT_LIMITS, "joint_limits")
         every = self.checkpoint_every
         sizes = (every,) if isinstance(every, int) else (every or ())
         if not isinstance(sizes, tuple) or any(
@@ -117,16 +108,8 @@ class SimOptions:
                 "checkpoint_every: must be None, a positive integer or a tuple of them "
                 f"(outer to inner), got {every!r}"
             )
-        if self.static_indexing not in STATIC_INDEXING:
-            raise BioimpError(
-                f"static_indexing: {self.static_indexing!r} is not one of "
-                f"{', '.join(STATIC_INDEXING)}"
-            )
-        if self.damping_solve not in DAMPING_SOLVES:
-            raise BioimpError(
-                f"damping_solve: {self.damping_solve!r} is not one of "
-                f"{', '.join(DAMPING_SOLVES)}"
-            )
+        _checks.choice(self.static_indexing, STATIC_INDEXING, "static_indexing")
+        _checks.choice(self.damping_solve, DAMPING_SOLVES, "damping_solve")
         every = self.truncate_every
         if every is not None and (
             isinstance(every, bool) or not isinstance(every, int) or every < 1
@@ -134,9 +117,6 @@ class SimOptions:
             raise BioimpError(
                 f"truncate_every: must be None or a positive integer, got {every!r}"
             )
-        if self.kernel not in KERNELS:
-            raise BioimpError(
-                f"kernel: {self.kernel!r} is not one of {', '.join(KERNELS)}"
-            )
+        _checks.choice(self.kernel, KERNELS, "kernel")
         if not self.max_qvel > 0:
             raise BioimpError(f"max_qvel: must be positive, got {self.max_qvel!r}")

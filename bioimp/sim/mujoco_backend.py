@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 from mujoco import batch as mj_batch
 
-from bioimp import adaptation, metrics, robots
+from bioimp import _checks, adaptation, metrics, robots
 from bioimp.errors import BioimpError
 from bioimp.sim._control import TRACE_FIELDS, account, command, wrench_at_site
 from bioimp.sim._model import joint_range, physics_model
@@ -91,8 +91,7 @@ def rollout(
     g = adaptation.Gains(
         **{k: np.asarray(v, np.float64) for k, v in vars(gains).items()}
     )
-    if engine not in ENGINES:
-        raise BioimpError(f"engine: {engine!r} is not one of {', '.join(ENGINES)}")
+    _checks.choice(engine, ENGINES, "engine")
     if model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
         raise BioimpError(
             "model.opt.integrator: the C backend steps around the controller with mj_step1 and "

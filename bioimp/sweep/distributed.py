@@ -16,6 +16,7 @@ import dataclasses
 import socket
 import time
 
+from bioimp import _xla
 from bioimp.errors import BioimpError
 from bioimp.sweep.spec import JAX_BACKENDS
 
@@ -24,9 +25,8 @@ CONNECT_TIMEOUT_S = 10.0
 
 
 def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash, precision=None):
-    """One chunk on a worker; ``spec_hash`` and ``precision`` (`bioimp._fields.mjx_precision`)
+    """One chunk on a worker; ``spec_hash`` and ``precision`` (`bioimp._xla.mjx_precision`)
     are the driver's, so that a worker whose rows would not mix with the driver's refuses."""
-    from bioimp import _fields as fields
     from bioimp.sweep import plan as planning
     from bioimp.sweep import store
     from bioimp.sweep.evaluate import evaluate_chunk
@@ -34,7 +34,7 @@ def _remote_chunk(spec, backend, chunk_size, chunk, out_dir, spec_hash, precisio
     t = time.perf_counter()
     plan = planning.make(spec, backend=backend, chunk_size=chunk_size)
     if plan.spec_hash != spec_hash:
-        here = fields.mjx_precision() if backend in JAX_BACKENDS else None
+        here = _xla.mjx_precision() if backend in JAX_BACKENDS else None
         if here != precision:  # float32 is None: MJX's default
             raise BioimpError(
                 f"--ray: a worker on {socket.gethostname()} runs "
@@ -85,10 +85,9 @@ class Cluster:
         task = ray.remote(num_gpus=1 if gpus else 0, max_retries=MAX_RETRIES)(
             _remote_chunk
         )
-        from bioimp import _fields as fields
 
         spec = dataclasses.replace(plan.spec)  # a plain, picklable copy
-        precision = fields.mjx_precision() if plan.backend in JAX_BACKENDS else None
+        precision = _xla.mjx_precision() if plan.backend in JAX_BACKENDS else None
         pending = [
             task.remote(
                 spec,

@@ -19,7 +19,8 @@ import os
 import numpy as np
 
 from bioimp import adaptation, params, robots, sim, tasks
-from bioimp._fields import digests, mjx_precision
+from bioimp._fields import digests
+from bioimp._xla import mjx_precision
 from bioimp.errors import BioimpError
 from bioimp.sweep import design
 from bioimp.sweep.spec import SweepSpec

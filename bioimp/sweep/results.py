@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pyarrow as pa
 
-from bioimp import _fields as fields
+from bioimp import _checks
 from bioimp.errors import BioimpError
 from bioimp.sweep import store
 
@@ -70,7 +70,7 @@ def completeness(table: pa.Table, meta: dict) -> str | None:
 
 def best(table: pa.Table, k: int = 5) -> pa.Table:
     """The ``k`` configurations of lowest score, failed ones (score inf) left out."""
-    if not (fields.is_integer(k) and k >= 1):
+    if not (_checks.is_integer(k) and k >= 1):
         raise BioimpError(f"k: must be a positive integer, got {k!r}")
     score = table["score"].to_numpy()
     order = np.argsort(score, kind="stable")

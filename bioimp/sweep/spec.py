@@ -48,8 +48,8 @@ import os
 
 import numpy as np
 
+from bioimp import _checks, _xla, params
 from bioimp import _fields as fields
-from bioimp import params
 from bioimp.errors import BioimpError
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
@@ -158,7 +158,7 @@ class SweepSpec:
         keyed by config id."""
         resolved = self.to_json()
         del resolved["chunk_size"]  # how the work is cut, not what it computes
-        precision = fields.mjx_precision() if backend in JAX_BACKENDS else None
+        precision = _xla.mjx_precision() if backend in JAX_BACKENDS else None
         return fields.identity(
             resolved, self.inputs, backend=backend, precision=precision
         )
@@ -179,8 +179,7 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
         )
     param = params.parse(name, joint_names, where, body_names)
     scale = table.get("scale", "linear")
-    if scale not in SCALES:
-        raise BioimpError(f"{where}.scale: {scale!r} is not one of {', '.join(SCALES)}")
+    _checks.choice(scale, SCALES, f"{where}.scale")
     values = rng = num = None
     if ("values" in table) == ("range" in table):
         raise BioimpError(
@@ -196,7 +195,7 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
             raw_values = raw_values.tolist()  # a 1-D array from code reads as its list
         if not isinstance(raw_values, list | tuple) or not raw_values:
             raise BioimpError(f"{where}.values: must be a non-empty list of numbers")
-        values = tuple(fields.number(v, f"{where}.values") for v in raw_values)
+        values = tuple(_checks.number(v, f"{where}.values") for v in raw_values)
         repeated = sorted(v for v, n in collections.Counter(values).items() if n > 1)
         if repeated:  # a repeated value would simulate the same configurations twice
             raise BioimpError(
@@ -209,14 +208,14 @@ def parse_axis(name: str, table, joint_names, body_names=()) -> Axis:
         r = table["range"]
         if not isinstance(r, list) or len(r) != 2:
             raise BioimpError(f"{where}.range: must be [lo, hi]")
-        lo, hi = (fields.number(v, f"{where}.range") for v in r)
+        lo, hi = (_checks.number(v, f"{where}.range") for v in r)
         if not lo < hi:
             raise BioimpError(f"{where}.range: needs lo < hi, got [{lo}, {hi}]")
         if scale == "log" and lo <= 0:
             raise BioimpError(f"{where}.range: a log axis needs lo > 0, got {lo}")
         rng = (lo, hi)
         if "num" in table:
-            num = fields.number(table["num"], f"{where}.num", integer=True)
+            num = _checks.number(table["num"], f"{where}.num", integer=True)
             if num < 2:
                 raise BioimpError(f"{where}.num: must be >= 2, got {num}")
     param.check(values or rng, f"{where}.{'values' if values else 'range'}")
@@ -234,7 +233,7 @@ def load(path) -> SweepSpec:
 def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     from bioimp import robots
 
-    fields.known_keys(raw, TOP_KEYS)
+    _checks.known_keys(raw, TOP_KEYS)
     task_name, task, inputs = fields.task(raw, base_dir)
     joint_names = robots.joint_names(task.model())
 
@@ -248,7 +247,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     else:
         if samples is None:
             raise BioimpError(f"samples: required for a {design} design")
-        samples = fields.number(samples, "samples", integer=True)
+        samples = _checks.number(samples, "samples", integer=True)
         if samples < 1:
             raise BioimpError(f"samples: must be >= 1, got {samples}")
         if samples > MAX_CONFIGS:
@@ -260,7 +259,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     duration = fields.duration(raw, task)
     chunk = raw.get("chunk_size")
     if chunk is not None:
-        chunk = fields.number(chunk, "chunk_size", integer=True)
+        chunk = _checks.number(chunk, "chunk_size", integer=True)
         if chunk < 1:
             raise BioimpError(f"chunk_size: must be >= 1, got {chunk}")
     backend = fields.string(raw, "backend", None, BACKENDS)
@@ -300,7 +299,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
     for a in axes:  # a slower movement lengthens every configuration's run (see above)
         if a.kind == "condition" and a.target == "tau":
             stretch = max(1.0, max(a.values or a.range) / task.dmp.tau)
-            fields.check_steps(
+            _checks.check_steps(
                 round((duration or task.duration) * task.control_rate * stretch),
                 f"axes.{a.name}: a tau of {max(a.values or a.range):g} s makes every run",
             )
@@ -315,7 +314,7 @@ def from_dict(raw: dict, base_dir: str = ".", source: str = "") -> SweepSpec:
         raise BioimpError(
             f"score: unknown key(s) {', '.join(extra)}; allowed: {', '.join(SCORE_KEYS)}"
         )
-    score = {k: fields.number(v, f"score.{k}") for k, v in score.items()}
+    score = {k: _checks.number(v, f"score.{k}") for k, v in score.items()}
     if min(score["tracking"], score["effort"]) < 0 or not (
         score["tracking"] or score["effort"]
     ):

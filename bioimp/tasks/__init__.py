@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import os
 
+from bioimp import _checks
 from bioimp.errors import BioimpError
 from bioimp.tasks._catalog import CATALOG
 
@@ -50,8 +51,7 @@ def names() -> tuple[str, ...]:
 
 def describe(name: str) -> tuple[float, str]:
     """A built-in task's duration (s) and description, without building it."""
-    if name not in CATALOG:
-        raise BioimpError(f"task: {name!r} is not one of {', '.join(CATALOG)}")
+    _checks.choice(name, CATALOG, "task")
     return CATALOG[name]
 
 

@@ -31,7 +31,7 @@ import os
 
 import numpy as np
 
-from bioimp import _toml, adaptation, robots
+from bioimp import _checks, _toml, adaptation, robots
 from bioimp.errors import BioimpError
 from bioimp.tasks._signals import read_table, resample
 from bioimp.tasks._task import DEFAULT_RATE_HZ, DMPSettings, Payload, Task
@@ -159,7 +159,7 @@ def load(path) -> Task:
         raise BioimpError(
             f"task.duration: {duration:g} s is shorter than one control step at {rate:g} Hz"
         )
-    from bioimp._fields import check_steps
+    from bioimp._checks import check_steps
 
     check_steps(n_steps, f"task.duration: {duration:g} s at {rate:g} Hz is")
 
@@ -195,10 +195,7 @@ def load(path) -> Task:
     gains = dict(spec.get("gains", {}))  # a table of known keys (checked above)
     base_set = gains.pop("base", None)
     if base_set is not None:
-        if base_set not in adaptation.PAPER_GAINS:
-            raise BioimpError(
-                f"gains.base: {base_set!r} is not one of {', '.join(adaptation.PAPER_GAINS)}"
-            )
+        _checks.choice(base_set, adaptation.PAPER_GAINS, "gains.base")
         gains = {**adaptation.PAPER_GAINS[base_set], **gains}
 
     task = Task(

@@ -12,8 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from bioimp import _fields as fields
-from bioimp import adaptation, dmp, robots
+from bioimp import _checks, adaptation, dmp, robots
 from bioimp.errors import BioimpError
 
 GRAVITY = 9.81  # m/s^2
@@ -32,11 +31,11 @@ class DMPSettings:
 
     def __post_init__(self):
         n = self.n_basis
-        if not (fields.is_number(n) and np.isfinite(n) and int(n) == n and n >= 2):
+        if not (_checks.is_number(n) and np.isfinite(n) and int(n) == n and n >= 2):
             raise BioimpError(f"dmp.n_basis: must be an integer >= 2, got {n!r}")
         for name in ("k", "alpha_s", "tau"):
             value = getattr(self, name)
-            if not (fields.is_number(value) and np.isfinite(value) and value > 0):
+            if not (_checks.is_number(value) and np.isfinite(value) and value > 0):
                 raise BioimpError(
                     f"dmp.{name}: must be a positive number, got {value!r}"
                 )
@@ -203,12 +202,12 @@ class Task:
     def wrench(self, force_scale: float = 1.0, payload_mass: float | None = None):
         """(n_steps, 6) external wrench: the task's force times ``force_scale`` plus the payload's
         weight (``payload_mass`` overrides its mass), or None when the task has neither."""
-        if not (fields.is_number(force_scale) and np.isfinite(force_scale)):
+        if not (_checks.is_number(force_scale) and np.isfinite(force_scale)):
             raise BioimpError(
                 f"force_scale: must be a finite number, got {force_scale!r}"
             )
         if payload_mass is not None and not (
-            fields.is_number(payload_mass)
+            _checks.is_number(payload_mass)
             and np.isfinite(payload_mass)
             and payload_mass >= 0
         ):
