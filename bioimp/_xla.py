@@ -8,6 +8,9 @@ XLA aborts the process on a flag it does not know, and jaxlib 0.11 no longer has
 0.11.2 with CUDA aborts on it), so the flag is added only for jaxlib versions that define it:
 0.4.36 up to, not including, 0.11 (CI's CPU stack is jaxlib 0.10.2). The version is read from the
 package metadata, without importing jax.
+
+Also here, as they concern JAX's configuration: the precision JAX (and so MJX and the chain
+backend) computes in, as outputs record it (`mjx_precision`, `jax_precision`, `mjx_dtype`).
 """
 
 import os
