@@ -653,14 +653,22 @@ def test_default_blocks_keep_reverse_mode_under_200_bytes_per_config_step(
     assert stores < 200, stores
 
 
+# two programs solve the same step in float32: an entry's rounding follows the size of the
+# whole vector it is solved with (qacc of about 140 rad/s^2 beside one of 0.4 differed by
+# 5.8e-6, 0.34 eps32 of the largest), so each field is held to 8 eps32 of its largest entry
+# beside the relative tolerance
+SAME_STEP_RTOL, SAME_STEP_SCALE = 1e-5, 8 * np.finfo(np.float32).eps
+
+
 def _assert_same_fields(a, b, names):
     """Two MJX Data agree on ``names`` to float32 rounding of one step."""
     for name in names:
+        want = np.asarray(getattr(b, name))
         np.testing.assert_allclose(
             np.asarray(getattr(a, name)),
-            np.asarray(getattr(b, name)),
-            rtol=1e-5,
-            atol=1e-6,
+            want,
+            rtol=SAME_STEP_RTOL,
+            atol=max(1e-6, SAME_STEP_SCALE * float(np.abs(want).max(initial=0.0))),
             err_msg=name,
         )
 
