@@ -6,10 +6,20 @@ import os
 import shutil
 import tempfile
 
-import numpy as np
-import pytest
+# XLA:CPU compiles the tests' programs with LLVM's optimisations off: the same HLO programs
+# compile faster, and compiling is about half of the suite's time (the test command ran in 639 s
+# against 809 s on a 2-core host). Values may round differently from an optimised build, which
+# every comparison of two programs already allows for (CI hosts differ too). A level the caller
+# set is kept; the CLI's subprocesses and the notebooks' kernels inherit it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
 
-import bioimp
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import bioimp  # noqa: E402
 
 # one persistent compilation cache per test process, new each run: a program that several tests
 # compile (the same model, options and shapes) compiles once. Set as BIOIMP_CACHE_DIR, so sweeps
