@@ -53,6 +53,11 @@
 #                                                  # 2000 in one run, the kernel against C on the
 #                                                  # device (float32 and float64), blocks of 64 and
 #                                                  # 128, a cold sweep (scripts/kernel_bench.py)
+#   bash scripts/device_bench.sh "$OUT" kernel-grad  # the kernels' reverse-mode rule: the
+#                                                  # gradient at 4,096 x 2000 beside the XLA loop
+#                                                  # and MJX, the kernels' gradient against the
+#                                                  # XLA loop's in float64 on the device, the
+#                                                  # pouring fit against the sweep (cold)
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -353,6 +358,42 @@ PY
     cp /tmp/kernel_sweep/sweep.json /tmp/kernel_out/sweep14.json 2>/dev/null
     tar -czf "$out/kernel.tar.gz" -C /tmp/kernel_out .
     ;;
+  kernel-grad)
+    # the rows land in $out/kernel_grad.jsonl as measured, the fit against the sweep in
+    # $out/kernel_fit_vs_sweep.json; the rest is packed into $out/kernel_grad.tar.gz. Each
+    # stage stops (SIGINT, then SIGKILL: a compile does not answer SIGINT) at its share of
+    # ~9 minutes
+    rows="$out/kernel_grad.jsonl"
+    t_case=$(date +%s)
+    left() { echo $((555 - $(date +%s) + t_case)); }
+    kb() {
+      local limit=$1; shift
+      timeout -k 5 "$limit" python3 scripts/kernel_bench.py "$rows" "$@" 2>&1 \
+        | grep --line-buffered -v "import warp"
+    }
+    rm -rf /tmp/kg_out /tmp/kg_sweep14 /tmp/kg_fit && mkdir -p /tmp/kg_out
+    # 1. the gradient at 4,096 x 2000: the kernels' rule, the XLA loop and MJX, one process
+    kb 240 gradient --batches 4096 --backends pallas,xla,mjx
+    # 2. the kernels' gradient against the XLA loop's, float64, on this device
+    kb 90 gradient-parity --batch 64 --steps 2000
+    # 3. the pouring fit against the 4,096-configuration Sobol sweep of the same 14
+    #    parameters, each from a cold process (the chain default; the fit's gradient by the
+    #    kernels on a GPU)
+    timed /tmp/kg_out/sweep14.s python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
+      --out /tmp/kg_sweep14 --no-progress
+    fit_s=$(( $(left) - 50 ))
+    [ "$fit_s" -lt 30 ] && fit_s=30
+    timed /tmp/kg_out/fit.s timeout -k 5 -s INT "$fit_s" python3 -m bioimp.cli fit \
+      fits/pouring.toml --out /tmp/kg_fit --no-progress
+    cp /tmp/kg_sweep14/sweep.json /tmp/kg_out/sweep14.json 2>/dev/null
+    cp /tmp/kg_fit/fit.json /tmp/kg_out/fit.json 2>/dev/null
+    python3 scripts/fit_vs_sweep.py /tmp/kg_sweep14 /tmp/kg_fit \
+      --sweep-wall "$(cat /tmp/kg_out/sweep14.s)" --fit-wall "$(cat /tmp/kg_out/fit.s)" \
+      --json "$out/kernel_fit_vs_sweep.json"
+    tar -czf "$out/kernel_grad.tar.gz" -C /tmp/kg_out .
+    # 4. forward at 4,096 and 32,768 x 2000, the kernel and the XLA loop, with what is left
+    [ "$(left)" -gt 40 ] && kb "$(left)" forward --batches 4096,32768 --backends pallas,xla
+    ;;
   profile)
     # where the default programs' time goes (kernels by kind and by CUDA graph) and each step's
     # memory traffic against the card's bandwidth: the forward at 32,768, the gradient at 4,096
@@ -373,7 +414,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: chain, kernel, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: chain, kernel, kernel-grad, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

@@ -6,6 +6,11 @@
     python scripts/kernel_bench.py OUT.jsonl forward [--batches 4096,32768] [--steps 2000]
         forward throughput (`bioimp.bench.harness.forward_row`): at each size the kernel, the
         XLA loop and MJX one after the other
+    python scripts/kernel_bench.py OUT.jsonl gradient [--batches 4096] [--steps 2000]
+        `jax.grad` of the bench's mean score w.r.t. every gain: the kernels' reverse-mode rule,
+        the XLA loop and MJX at each size, one after the other (configuration-steps/s)
+    python scripts/kernel_bench.py OUT.jsonl gradient-parity [--batch 64] [--steps 2000]
+        the same gradient in float64 by the kernels and by the XLA loop: relative error
     python scripts/kernel_bench.py OUT.jsonl forward --block 64 --backends pallas
         the same with blocks of 64 configurations a program (2 warps; one size per process,
         as the block is read when the kernel is built)
@@ -93,10 +98,69 @@ def forward(path, batches, steps, backends, block):
             _emit(path, row)
 
 
+def gradient(path, batches, steps, backends):
+    model, params = _workload.reference()
+    for batch in batches:
+        g = _workload.gains(model.nu, batch)
+        for name in backends:
+            kw = dict(RUNS[name])
+            grad = _workload.gradient_fn(model, params, steps, kw.pop("backend"), **kw)
+            out, compile_s, run_s, runs = harness.warm_runs(grad, g)
+            leaves = jax.tree.leaves(out)
+            _emit(
+                path,
+                dict(
+                    mode="gradient",
+                    kernel=name,
+                    batch=batch,
+                    steps=steps,
+                    device=sim.device_name(),
+                    compile_s=compile_s,
+                    run_s=run_s,
+                    runs_s=runs,
+                    steps_per_s=batch * steps / run_s,
+                    gradient_finite=all(bool(np.all(np.isfinite(v))) for v in leaves),
+                    peak_device_bytes=harness._peak_device_bytes(),
+                ),
+            )
+
+
+def gradient_parity(path, batch, steps):
+    with jax.enable_x64(True):
+        model, params = _workload.reference()
+        f64 = lambda tree: jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64), tree
+        )
+        g, params = f64(_workload.gains(model.nu, batch)), f64(params)
+        grads = {}
+        for name in ("pallas", "xla"):
+            kw = dict(RUNS[name])
+            grad = _workload.gradient_fn(model, params, steps, kw.pop("backend"), **kw)
+            grads[name] = jax.block_until_ready(grad(g))
+    errors = {}
+    for field in grads["xla"].__dataclass_fields__:
+        a = np.asarray(getattr(grads["pallas"], field), float)
+        b = np.asarray(getattr(grads["xla"], field), float)
+        if b.size:
+            scale = np.abs(b).max()
+            errors[field] = float(np.abs(a - b).max() / scale) if scale else 0.0
+    _emit(
+        path,
+        dict(
+            mode="gradient-parity-float64",
+            batch=batch,
+            steps=steps,
+            device=sim.device_name(),
+            pallas_vs_xla=max(errors.values()),
+            rel_error_by_field=errors,
+        ),
+    )
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out")
-    p.add_argument("what", choices=("parity", "forward"))
+    p.add_argument("what", choices=("parity", "forward", "gradient", "gradient-parity"))
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--batches", default="4096,32768")
     p.add_argument("--steps", type=int, default=2000)
@@ -105,6 +169,11 @@ def main():
     a = p.parse_args()
     if a.what == "parity":
         parity(a.out, a.batch, a.steps)
+    elif a.what == "gradient-parity":
+        gradient_parity(a.out, a.batch, a.steps)
+    elif a.what == "gradient":
+        batches = [int(b) for b in a.batches.split(",")]
+        gradient(a.out, batches, a.steps, a.backends.split(","))
     else:
         batches = [int(b) for b in a.batches.split(",")]
         forward(a.out, batches, a.steps, a.backends.split(","), a.block)

@@ -1,8 +1,9 @@
-"""The chain backend's Pallas kernel (`bioimp.sim._chain_kernel`) held to its XLA loop: every
+"""The chain backend's Pallas kernels (`bioimp.sim._chain_kernel`) held to its XLA loop: every
 metric in float64 on the built-in arm (a plant and a force mix per configuration) and on a
-user's MJCF (both laws, the three compensations), float32 within its rounding, what
-``kernel="pallas"`` refuses by name, what ``"auto"`` picks, and the kernel's lowering for
-CUDA. On a CPU the kernel runs in Pallas's interpreter: short runs keep it quick."""
+user's MJCF (both laws, the three compensations), float32 within its rounding, the gradient
+of the reverse-mode rule in float64 (gains, plants, mixes, reference, wrench; truncated too),
+what ``kernel="pallas"`` refuses by name, what ``"auto"`` and a fit pick,
+and the kernels' lowering for CUDA. On a CPU the kernel runs in Pallas's interpreter: short runs keep it quick."""
 
 import dataclasses
 
@@ -13,7 +14,9 @@ import pytest
 
 import bioimp
 from bioimp import adaptation, demos, dmp, sim
+from bioimp.bench import harness
 from bioimp.errors import BioimpError
+from bioimp.fit import optimize
 from bioimp.sim import _chain_kernel
 
 # the same float64 arithmetic term for term in another program (the kernel writes the joints'
@@ -189,7 +192,7 @@ def test_what_the_kernel_refuses_is_named(arm, baxter):
     with pytest.raises(BioimpError, match="a goal or tau per configuration"):
         run(backend="chain", kernel="pallas", goal=np.tile(ref.goal, (2, 1)))
 
-    # a derivative through the kernel is refused by name, under jax.jit as outside
+    # forward mode through the kernel is refused by name
     def loss_of_beta(beta):
         h = dataclasses.replace(g, beta=beta)
         m = sim.simulate(
@@ -197,10 +200,12 @@ def test_what_the_kernel_refuses_is_named(arm, baxter):
         ).metrics
         return m["rmse"].sum()
 
-    with pytest.raises(BioimpError, match='kernel: "pallas" runs forward values only'):
-        jax.grad(loss_of_beta)(g.beta)
-    with pytest.raises(BioimpError, match='kernel: "pallas" runs forward values only'):
-        jax.jit(jax.grad(loss_of_beta))(g.beta)
+    tangent = (jnp.ones_like(g.beta),)
+    with pytest.raises(BioimpError, match='kernel: "pallas" differentiates in reverse'):
+        jax.jvp(loss_of_beta, (g.beta,), tangent)
+    # under an outer jax.jit, JAX transforms the kernel call after simulate has returned
+    with pytest.raises(TypeError, match="custom_vjp"):
+        jax.jit(lambda b: jax.jvp(loss_of_beta, (b,), tangent))(g.beta)
     # jax.jit over the kernel runs it
     forward = jax.jit(loss_of_beta)(g.beta)
     assert np.isfinite(float(forward))
@@ -208,11 +213,14 @@ def test_what_the_kernel_refuses_is_named(arm, baxter):
 
 def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch):
     """``"auto"``: the XLA loop on a CPU; on a GPU the kernel for an untraced call it runs,
-    the XLA loop under a trace (jax.grad cannot be told from jax.jit) or with traces."""
+    the XLA loop under a trace (jax.grad cannot be told from jax.jvp) or with traces. A fit's
+    reverse-mode gradient on a GPU asks for the kernels itself; forward mode does not."""
     ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
     args = (_gains(2, 2, jnp.float32), ref, None, None, None)
     opts = sim.SimOptions(n_steps=20)
+    fit_problem = lambda gradient: harness.fit_problem(20, gradient, "chain")[0]
     assert jax.default_backend() != "gpu" and not sim._runs_kernel(opts, False, args)
+    assert optimize._kernel(fit_problem("reverse")) == "auto"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert sim._runs_kernel(opts, False, args)
     assert not sim._runs_kernel(opts, True, args)
@@ -223,11 +231,82 @@ def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch)
         args[0]
     )
     assert seen == [False]
+    assert optimize._kernel(fit_problem("reverse")) == "pallas"
+    assert optimize._kernel(fit_problem("forward")) == "auto"
+
+
+def _loss(model, ref, g, steps, kernel, **kwargs):
+    """A scalar of every differentiable metric (the law's gains, the plant, the mixes all
+    reach it)."""
+    m = sim.simulate(
+        model, ref, g, n_steps=steps, backend="chain", kernel=kernel, **kwargs
+    ).metrics
+    per = (
+        m["rmse"]
+        + 0.01 * m["max_abs_error"]
+        + 1e-3 * (m["effort"] + m["effort_feedback"] + m["effort_feedforward"])
+        + 1e-4 * (m["stiffness_mean"] + m["stiffness_final"]).sum(-1)
+    )
+    return per.sum()
+
+
+def _assert_grads_close(got, want, rtol):
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        assert np.all(np.isfinite(b))
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max())
+
+
+@pytest.mark.parametrize("truncate_every, mix", [(None, "per-config"), (7, "shared")])
+def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
+    """`jax.grad` through the kernels' reverse-mode rule against the XLA loop's, float64:
+    with respect to the gains, the plant and the DMP's goal (the reference's cotangent,
+    shared by the batch), whole or truncated, with two wrench profiles mixed per
+    configuration or once for the batch."""
+    steps, batch = 40, 5
+    rng = np.random.default_rng(4)
+    force = np.zeros((2, steps, 6))
+    force[0, :, 2] = 5.0
+    force[1, :, 0] = 2.0 * np.sin(np.linspace(0.0, 3.0, steps))
+    with jax.enable_x64(True):
+        ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
+        g = _gains(2, batch, jnp.float64, seed=5)
+        plant = sim.plant_params(
+            arm,
+            (batch,),
+            mass_scale=rng.uniform(0.8, 1.25, (batch, arm.nbody)),
+            damping=rng.uniform(0.3, 1.5, (batch, 2)),
+            friction=rng.uniform(0.05, 0.5, (batch, 2)),
+            payload_mass=rng.uniform(0.2, 1.0, batch),
+        )
+        plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), plant)
+        shape = (batch, 2) if mix == "per-config" else (2,)
+        weights = rng.uniform(0.5, 1.5, shape)
+
+        def grads(kernel):
+            def f(g, goal, plant):
+                return _loss(
+                    arm,
+                    dataclasses.replace(ref, goal=goal),
+                    g,
+                    steps,
+                    kernel,
+                    force=force,
+                    force_weights=weights,
+                    plant=plant,
+                    truncate_every=truncate_every,
+                )
+
+            return jax.grad(f, argnums=range(3))(g, ref.goal, plant)
+
+        got, want = grads("pallas"), grads("xla")
+    _assert_grads_close(got, want, PARITY_RTOL_F64)
 
 
 def test_the_kernel_lowers_for_cuda(baxter):
-    """The kernel with plants and a per-configuration force mix lowers to a Triton program for
-    CUDA (checked on any host: a lowering error surfaces here, not first on a GPU)."""
+    """The kernels with plants and a per-configuration force mix lower to Triton programs for
+    CUDA, forward and reverse (checked on any host: a lowering error surfaces here, not first
+    on a GPU)."""
     prepared = sim._plant_and_cache(baxter, "off", "chain")[0]
     opts = sim.SimOptions(n_steps=50)
     fn = _chain_kernel.batched(prepared, opts, 1, True, True, interpret=False)
@@ -237,12 +316,15 @@ def test_the_kernel_lowers_for_cuda(baxter):
     plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), plant)
     force = jnp.zeros((50, 2, 6), jnp.float32)
     weights = jnp.ones((64, 2), jnp.float32)
+    # the forward kernel, the one that stores the carry, and the reverse kernel
+    loss = lambda *a: fn(*a)[0]["rmse"].sum()
     exported = jax.export.export(
-        jax.jit(fn),
+        jax.jit(lambda *a: (fn(*a), jax.grad(loss, argnums=(0, 2, 3, 4))(*a))),
         platforms=["cuda"],
         disabled_checks=[
             jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
         ],
     )(g, ref, force, weights, plant)
     text = exported.mlir_module()
-    assert "__gpu$xla.gpu.triton" in text and "bioimp_chain_loop" in text
+    assert text.count("__gpu$xla.gpu.triton") == 3
+    assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text

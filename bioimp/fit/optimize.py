@@ -339,6 +339,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
         )
     # forward mode keeps no residuals: the steps' checkpoints would only add barriers
     checkpoints = {"checkpoint_every": None} if problem.gradient == "forward" else {}
+    kernel = _kernel(problem)
 
     def losses(z):
         gains, values = gains_of(z)
@@ -352,6 +353,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
             force=wrench,
             truncate_every=problem.truncate_every,
             plant=plant,
+            kernel=kernel,
             **checkpoints,
         ).metrics
         per = loss.of(m, problem.weights, jnp)
@@ -360,6 +362,19 @@ def _per_start_losses(problem: Problem, truncate_every=None):
         return per, (m, values)
 
     return losses
+
+
+def _kernel(problem: Problem) -> str:
+    """The chain backend's loop for the fit's loss (`bioimp.sim.SimOptions.kernel`): its
+    Pallas kernels for a reverse-mode gradient on a GPU (``"auto"`` leaves them out of every
+    traced call, as it cannot tell `jax.grad` from `jax.jvp`), else ``"auto"``."""
+    if (
+        problem.backend == "chain"
+        and problem.gradient == "reverse"
+        and jax.default_backend() == "gpu"
+    ):
+        return "pallas"
+    return "auto"
 
 
 def _with_plants(gains, plants, n_starts: int, xp=jnp):

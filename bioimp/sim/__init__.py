@@ -471,7 +471,15 @@ def _simulate_jax(
                     interpret=jax.default_backend() != "gpu",
                 )
             )
-        metrics, traces = compiled[kernel_key](*args)
+        try:
+            metrics, traces = compiled[kernel_key](*args)
+        except TypeError as err:  # jax.jvp: the kernels have a reverse-mode rule only
+            if "custom_vjp" not in str(err):
+                raise
+            raise BioimpError(
+                'kernel: "pallas" differentiates in reverse mode only (jax.grad, jax.vjp); '
+                'under jax.jvp give kernel="xla" or "auto"'
+            ) from None
     # kept on disk where a compilation cache is set: a later process reads it, untraced
     elif _programs.usable(args):
         metrics, traces = _programs.call(
@@ -483,19 +491,18 @@ def _simulate_jax(
 
 
 def _runs_kernel(opts, ref_batched, args) -> bool:
-    """Whether the chain backend runs this call in its Pallas kernel (`SimOptions.kernel`);
-    a ``"pallas"`` it cannot run is a named error."""
+    """Whether the chain backend runs this call in its Pallas kernels (`SimOptions.kernel`);
+    a ``"pallas"`` they cannot run is a named error."""
     if opts.kernel == "xla":
         return False
     why = _chain_kernel.unsupported(opts, ref_batched)
     if opts.kernel == "pallas":
         if why is not None:
             raise BioimpError(
-                f'kernel: "pallas" runs forward values only and does not run {why}; give '
-                'kernel="auto" or "xla"'
+                f'kernel: "pallas" does not run {why}; give kernel="auto" or "xla"'
             )
-        return True  # under jax.jit too; a derivative of it is a named error
-    # "auto" cannot tell jax.jit from jax.grad by its tracers: only untraced calls
+        return True  # under jax.jit and jax.grad too; jax.jvp is a named error
+    # "auto" cannot tell jax.grad from jax.jvp by its tracers: only untraced calls
     untraced = not any(traced(a) for a in args)
     return why is None and untraced and jax.default_backend() == "gpu"
 

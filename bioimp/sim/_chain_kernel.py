@@ -1,5 +1,5 @@
-"""The chain backend's forward closed loop as one Pallas kernel: all the steps of a block of
-configurations in one launch, their state held by the GPU's threads.
+"""The chain backend's closed loop as Pallas kernels: all the steps of a block of
+configurations in one launch, their state held by the GPU's threads, forward and in reverse.
 
 The XLA-fused loop (`bioimp.sim._loop` on `bioimp.sim._chain`) launches a few kernels per
 control step, and between them the loop state and the step's intermediates go through the
@@ -18,12 +18,25 @@ motors' clamps, the plant's smooth friction, the wrench moved to the body's cent
 and the metric sums of `bioimp.metrics.accumulate` written out over the joints (a Triton
 program has no small arrays to reduce: every value is a vector over the block's
 configurations, one per joint). The sums finish in `bioimp.metrics.finalize`. Results equal
-the XLA loop's to float rounding (tests/test_chain_kernel.py: 1e-12 relative in float64).
+the XLA loop's to float rounding (tests/test_chain_kernel.py: 1e-12 relative in float64,
+values and gradients).
 
-What it runs: forward values only (`jax.grad` or `jax.jvp` through it is a named error:
-callers use the XLA loop for derivatives; `jax.jit` over it is fine), no traces, and one reference for the whole batch (a DMP is rolled out once,
+Derivatives: reverse mode (`jax.grad`, `jax.vjp`) by a `jax.custom_vjp` rule. Its forward
+pass is the same kernel, which also writes the carry a step needs (q, q_dot, K, u and the
+running maximum error: 4n + 1 values a configuration a step, the XLA loop's memory with its
+default checkpoint of every step) to the GPU's memory; the reverse kernel then runs the steps
+backwards, each step's `jax.vjp` at its stored carry, traced inside the kernel, and sums the
+gains' (and plants') cotangents in registers. The reference's cotangent, shared by the
+batch, is written per block and summed outside, only where it is asked for; the wrench
+profiles and their mixes are data to `bioimp.simulate` and get none. Truncated backpropagation (`SimOptions.truncate_every`) cuts the
+state's cotangent where the XLA loop cuts its gradient. Forward mode (`jax.jvp`) has no rule
+here (`bioimp.simulate` names the error where `jax.jvp` is applied to it directly; under an
+outer `jax.jit` it is JAX's TypeError about a custom_vjp function); ``kernel="auto"`` runs
+the XLA loop for every traced call.
+
+What it runs: no traces, and one reference for the whole batch (a DMP is rolled out once,
 outside the kernel, as the loop would roll it out; a goal or tau per configuration is not
-run here). `unsupported` names what keeps a call out. On a CPU the kernel runs in Pallas's
+run here). `unsupported` names what keeps a call out. On a CPU the kernels run in Pallas's
 interpreter (for tests; slow).
 """
 
@@ -37,7 +50,6 @@ import numpy as np
 from jax.experimental import pallas as pl
 
 from bioimp import adaptation, dmp, metrics
-from bioimp.errors import BioimpError
 from bioimp.sim import _chain
 from bioimp.sim._options import SimOptions
 from bioimp.sim._plant import FRICTION_VELOCITY
@@ -158,40 +170,62 @@ def _maximum(values):
     return out
 
 
-def _kernel_body(
-    plant, opts: SimOptions, layout, n_profiles, per_config_mix, has_plant, dtype
-):
-    """The Pallas kernel: ``(cfg, ref, force?) -> out`` refs (see `batched`)."""
-    chain = plant.chain
-    n, steps = chain.nv, opts.n_steps
-    index = {row: i for i, row in enumerate(layout)}
-    nominal = _constant_params(chain)
-    limits, q_range = np.asarray(plant.limits), np.asarray(plant.q_range)
-    law_scalars = _LAW_SCALARS[opts.law]
+class _Program:
+    """The closed loop of one block of configurations as functions of (BLOCK, 1) vectors,
+    shared by the kernels: the inputs ``theta`` (one value per `_layout` row: a (BLOCK,)
+    vector for the law's scalars, else (BLOCK, 1)), the carry (a flat list, `_carry_fields`),
+    one step, and the first state.
 
-    def kernel(cfg_ref, ref_ref, *rest):
-        force_ref = rest[0] if n_profiles else None
-        out_ref = rest[-1]
-        row = lambda name, *i: cfg_ref[index[(name, i)], :][:, None]  # (BLOCK, 1)
-        zero = jnp.zeros((BLOCK, 1), dtype)
-        scalars = {name: cfg_ref[index[(name, ())], :] for name in law_scalars}
+    A step reads the reference row and the force row of its time as lists of scalars, passed
+    in (not read from a ref), so that `jax.vjp` of a step gives their cotangents too."""
+
+    def __init__(
+        self,
+        plant,
+        opts: SimOptions,
+        layout,
+        n_profiles,
+        per_config_mix,
+        has_plant,
+        dtype,
+    ):
+        self.plant, self.opts, self.layout = plant, opts, layout
+        self.n_profiles, self.per_config_mix = n_profiles, per_config_mix
+        self.has_plant, self.dtype = has_plant, dtype
+        self.index = {row: i for i, row in enumerate(layout)}
+        self.n = plant.chain.nv
+        self.nominal = _constant_params(plant.chain)
+
+    def load_theta(self, cfg_ref) -> list:
+        """The block's inputs from the (BLOCK, rows) ref, in one load (`_columns`)."""
+        columns = _columns(cfg_ref[...], len(self.layout))
+        return [
+            columns[i][:, 0] if name in _LAW_SCALARS[self.opts.law] else columns[i]
+            for i, (name, _) in enumerate(self.layout)
+        ]
+
+    def _inputs(self, theta):
+        """(per-joint gains, plant params, mix weights) from ``theta``."""
+        chain, n = self.plant.chain, self.n
+        value = lambda name, *i: theta[self.index[(name, i)]]
+        scalars = {name: value(name) for name in _LAW_SCALARS[self.opts.law]}
         gains = [
             adaptation.Gains(
                 **{name: scalars.get(name) for name in adaptation.SCALAR_FIELDS},
-                **{name: row(name, j) for name in adaptation.JOINT_FIELDS},
+                **{name: value(name, j) for name in adaptation.JOINT_FIELDS},
             )
             for j in range(n)
         ]
-        if has_plant:
+        if self.has_plant:
             params = _Params(
                 {
                     "body_mass": _Table(
-                        {(b,): row("body_mass", b) for b in range(chain.nbody)}
+                        {(b,): value("body_mass", b) for b in range(chain.nbody)}
                     ),
                     **{
                         name: _Table(
                             {
-                                (b, k): row(name, b, k)
+                                (b, k): value(name, b, k)
                                 for b in range(chain.nbody)
                                 for k in range(3)
                             }
@@ -199,139 +233,257 @@ def _kernel_body(
                         for name in ("body_inertia", "body_ipos")
                     },
                     **{
-                        name: _Table({(j,): row(name, j) for j in range(n)})
+                        name: _Table({(j,): value(name, j) for j in range(n)})
                         for name in ("dof_damping", "dof_armature", "friction")
                     },
                 }
             )
         else:
-            params = nominal
-        mix = [row("weights", k) for k in range(per_config_mix)]
+            params = self.nominal
+        mix = [value("weights", k) for k in range(self.per_config_mix)]
+        return gains, params, mix
 
-        def step(t, carry):
-            q, qd, k, u, acc = carry
-            kin = _chain.kinematics(chain, q)
-            if opts.compensation == "none":
-                comp = [zero] * n
-            else:
-                comp = _chain.bias_entries(
-                    chain, nominal, kin, qd, velocity=opts.compensation == "bias"
-                )
-            x_r = [ref_ref[t, j] for j in range(n)]
-            x_r_dot = [ref_ref[t, n + j] for j in range(n)]
-            # the law, joint by joint (Eqs. 8-26), and the motor torque clipped to its limits
-            tau_c, v, e, tau, k_next, u_next = [], [], [], [], [], []
-            for j in range(n):
-                e_j, e_dot_j = x_r[j] - q[j], x_r_dot[j] - qd[j]
-                state, tau_c_j, v_j = adaptation.update(
-                    gains[j],
-                    adaptation.AdaptState(k=k[j], u=u[j]),
-                    e_j,
-                    e_dot_j,
-                    law=opts.law,
-                    xp=jnp,
-                )
-                e.append(e_j)
-                tau_c.append(tau_c_j)
-                v.append(v_j)
-                k_next.append(state.k)
-                u_next.append(state.u)
-                tau.append(
-                    jnp.minimum(
-                        jnp.maximum(comp[j] + tau_c_j, limits[j, 0]), limits[j, 1]
-                    )
-                )
-            # the physics step (`chain_backend._Physics.advance`)
-            if has_plant:
-                bias = _chain.bias_entries(chain, params, kin, qd)
-            elif opts.compensation == "bias":
-                bias = comp
-            else:
-                bias = _chain.bias_entries(chain, nominal, kin, qd)
-            smooth = []
-            for j in range(n):
-                ctrl = _clamp(tau[j], plant.ctrl_lo[j], plant.ctrl_hi[j])
-                force = _clamp(
-                    _scaled(float(plant.gain[j]), ctrl),
-                    plant.force_lo[j],
-                    plant.force_hi[j],
-                )
-                actuator = _scaled(float(plant.gear[j]), force)
-                s = -params.dof_damping[j] * qd[j] - bias[j]
-                if has_plant:  # the plant's smooth Coulomb friction
-                    s = s + (-params.friction[j]) * jnp.tanh(qd[j] / FRICTION_VELOCITY)
-                smooth.append(s + actuator)
-            if n_profiles:
-                if per_config_mix:
-                    w = [
-                        _total(
-                            [
-                                mix[p] * force_ref[t, 6 * p + c]
-                                for p in range(n_profiles)
-                            ]
-                        )
-                        for c in range(6)
-                    ]
-                else:
-                    w = [force_ref[t, c] for c in range(6)]
-                # the wrench at the site, moved to the body's centre of mass (`wrench_at_site`)
-                site = kin.site_pos
-                com = _chain.com_entries(chain, params, kin, chain.ee_body)
-                arm = tuple(site[c] - com[c] for c in range(3))
-                moment = _cross(arm, w[:3])
-                wrench = (*w[:3], *(w[3 + c] + moment[c] for c in range(3)))
-                applied = _chain.wrench_entries(chain, params, kin, wrench)
-                smooth = [smooth[j] + applied[j] for j in range(n)]
-            rows = _chain.mass_entries(chain, params, kin)
-            q_next, qd_next = _chain.euler_entries(chain, params, rows, q, qd, smooth)
-            # the metric sums (`bioimp.metrics.accumulate`, over the joints written out)
-            (
-                (sq_error, max_abs, sq_tau, sq_fb, sq_ff, saturated, diverged, outside),
-                k_sum,
-            ) = acc
-            finite = (
-                _total(q_next)
-                + _total(tau_c)
-                + _total([k_next[j] + u_next[j] for j in range(n)])
-            )
-            bad = ~(
-                _maximum([jnp.abs(x) for x in qd_next]) <= opts.max_qvel
-            ) | ~jnp.isfinite(finite)
-            out = [
-                (q_next[j] < q_range[j, 0]) | (q_next[j] > q_range[j, 1])
-                for j in range(n)
-                if np.isfinite(q_range[j]).any()
-            ]
-            at_limit = [
-                (tau[j] <= limits[j, 0]) | (tau[j] >= limits[j, 1]) for j in range(n)
-            ]
-            flag = lambda conds: _total([c.astype(dtype) for c in conds]) > 0
-            acc = (
-                (
-                    sq_error + _total([x * x for x in e]) / n,
-                    jnp.maximum(max_abs, _maximum([jnp.abs(x) for x in e])),
-                    sq_tau + _total([x * x for x in tau_c]),
-                    sq_fb + _total([x * x for x in v]),
-                    sq_ff + _total([x * x for x in u_next]),
-                    saturated + flag(at_limit).astype(dtype),
-                    jnp.maximum(diverged, bad.astype(dtype)),
-                    jnp.maximum(outside, flag(out).astype(dtype)) if out else outside,
-                ),
-                [k_sum[j] + k_next[j] for j in range(n)],
-            )
-            return list(q_next), list(qd_next), k_next, u_next, acc
+    def init(self, theta, x0) -> list:
+        """The carry before the first step: at rest at the reference's first row ``x0`` (n
+        scalars), K and u at their initial gains, the sums at zero."""
+        n = self.n
+        zero = jnp.zeros((BLOCK, 1), self.dtype)
+        gains, _, _ = self._inputs(theta)
+        return [
+            *[zero + x0[j] for j in range(n)],
+            *[zero] * n,
+            *[g.k_init for g in gains],
+            *[g.u_init for g in gains],
+            *[zero] * (len(_ACC_SCALARS) + n),
+        ]
 
-        q0 = [zero + ref_ref[0, j] for j in range(n)]
-        carry = (
-            q0,
-            [zero] * n,
-            [g.k_init for g in gains],
-            [g.u_init for g in gains],
-            (tuple([zero] * len(_ACC_SCALARS)), [zero] * n),
+    def step(self, carry, theta, x_row, f_row) -> list:
+        """The carry after one control step; ``x_row`` the reference row (x_r then x_r_dot,
+        2n scalars), ``f_row`` the force row (6 scalars a profile, or the premixed 6)."""
+        plant, opts, chain, n = self.plant, self.opts, self.plant.chain, self.n
+        dtype, nominal = self.dtype, self.nominal
+        limits, q_range = np.asarray(plant.limits), np.asarray(plant.q_range)
+        gains, params, mix = self._inputs(theta)
+        q, qd, k, u = (carry[i * n : (i + 1) * n] for i in range(4))
+        sums = carry[4 * n : 4 * n + len(_ACC_SCALARS)]
+        k_sum = carry[4 * n + len(_ACC_SCALARS) :]
+        zero = jnp.zeros((BLOCK, 1), dtype)
+        kin = _chain.kinematics(chain, q)
+        if opts.compensation == "none":
+            comp = [zero] * n
+        else:
+            comp = _chain.bias_entries(
+                chain, nominal, kin, qd, velocity=opts.compensation == "bias"
+            )
+        x_r, x_r_dot = x_row[:n], x_row[n:]
+        # the law, joint by joint (Eqs. 8-26), and the motor torque clipped to its limits
+        tau_c, v, e, tau, k_next, u_next = [], [], [], [], [], []
+        for j in range(n):
+            e_j, e_dot_j = x_r[j] - q[j], x_r_dot[j] - qd[j]
+            state, tau_c_j, v_j = adaptation.update(
+                gains[j],
+                adaptation.AdaptState(k=k[j], u=u[j]),
+                e_j,
+                e_dot_j,
+                law=opts.law,
+                xp=jnp,
+            )
+            e.append(e_j)
+            tau_c.append(tau_c_j)
+            v.append(v_j)
+            k_next.append(state.k)
+            u_next.append(state.u)
+            tau.append(
+                jnp.minimum(jnp.maximum(comp[j] + tau_c_j, limits[j, 0]), limits[j, 1])
+            )
+        # the physics step (`chain_backend._Physics.advance`)
+        if self.has_plant:
+            bias = _chain.bias_entries(chain, params, kin, qd)
+        elif opts.compensation == "bias":
+            bias = comp
+        else:
+            bias = _chain.bias_entries(chain, nominal, kin, qd)
+        smooth = []
+        for j in range(n):
+            ctrl = _clamp(tau[j], plant.ctrl_lo[j], plant.ctrl_hi[j])
+            force = _clamp(
+                _scaled(float(plant.gain[j]), ctrl),
+                plant.force_lo[j],
+                plant.force_hi[j],
+            )
+            actuator = _scaled(float(plant.gear[j]), force)
+            s = -params.dof_damping[j] * qd[j] - bias[j]
+            if self.has_plant:  # the plant's smooth Coulomb friction
+                s = s + (-params.friction[j]) * jnp.tanh(qd[j] / FRICTION_VELOCITY)
+            smooth.append(s + actuator)
+        if self.n_profiles:
+            if self.per_config_mix:
+                w = [
+                    _total([mix[p] * f_row[6 * p + c] for p in range(self.n_profiles)])
+                    for c in range(6)
+                ]
+            else:
+                w = list(f_row[:6])
+            # the wrench at the site, moved to the body's centre of mass (`wrench_at_site`)
+            site = kin.site_pos
+            com = _chain.com_entries(chain, params, kin, chain.ee_body)
+            arm = tuple(site[c] - com[c] for c in range(3))
+            moment = _cross(arm, w[:3])
+            wrench = (*w[:3], *(w[3 + c] + moment[c] for c in range(3)))
+            applied = _chain.wrench_entries(chain, params, kin, wrench)
+            smooth = [smooth[j] + applied[j] for j in range(n)]
+        rows = _chain.mass_entries(chain, params, kin)
+        q_next, qd_next = _chain.euler_entries(chain, params, rows, q, qd, smooth)
+        # the metric sums (`bioimp.metrics.accumulate`, over the joints written out)
+        sq_error, max_abs, sq_tau, sq_fb, sq_ff, saturated, diverged, outside = sums
+        finite = (
+            _total(q_next)
+            + _total(tau_c)
+            + _total([k_next[j] + u_next[j] for j in range(n)])
         )
-        _, _, k, _, (sums, k_sum) = jax.lax.fori_loop(0, steps, step, carry)
-        for i, value in enumerate((*sums, *k_sum, *k)):
-            out_ref[i, :] = value[:, 0]
+        bad = ~(
+            _maximum([jnp.abs(x) for x in qd_next]) <= opts.max_qvel
+        ) | ~jnp.isfinite(finite)
+        out = [
+            (q_next[j] < q_range[j, 0]) | (q_next[j] > q_range[j, 1])
+            for j in range(n)
+            if np.isfinite(q_range[j]).any()
+        ]
+        at_limit = [
+            (tau[j] <= limits[j, 0]) | (tau[j] >= limits[j, 1]) for j in range(n)
+        ]
+        flag = lambda conds: _total([c.astype(dtype) for c in conds]) > 0
+        sums = [
+            sq_error + _total([x * x for x in e]) / n,
+            jnp.maximum(max_abs, _maximum([jnp.abs(x) for x in e])),
+            sq_tau + _total([x * x for x in tau_c]),
+            sq_fb + _total([x * x for x in v]),
+            sq_ff + _total([x * x for x in u_next]),
+            saturated + flag(at_limit).astype(dtype),
+            jnp.maximum(diverged, bad.astype(dtype)),
+            jnp.maximum(outside, flag(out).astype(dtype)) if out else outside,
+        ]
+        k_sum = [k_sum[j] + k_next[j] for j in range(n)]
+        return [*q_next, *qd_next, *k_next, *u_next, *sums, *k_sum]
+
+    def outputs(self, carry) -> list:
+        """The kernel's outputs from the last carry, in `_n_out` order: the sums, then the
+        stiffness sums, then the last K."""
+        n = self.n
+        return [*carry[4 * n :], *carry[2 * n : 3 * n]]
+
+    def output_positions(self) -> list[int]:
+        """The carry index of each output (`outputs`)."""
+        n = self.n
+        return [*range(4 * n, 5 * n + len(_ACC_SCALARS)), *range(2 * n, 3 * n)]
+
+    def residual_positions(self) -> list[int]:
+        """The carry entries a reverse pass needs at each step: q, qd, K, u and the running
+        maximum error (a maximum's derivative depends on its value). The other sums enter
+        linearly or through comparisons only, so any value of them gives the same
+        derivative, and the reverse pass sets them to zero."""
+        n = self.n
+        return [*range(4 * n), 4 * n + _ACC_SCALARS.index("max_abs_error")]
+
+    def rows(self, ref_ref, force_ref, t):
+        """The step's reference row and force row (lists of scalars) at time ``t``."""
+        n = self.n
+        x_row = [ref_ref[t, j] for j in range(2 * n)]
+        width = 6 * self.n_profiles if self.per_config_mix else 6
+        f_row = [force_ref[t, c] for c in range(width)] if self.n_profiles else []
+        return x_row, f_row
+
+
+def _forward_kernel(program: _Program, store_residuals: bool):
+    """``(cfg, ref, force?) -> out (, residuals)`` refs: every step of the block; with
+    ``store_residuals`` the carry's `residual_positions` before each step too."""
+    steps, n_profiles = program.opts.n_steps, program.n_profiles
+    kept = program.residual_positions()
+
+    def kernel(cfg_ref, ref_ref, *rest):
+        force_ref = rest[0] if n_profiles else None
+        outs = rest[1:] if n_profiles else rest
+        out_ref = outs[0]
+        theta = program.load_theta(cfg_ref)
+        x0 = [ref_ref[0, j] for j in range(program.n)]
+
+        def body(t, carry):
+            if store_residuals:
+                outs[1][t] = _joined([carry[c] for c in kept])
+            x_row, f_row = program.rows(ref_ref, force_ref, t)
+            return program.step(carry, theta, x_row, f_row)
+
+        carry = jax.lax.fori_loop(0, steps, body, program.init(theta, x0))
+        out_ref[...] = _joined(program.outputs(carry))
+
+    return kernel
+
+
+def _backward_kernel(program: _Program, want_ref: bool):
+    """``(cfg, ref, force?, residuals, g_out) -> d_cfg (, d_ref)`` refs: the steps in
+    reverse, each step's `jax.vjp` at its stored carry.
+
+    With ``want_ref`` the reference's cotangent is written too, as this block's partial sum
+    (its configurations' share), summed over the blocks outside; the force rows get none
+    (data to `bioimp.simulate`). Truncated backpropagation (`SimOptions.truncate_every`)
+    cuts the state's cotangent where the XLA loop stops its gradient: at the state entering
+    every step ``k > 0`` with ``k % truncate_every == 0``."""
+    opts, n, n_profiles = program.opts, program.n, program.n_profiles
+    steps, every = opts.n_steps, opts.truncate_every
+    kept, dtype = program.residual_positions(), program.dtype
+    n_carry = 5 * n + len(_ACC_SCALARS)
+
+    def kernel(cfg_ref, ref_ref, *rest):
+        force_ref = rest[0] if n_profiles else None
+        rest = rest[1:] if n_profiles else rest
+        res_ref, g_ref, dcfg_ref, *dref = rest
+        dref_ref = dref[0] if want_ref else None
+        theta = program.load_theta(cfg_ref)
+        zero = jnp.zeros((BLOCK, 1), dtype)
+        g_carry = [zero] * n_carry
+        g_out = _columns(g_ref[...], len(program.output_positions()))
+        for i, c in enumerate(program.output_positions()):
+            g_carry[c] = g_carry[c] + g_out[i]
+        g_theta = [jnp.zeros_like(a) for a in theta]
+        block_sum = lambda a: jnp.sum(a)
+
+        def body(i, state):
+            g_carry, g_theta = state
+            t = steps - 1 - i
+            carry = [zero] * n_carry
+            stored = _columns(res_ref[t], _pow2(len(kept)))  # as `_joined` wrote them
+            for c, at in zip(kept, _joined_positions(len(kept)), strict=True):
+                carry[c] = stored[at]
+            x_row, f_row = program.rows(ref_ref, force_ref, t)
+            if want_ref:
+                _, pull = jax.vjp(
+                    lambda c, th, x: program.step(c, th, x, f_row), carry, theta, x_row
+                )
+                g_prev, g_th, g_x = pull(g_carry)
+                for j in range(2 * n):
+                    dref_ref[0, t, j] = block_sum(g_x[j])
+            else:  # no cotangent formed for the reference (a sum over the block a value)
+                _, pull = jax.vjp(
+                    lambda c, th: program.step(c, th, x_row, f_row), carry, theta
+                )
+                g_prev, g_th = pull(g_carry)
+            if every is not None:  # the state's gradient stops at a window start
+                cut = (jax.lax.rem(t, jnp.asarray(every, t.dtype)) == 0) & (t > 0)
+                g_prev = [
+                    jnp.where(cut, jnp.zeros_like(g), g) if c < 4 * n else g
+                    for c, g in enumerate(g_prev)
+                ]
+            return g_prev, [a + b for a, b in zip(g_theta, g_th, strict=True)]
+
+        g_carry, g_theta = jax.lax.fori_loop(0, steps, body, (g_carry, g_theta))
+        x0 = [ref_ref[0, j] for j in range(n)]
+        _, pull = jax.vjp(program.init, theta, x0)
+        g_th, g_x0 = pull(g_carry)
+        totals = [a + b for a, b in zip(g_theta, g_th, strict=True)]
+        dcfg_ref[...] = _joined([a if a.ndim == 2 else a[:, None] for a in totals])
+        if want_ref:
+            for j in range(n):
+                dref_ref[0, 0, j] = dref_ref[0, 0, j] + block_sum(g_x0[j])
 
     return kernel
 
@@ -397,22 +549,8 @@ def batched(
         n_out = len(_ACC_SCALARS) + 2 * n
         # the force operand's profiles: each mixed in the kernel, or the one premixed wrench
         profiles = 0 if force is None else (n_profiles if per_config_mix else 1)
-        kernel = _kernel_body(plant, opts, layout, profiles, mix_rows, has_plant, dtype)
-        whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
-        out = pl.pallas_call(
-            kernel,
-            out_shape=jax.ShapeDtypeStruct((n_out, padded), dtype),
-            grid=(padded // BLOCK,),
-            in_specs=[
-                pl.BlockSpec((len(layout), BLOCK), lambda i: (0, i)),
-                whole(ref),
-                *(whole(a) for a in operands),
-            ],
-            out_specs=pl.BlockSpec((n_out, BLOCK), lambda i: (0, i)),
-            interpret=interpret,
-            compiler_params=_compiler_params(),
-            name="bioimp_chain_loop",
-        )(cfg, ref, *operands)
+        program = _Program(plant, opts, layout, profiles, mix_rows, has_plant, dtype)
+        out = _differentiable(program, n_out, padded, interpret)(cfg, ref, *operands)
         out = out[:, :size].reshape((n_out,) + tuple(batch_shape))
         sums = dict(zip(_ACC_SCALARS, out[: len(_ACC_SCALARS)], strict=True))
         joints = lambda a: jnp.moveaxis(a, 0, -1)
@@ -426,17 +564,130 @@ def batched(
         )
         return metrics.finalize(acc, jnp), None
 
-    # the kernel has no derivative rule: jax.grad or jax.jvp through it is a named error
-    fn = jax.custom_jvp(fn)
-
-    @fn.defjvp
-    def _no_derivative(primals, tangents):
-        raise BioimpError(
-            'kernel: "pallas" runs forward values only; differentiate simulate with '
-            'kernel="xla" (or "auto", which runs the XLA loop under jax.grad and jax.jvp)'
-        )
-
     return fn
+
+
+def _differentiable(program: _Program, n_out: int, padded: int, interpret: bool):
+    """``(cfg, ref, force?) -> out`` by the forward kernel, with a reverse-mode rule
+    (`jax.custom_vjp`): the forward kernel that also stores each step's carry, then the
+    reverse kernel. Forward mode (`jax.jvp`) through it is JAX's TypeError, which
+    `bioimp.simulate` names (or, for ``kernel="auto"``, answers with the XLA loop)."""
+    grid = padded // BLOCK
+    n_rows = len(program.layout)
+    n_kept = len(program.residual_positions())
+    steps, dtype = program.opts.n_steps, program.dtype
+    # in the kernels a block's rows are one (BLOCK, 2^k) load or store (`_columns`, `_joined`)
+    p_rows, p_out, p_kept = _pow2(n_rows), _pow2(n_out), _pow2(n_kept)
+    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
+    block = lambda width: pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
+    res_shape = jax.ShapeDtypeStruct((steps, padded, p_kept), dtype)
+    res_spec = pl.BlockSpec((steps, BLOCK, p_kept), lambda i: (0, i, 0))
+    # (rows, padded) -> (padded, width), the rows in order, zeros after them
+    by_config = lambda a, width: jnp.pad(a, ((0, width - a.shape[0]), (0, 0))).T
+    # what a kernel stored with `_joined` -> (rows, padded)
+    by_row = lambda a, rows: a[:, _joined_positions(rows)].T
+
+    def run(store, cfg, ref, *operands):
+        kernel = _forward_kernel(program, store)
+        shapes = [jax.ShapeDtypeStruct((padded, p_out), dtype)]
+        specs = [block(p_out)]
+        if store:
+            shapes.append(res_shape)
+            specs.append(res_spec)
+        outs = pl.pallas_call(
+            kernel,
+            out_shape=tuple(shapes),
+            grid=(grid,),
+            in_specs=[block(p_rows), whole(ref), *(whole(a) for a in operands)],
+            out_specs=tuple(specs),
+            interpret=interpret,
+            compiler_params=_compiler_params(),
+            name="bioimp_chain_loop",
+        )(by_config(cfg, p_rows), ref, *operands)
+        return (by_row(outs[0], n_out), *outs[1:])
+
+    @jax.custom_vjp
+    def fn(cfg, ref, *operands):
+        return run(False, cfg, ref, *operands)[0]
+
+    def fwd(cfg, ref, *operands):
+        values = [p.value for p in (cfg, ref, *operands)]
+        out, res = run(True, *values)
+        return out, (values, res, ref.perturbed)
+
+    def bwd(saved, g_out):
+        (cfg, ref, *operands), res, want_ref = saved
+        if isinstance(g_out, jax.custom_derivatives.SymbolicZero):
+            g_out = jnp.zeros(g_out.shape, g_out.dtype)
+        kernel = _backward_kernel(program, want_ref)
+        shapes = [jax.ShapeDtypeStruct((padded, p_rows), dtype)]
+        specs = [block(p_rows)]
+        if want_ref:  # each block's share, summed below
+            shapes.append(jax.ShapeDtypeStruct((grid, *ref.shape), dtype))
+            specs.append(pl.BlockSpec((1, *ref.shape), lambda i: (i, 0, 0)))
+        grads = pl.pallas_call(
+            kernel,
+            out_shape=tuple(shapes),
+            grid=(grid,),
+            in_specs=[
+                block(p_rows),
+                whole(ref),
+                *(whole(a) for a in operands),
+                res_spec,
+                block(p_out),
+            ],
+            out_specs=tuple(specs),
+            interpret=interpret,
+            compiler_params=_compiler_params(),
+            name="bioimp_chain_loop_reverse",
+        )(by_config(cfg, p_rows), ref, *operands, res, by_config(g_out, p_out))
+        d_ref = grads[1].sum(axis=0) if want_ref else None
+        return (by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
+
+    fn.defvjp(fwd, bwd, symbolic_zeros=True)
+    return fn
+
+
+def _pow2(n: int) -> int:
+    """The least power of two >= n."""
+    return 1 << max(0, (n - 1).bit_length())
+
+
+def _columns(x, count: int) -> list:
+    """The first ``count`` columns of a (BLOCK, 2^k) value, each (BLOCK, 1).
+
+    A block's rows are read in one load and split in registers: Triton's coalescing pass
+    walks the whole kernel from every load and store of a tensor (its time grows with their
+    number times the kernel's size squared), so a kernel with one memory access a table
+    compiles in seconds where one a row took minutes."""
+    width = x.shape[1]
+    return (jnp.split(x, width, axis=1) if width > 1 else [x])[:count]
+
+
+def _joined(values: list):
+    """(BLOCK, 1) values as one (BLOCK, 2^k) value (zeros after them) for one store; value
+    ``i`` lands in column ``_joined_positions(len(values))[i]``. Triton joins two tensors
+    at a time along a new last axis, so the columns come in a shuffled order."""
+    parts = list(values) + [values[0] * 0] * (_pow2(len(values)) - len(values))
+    while len(parts) > 1:
+        parts = [
+            _stack_last(a, b).reshape(a.shape[0], -1)
+            for a, b in zip(parts[::2], parts[1::2], strict=True)
+        ]
+    return parts[0]
+
+
+def _stack_last(a, b):
+    xp = np if isinstance(a, np.ndarray) else jnp
+    return xp.stack([a, b], axis=-1)
+
+
+def _joined_positions(count: int) -> np.ndarray:
+    """The column of each of ``count`` values in `_joined`'s result."""
+    order = _joined([np.array([[i]]) for i in range(_pow2(count))])[0]
+    positions = np.empty(order.size, int)
+    positions[order] = np.arange(order.size)
+    return positions[:count]
 
 
 def _compiler_params():

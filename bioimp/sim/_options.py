@@ -56,13 +56,17 @@ class SimOptions:
         on beyond the window (measured in BENCHMARKS.md against the full gradient). It bounds
         how far sensitivities compound over long horizons; it saves no compute or memory
         (reverse mode still runs every step).
-      kernel: the chain backend's forward loop: ``"xla"`` the `lax.scan` of the XLA-fused
-        step (every call; differentiable), ``"pallas"`` one Pallas kernel that runs every step
-        of a block of configurations with their state in the GPU's registers
-        (`bioimp.sim._chain_kernel`: forward values only, under `jax.jit` too, a derivative
-        through it a named error; no traces, one reference for the batch; on a CPU, Pallas's
-        interpreter), or ``"auto"`` (default): ``"pallas"`` on a GPU for a call it runs that
-        JAX does not trace (a sweep's chunk, a study's evaluation), else ``"xla"``. The values agree to float rounding. No effect on the other backends
+      kernel: the chain backend's loop: ``"xla"`` the `lax.scan` of the XLA-fused step
+        (every call; reverse and forward mode), ``"pallas"`` Pallas kernels that run every
+        step of a block of configurations with their state in the GPU's registers
+        (`bioimp.sim._chain_kernel`: values and reverse-mode derivatives, `jax.grad` and
+        `jax.vjp`, under `jax.jit` too; `jax.jvp` through them is an error, named where
+        `jax.jvp` is applied to `bioimp.simulate` directly; no traces, one reference for the
+        batch; on a CPU, Pallas's interpreter), or ``"auto"`` (default): ``"pallas"`` on a
+        GPU for a call they run that JAX does not trace (a sweep's chunk, a study's
+        evaluation), else ``"xla"`` (JAX's tracers do not tell `jax.grad` from `jax.jvp`;
+        `bioimp.fit` asks for ``"pallas"`` itself for its reverse-mode gradient on a GPU).
+        The values and gradients agree to float rounding. No effect on the other backends
         (which refuse ``"pallas"``).
     """
 
