@@ -57,7 +57,11 @@
 #                                                  # gradient at 4,096 x 2000 beside the XLA loop
 #                                                  # and MJX, the kernels' gradient against the
 #                                                  # XLA loop's in float64 on the device, the
-#                                                  # pouring fit against the sweep (cold)
+#                                                  # pouring fit (reverse mode) against the
+#                                                  # sweep (cold), forward rows if time is left
+#   bash scripts/device_bench.sh "$OUT" kernel-block  # the kernels' gradient at 4,096 with
+#                                                  # blocks of 32, 16 and 8 configurations
+#                                                  # beside MJX; the forward with blocks of 16
 #   bash scripts/device_bench.sh "$OUT" profile    # kernel profiles and memory traffic per step:
 #                                                  # forward at 32,768, gradient at 4,096; CUDA
 #                                                  # graphs for whole loops with the gradient
@@ -377,14 +381,15 @@ PY
     # 2. the kernels' gradient against the XLA loop's, float64, on this device
     kb 90 gradient-parity --batch 64 --steps 2000
     # 3. the pouring fit against the 4,096-configuration Sobol sweep of the same 14
-    #    parameters, each from a cold process (the chain default; the fit's gradient by the
-    #    kernels on a GPU)
+    #    parameters, each from a cold process (the chain default), the fit in reverse mode
+    #    (its gradient by the kernels on a GPU)
     timed /tmp/kg_out/sweep14.s python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
       --out /tmp/kg_sweep14 --no-progress
+    sed 's/^gradient = .*/gradient = "reverse"/' fits/pouring.toml > /tmp/kg_out/fit_reverse.toml
     fit_s=$(( $(left) - 50 ))
     [ "$fit_s" -lt 30 ] && fit_s=30
     timed /tmp/kg_out/fit.s timeout -k 5 -s INT "$fit_s" python3 -m bioimp.cli fit \
-      fits/pouring.toml --out /tmp/kg_fit --no-progress
+      /tmp/kg_out/fit_reverse.toml --out /tmp/kg_fit --no-progress
     cp /tmp/kg_sweep14/sweep.json /tmp/kg_out/sweep14.json 2>/dev/null
     cp /tmp/kg_fit/fit.json /tmp/kg_out/fit.json 2>/dev/null
     python3 scripts/fit_vs_sweep.py /tmp/kg_sweep14 /tmp/kg_fit \
@@ -393,6 +398,23 @@ PY
     tar -czf "$out/kernel_grad.tar.gz" -C /tmp/kg_out .
     # 4. forward at 4,096 and 32,768 x 2000, the kernel and the XLA loop, with what is left
     [ "$(left)" -gt 40 ] && kb "$(left)" forward --batches 4096,32768 --backends pallas,xla
+    ;;
+  kernel-block)
+    # the kernels' block size: the gradient at 4,096 x 2000 with blocks of 32 (the default),
+    # 16 and 8 configurations a program (one warp each, with idle lanes under 32: more warps
+    # on each SM to hide a step's latency) beside MJX, and the forward with blocks of 16; the
+    # rows land in $out/kernel_block.jsonl as measured
+    rows="$out/kernel_block.jsonl"
+    kb() {
+      local limit=$1; shift
+      timeout -k 5 "$limit" python3 scripts/kernel_bench.py "$rows" "$@" 2>&1 \
+        | grep --line-buffered -v "import warp"
+    }
+    kb 70 gradient --batches 4096 --backends pallas
+    kb 60 gradient --batches 4096 --backends pallas --block 16
+    kb 60 gradient --batches 4096 --backends pallas --block 8
+    kb 40 forward --batches 4096,32768 --backends pallas --block 16
+    kb 60 gradient --batches 4096 --backends mjx
     ;;
   profile)
     # where the default programs' time goes (kernels by kind and by CUDA graph) and each step's
@@ -414,7 +436,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: chain, kernel, kernel-grad, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: chain, kernel, kernel-grad, kernel-block, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac

@@ -8,12 +8,13 @@
         XLA loop and MJX one after the other
     python scripts/kernel_bench.py OUT.jsonl gradient [--batches 4096] [--steps 2000]
         `jax.grad` of the bench's mean score w.r.t. every gain: the kernels' reverse-mode rule,
-        the XLA loop and MJX at each size, one after the other (configuration-steps/s)
+        the XLA loop and MJX at each size, one after the other (configuration-steps/s);
+        --block as for forward
     python scripts/kernel_bench.py OUT.jsonl gradient-parity [--batch 64] [--steps 2000]
         the same gradient in float64 by the kernels and by the XLA loop: relative error
     python scripts/kernel_bench.py OUT.jsonl forward --block 64 --backends pallas
-        the same with blocks of 64 configurations a program (2 warps; one size per process,
-        as the block is read when the kernel is built)
+        the same with blocks of 64 configurations a program (2 warps; under 32, one warp with
+        idle lanes; one size per process, as the block is read when the kernel is built)
 
 Each row is appended to OUT.jsonl (and printed) as soon as it is measured.
 """
@@ -98,7 +99,9 @@ def forward(path, batches, steps, backends, block):
             _emit(path, row)
 
 
-def gradient(path, batches, steps, backends):
+def gradient(path, batches, steps, backends, block):
+    if block:
+        _chain_kernel.BLOCK, _chain_kernel.NUM_WARPS = block, max(1, block // 32)
     model, params = _workload.reference()
     for batch in batches:
         g = _workload.gains(model.nu, batch)
@@ -112,6 +115,7 @@ def gradient(path, batches, steps, backends):
                 dict(
                     mode="gradient",
                     kernel=name,
+                    block=_chain_kernel.BLOCK if name == "pallas" else None,
                     batch=batch,
                     steps=steps,
                     device=sim.device_name(),
@@ -173,7 +177,7 @@ def main():
         gradient_parity(a.out, a.batch, a.steps)
     elif a.what == "gradient":
         batches = [int(b) for b in a.batches.split(",")]
-        gradient(a.out, batches, a.steps, a.backends.split(","))
+        gradient(a.out, batches, a.steps, a.backends.split(","), a.block)
     else:
         batches = [int(b) for b in a.batches.split(",")]
         forward(a.out, batches, a.steps, a.backends.split(","), a.block)
