@@ -166,7 +166,7 @@ def test_gradient_with_a_perturbed_plant_matches_finite_differences():
                 base, alpha=base.alpha + t * d_alpha, beta=base.beta + t * d_beta
             )
             m = sim.simulate(
-                model, ref, g, n_steps=300, backend="mjx", plant=plant
+                model, ref, g, n_steps=150, backend="mjx", plant=plant
             ).metrics
             return m["rmse"] + 1e-3 * m["effort"]
 

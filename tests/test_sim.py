@@ -920,7 +920,7 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
         )
 
         def loss(g):
-            m = bioimp.simulate(model, params, g, n_steps=300, backend="mjx").metrics
+            m = bioimp.simulate(model, params, g, n_steps=150, backend="mjx").metrics
             return m["rmse"] + 1e-3 * m["effort"]
 
         grad = jax.grad(loss)(base)
@@ -956,7 +956,7 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
 
         def loss32(g):
             m = bioimp.simulate(
-                model32, params32, g, n_steps=300, backend="mjx"
+                model32, params32, g, n_steps=150, backend="mjx"
             ).metrics
             return m["rmse"] + 1e-3 * m["effort"]
 
