@@ -173,7 +173,8 @@ def _maximum(values):
 class _Program:
     """The closed loop of one block of configurations as functions of (BLOCK, 1) vectors,
     shared by the kernels: the inputs ``theta`` (one value per `_layout` row: a (BLOCK,)
-    vector for the law's scalars, else (BLOCK, 1)), the carry (a flat list, `_carry_fields`),
+    vector for the law's scalars, else (BLOCK, 1)), the carry (a flat list: q, q_dot, K, u by
+    joint, the metric sums of `_ACC_SCALARS`, the stiffness sums),
     one step, and the first state.
 
     A step reads the reference row and the force row of its time as lists of scalars, passed
@@ -571,7 +572,8 @@ def _differentiable(program: _Program, n_out: int, padded: int, interpret: bool)
     """``(cfg, ref, force?) -> out`` by the forward kernel, with a reverse-mode rule
     (`jax.custom_vjp`): the forward kernel that also stores each step's carry, then the
     reverse kernel. Forward mode (`jax.jvp`) through it is JAX's TypeError, which
-    `bioimp.simulate` names (or, for ``kernel="auto"``, answers with the XLA loop)."""
+    `bioimp.simulate` names where it sees it (``kernel="auto"`` runs traced calls on the XLA
+    loop)."""
     grid = padded // BLOCK
     n_rows = len(program.layout)
     n_kept = len(program.residual_positions())
