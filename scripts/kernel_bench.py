@@ -45,13 +45,18 @@ def _emit(path, row):
         f.write(line + "\n")
 
 
+def _float64_workload(batch):
+    """The bench's model, DMP reference and ``batch`` gains in float64 (under x64)."""
+    model, params = _workload.reference()
+    f64 = lambda tree: jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, jnp.float64), tree
+    )
+    return model, f64(params), f64(_workload.gains(model.nu, batch))
+
+
 def parity(path, batch, steps):
     with jax.enable_x64(True):
-        model, params = _workload.reference()
-        f64 = lambda tree: jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, jnp.float64), tree
-        )
-        g, params = f64(_workload.gains(model.nu, batch)), f64(params)
+        model, params, g = _float64_workload(batch)
         force = np.zeros((steps, 3))
         force[:, 2] = -15.0
         metrics, seconds = {}, {}
@@ -131,11 +136,7 @@ def gradient(path, batches, steps, backends, block):
 
 def gradient_parity(path, batch, steps):
     with jax.enable_x64(True):
-        model, params = _workload.reference()
-        f64 = lambda tree: jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, jnp.float64), tree
-        )
-        g, params = f64(_workload.gains(model.nu, batch)), f64(params)
+        model, params, g = _float64_workload(batch)
         grads = {}
         for name in ("pallas", "xla"):
             kw = dict(RUNS[name])

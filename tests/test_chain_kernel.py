@@ -83,6 +83,18 @@ def _gains(n, batch, dtype, seed=0):
     )
 
 
+def _random_plants(model, batch, rng):
+    """A heavier or lighter, damped, rubbing plant with a payload per configuration."""
+    return sim.plant_params(
+        model,
+        (batch,),
+        mass_scale=rng.uniform(0.8, 1.25, (batch, model.nbody)),
+        damping=rng.uniform(0.3, 1.5, (batch, model.nv)),
+        friction=rng.uniform(0.05, 0.5, (batch, model.nv)),
+        payload_mass=rng.uniform(0.2, 1.0, batch),
+    )
+
+
 def _reference(start, end, dtype):
     demo = demos.minimum_jerk(start, end, 0.1, 0.0005)
     ref = dmp.fit(demo, 0.0005)
@@ -115,14 +127,7 @@ def test_the_kernel_equals_the_xla_loop_on_baxter_with_plants_and_a_force_mix(ba
     with jax.enable_x64(True):
         ref = _reference(np.zeros(7), np.full(7, 0.3), jnp.float64)
         g = _gains(7, batch, jnp.float64)
-        plant = sim.plant_params(
-            baxter,
-            (batch,),
-            mass_scale=rng.uniform(0.8, 1.25, (batch, baxter.nbody)),
-            damping=rng.uniform(0.3, 1.5, (batch, 7)),
-            friction=rng.uniform(0.05, 0.5, (batch, 7)),
-            payload_mass=rng.uniform(0.2, 1.0, batch),
-        )
+        plant = _random_plants(baxter, batch, rng)
         force = np.zeros((2, steps, 6))
         force[0, :, 2] = -9.81
         force[1, :, 0] = 4.0 * np.sin(np.linspace(0.0, 3.0, steps))
@@ -271,14 +276,7 @@ def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
     with jax.enable_x64(True):
         ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
         g = _gains(2, batch, jnp.float64, seed=5)
-        plant = sim.plant_params(
-            arm,
-            (batch,),
-            mass_scale=rng.uniform(0.8, 1.25, (batch, arm.nbody)),
-            damping=rng.uniform(0.3, 1.5, (batch, 2)),
-            friction=rng.uniform(0.05, 0.5, (batch, 2)),
-            payload_mass=rng.uniform(0.2, 1.0, batch),
-        )
+        plant = _random_plants(arm, batch, rng)
         plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), plant)
         shape = (batch, 2) if mix == "per-config" else (2,)
         weights = rng.uniform(0.5, 1.5, shape)
