@@ -326,3 +326,18 @@ def test_the_kernel_lowers_for_cuda(baxter):
     text = exported.mlir_module()
     assert text.count("__gpu$xla.gpu.triton") == 3
     assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text
+
+
+@pytest.mark.parametrize("count", [1, 2, 5, 29, 32, 46])
+def test_a_joined_store_is_read_back_in_order(count):
+    """`_joined` packs (BLOCK, 1) values into one (BLOCK, 2^k) value in a shuffled order that
+    `_joined_positions` names; `_columns` splits a value back into its columns."""
+    values = [jnp.full((4, 1), float(i)) for i in range(count)]
+    joined = _chain_kernel._joined(values)
+    assert joined.shape == (4, _chain_kernel._pow2(count))
+    columns = _chain_kernel._columns(joined, joined.shape[1])
+    at = _chain_kernel._joined_positions(count)
+    assert [float(columns[p][0, 0]) for p in at] == list(range(count))
+    assert sorted(at) == sorted(set(at))  # each value its own column
+    first = _chain_kernel._columns(joined[:, at], count)
+    assert [float(c[0, 0]) for c in first] == list(range(count))
