@@ -83,18 +83,6 @@ def _gains(n, batch, dtype, seed=0):
     )
 
 
-def _random_plants(model, batch, rng):
-    """A heavier or lighter, damped, rubbing plant with a payload per configuration."""
-    return sim.plant_params(
-        model,
-        (batch,),
-        mass_scale=rng.uniform(0.8, 1.25, (batch, model.nbody)),
-        damping=rng.uniform(0.3, 1.5, (batch, model.nv)),
-        friction=rng.uniform(0.05, 0.5, (batch, model.nv)),
-        payload_mass=rng.uniform(0.2, 1.0, batch),
-    )
-
-
 def _reference(start, end, dtype):
     demo = demos.minimum_jerk(start, end, 0.1, 0.0005)
     ref = dmp.fit(demo, 0.0005)
@@ -127,7 +115,7 @@ def test_the_kernel_equals_the_xla_loop_on_baxter_with_plants_and_a_force_mix(ba
     with jax.enable_x64(True):
         ref = _reference(np.zeros(7), np.full(7, 0.3), jnp.float64)
         g = _gains(7, batch, jnp.float64)
-        plant = _random_plants(baxter, batch, rng)
+        plant = harness.random_plants(baxter, batch, seed=3)
         force = np.zeros((2, steps, 6))
         force[0, :, 2] = -9.81
         force[1, :, 0] = 4.0 * np.sin(np.linspace(0.0, 3.0, steps))
@@ -276,7 +264,7 @@ def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
     with jax.enable_x64(True):
         ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
         g = _gains(2, batch, jnp.float64, seed=5)
-        plant = _random_plants(arm, batch, rng)
+        plant = harness.random_plants(arm, batch, seed=4)
         plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), plant)
         shape = (batch, 2) if mix == "per-config" else (2,)
         weights = rng.uniform(0.5, 1.5, shape)
