@@ -28,11 +28,12 @@ default checkpoint of every step) to the GPU's memory; the reverse kernel then r
 backwards, each step's `jax.vjp` at its stored carry, traced inside the kernel, and sums the
 gains' (and plants') cotangents in registers. The reference's cotangent, shared by the
 batch, is written per block and summed outside, only where it is asked for; the wrench
-profiles and their mixes are data to `bioimp.simulate` and get none. Truncated backpropagation (`SimOptions.truncate_every`) cuts the
-state's cotangent where the XLA loop cuts its gradient. Forward mode (`jax.jvp`) has no rule
-here (`bioimp.simulate` names the error where `jax.jvp` is applied to it directly; under an
-outer `jax.jit` it is JAX's TypeError about a custom_vjp function); ``kernel="auto"`` runs
-the XLA loop for every traced call.
+profiles and their mixes are data to `bioimp.simulate` and get none. Truncated
+backpropagation (`SimOptions.truncate_every`) cuts the state's cotangent where the XLA loop
+cuts its gradient. Forward mode (`jax.jvp`) has no rule here (`bioimp.simulate` names the
+error where `jax.jvp` is applied to it directly; under an outer `jax.jit` it is JAX's
+TypeError about a custom_vjp function); ``kernel="auto"`` runs the XLA loop for every traced
+call.
 
 What it runs: no traces, and one reference for the whole batch (a DMP is rolled out once,
 outside the kernel, as the loop would roll it out; a goal or tau per configuration is not
@@ -173,9 +174,9 @@ def _maximum(values):
 class _Program:
     """The closed loop of one block of configurations as functions of (BLOCK, 1) vectors,
     shared by the kernels: the inputs ``theta`` (one value per `_layout` row: a (BLOCK,)
-    vector for the law's scalars, else (BLOCK, 1)), the carry (a flat list: q, q_dot, K, u by
-    joint, the metric sums of `_ACC_SCALARS`, the stiffness sums),
-    one step, and the first state.
+    vector for the law's scalars, else (BLOCK, 1)), the carry (a flat list: q, q_dot, K, u
+    by joint, the metric sums of `_ACC_SCALARS`, the stiffness sums), one step, and the
+    first state.
 
     A step reads the reference row and the force row of its time as lists of scalars, passed
     in (not read from a ref), so that `jax.vjp` of a step gives their cotangents too."""
@@ -368,13 +369,12 @@ class _Program:
         return [*q_next, *qd_next, *k_next, *u_next, *sums, *k_sum]
 
     def outputs(self, carry) -> list:
-        """The kernel's outputs from the last carry, in `_n_out` order: the sums, then the
-        stiffness sums, then the last K."""
-        n = self.n
-        return [*carry[4 * n :], *carry[2 * n : 3 * n]]
+        """The kernel's outputs from the last carry, at `output_positions`."""
+        return [carry[c] for c in self.output_positions()]
 
     def output_positions(self) -> list[int]:
-        """The carry index of each output (`outputs`)."""
+        """The carry index of each kernel output, in order: the metric sums, the stiffness
+        sums, then the last K."""
         n = self.n
         return [*range(4 * n, 5 * n + len(_ACC_SCALARS)), *range(2 * n, 3 * n)]
 
