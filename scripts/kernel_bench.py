@@ -4,7 +4,7 @@
         the kernel, the XLA loop and MuJoCo C in float64 on the same configurations with a
         constant end-effector force: every metric's relative error, pairwise
     python scripts/kernel_bench.py OUT.jsonl forward [--batches 4096,32768] [--steps 2000]
-        forward throughput (`bioimp.bench.harness.forward_row`): at each size the kernel, the
+        forward throughput (`bioimp.bench.throughput.forward_row`): at each size the kernel, the
         XLA loop and MJX one after the other
     python scripts/kernel_bench.py OUT.jsonl gradient [--batches 4096] [--steps 2000]
         `jax.grad` of the bench's mean score w.r.t. every gain: the kernels' reverse-mode rule,
@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bioimp import dmp, sim
-from bioimp.bench import _workload, harness
+from bioimp.bench import _workload, throughput, timing
+from bioimp.bench.parity import relative_errors
 from bioimp.sim import _chain_kernel
 
 RUNS = {
@@ -80,7 +81,7 @@ def parity(path, batch, steps):
                 sim.simulate(model, params, g, n_steps=steps, force=force, **kw).metrics
             )
             seconds[name] = time.perf_counter() - t0
-    worst = lambda a, b: max(harness.relative_errors(metrics[a], metrics[b]).values())
+    worst = lambda a, b: max(relative_errors(metrics[a], metrics[b]).values())
     _emit(
         path,
         dict(
@@ -91,7 +92,7 @@ def parity(path, batch, steps):
             pallas_vs_c=worst("pallas", "c"),
             xla_vs_c=worst("xla", "c"),
             pallas_vs_xla=worst("pallas", "xla"),
-            rel_error_pallas_vs_c=harness.relative_errors(
+            rel_error_pallas_vs_c=relative_errors(
                 metrics["pallas"], metrics["c"]
             ),
             first_call_s=seconds,
@@ -106,9 +107,9 @@ def forward(path, batches, steps, backends, block):
     for batch in batches:
         for name in backends:
             kw = dict(RUNS[name])
-            row = harness.forward_row(
+            row = throughput.forward_row(
                 model, params, batch, steps, kw.pop("backend"), **kw
-            )
+            ).as_dict()
             row.update(
                 kernel=name, block=_chain_kernel.BLOCK if name == "pallas" else None
             )
@@ -124,7 +125,7 @@ def gradient(path, batches, steps, backends, block):
         for name in backends:
             kw = dict(RUNS[name])
             grad = _workload.gradient_fn(model, params, steps, kw.pop("backend"), **kw)
-            out, compile_s, run_s, runs = harness.warm_runs(grad, g)
+            out, compile_s, run_s, runs = timing.warm_runs(grad, g)
             leaves = jax.tree.leaves(out)
             _emit(
                 path,
@@ -140,7 +141,7 @@ def gradient(path, batches, steps, backends, block):
                     runs_s=runs,
                     steps_per_s=batch * steps / run_s,
                     gradient_finite=all(bool(np.all(np.isfinite(v))) for v in leaves),
-                    peak_device_bytes=harness._peak_device_bytes(),
+                    peak_device_bytes=timing.peak_device_bytes(),
                 ),
             )
 
@@ -193,7 +194,7 @@ def reference(path, step_counts):
             ("step_by_step", lambda p, n=n: by_step(p, n), default),
         ):
             dmp.GPU_UNROLL = unroll  # read when the call is traced
-            out, compile_s, run_s, runs = harness.warm_runs(jax.jit(fn), params)
+            out, compile_s, run_s, runs = timing.warm_runs(jax.jit(fn), params)
             dmp.GPU_UNROLL = default
             outs[name] = out
             row[name] = dict(compile_s=compile_s, run_s=run_s, runs_s=runs)

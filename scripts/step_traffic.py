@@ -90,7 +90,7 @@ def program(mode: str, model, params, args):
     import numpy as np
 
     from bioimp import sim
-    from bioimp.bench import _workload, harness
+    from bioimp.bench import _workload, throughput
 
     if mode in ("forward", "gradient"):
         make = {"forward": _workload.forward_fn, "gradient": _workload.gradient_fn}[
@@ -101,7 +101,7 @@ def program(mode: str, model, params, args):
         raise SystemExit(f"--modes: unknown {mode!r}")
     extra = {}
     if "plant" in mode:
-        extra["plant"] = harness.random_plants(model, args.batch, np.float32)
+        extra["plant"] = throughput.random_plants(model, args.batch, np.float32)
     if mode.endswith("none"):
         extra["compensation"] = "none"
     return lambda unroll: jax.jit(

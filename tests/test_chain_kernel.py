@@ -14,7 +14,7 @@ import pytest
 
 import bioimp
 from bioimp import adaptation, demos, dmp, sim
-from bioimp.bench import harness
+from bioimp.bench import fitting, throughput
 from bioimp.errors import BioimpError
 from bioimp.fit import problem as fit_problem_mod
 from bioimp.sim import _chain_kernel
@@ -115,7 +115,7 @@ def test_the_kernel_equals_the_xla_loop_on_baxter_with_plants_and_a_force_mix(ba
     with jax.enable_x64(True):
         ref = _reference(np.zeros(7), np.full(7, 0.3), jnp.float64)
         g = _gains(7, batch, jnp.float64)
-        plant = harness.random_plants(baxter, batch, seed=3)
+        plant = throughput.random_plants(baxter, batch, seed=3)
         force = np.zeros((2, steps, 6))
         force[0, :, 2] = -9.81
         force[1, :, 0] = 4.0 * np.sin(np.linspace(0.0, 3.0, steps))
@@ -211,7 +211,7 @@ def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch)
     ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
     args = (_gains(2, 2, jnp.float32), ref, None, None, None)
     opts = sim.SimOptions(n_steps=20)
-    fit_problem = lambda gradient: harness.fit_problem(20, gradient, "chain")[0]
+    fit_problem = lambda gradient: fitting.fit_problem(20, gradient, "chain")[0]
     assert jax.default_backend() != "gpu" and not sim._runs_kernel(opts, False, args)
     assert fit_problem_mod._kernel(fit_problem("reverse")) == "auto"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
@@ -264,7 +264,7 @@ def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
     with jax.enable_x64(True):
         ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
         g = _gains(2, batch, jnp.float64, seed=5)
-        plant = harness.random_plants(arm, batch, seed=4)
+        plant = throughput.random_plants(arm, batch, seed=4)
         plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), plant)
         shape = (batch, 2) if mix == "per-config" else (2,)
         weights = rng.uniform(0.5, 1.5, shape)

@@ -110,7 +110,7 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
         "bench",
         "--suite",
         "--parts",
-        "forward,cpu",
+        "cpu,forward",  # run in the registry's order, whatever order they are given
         "--batches",
         "4",
         "--steps",
@@ -143,6 +143,53 @@ def test_bench_suite_writes_rows_json_and_markdown(tmp_path, capsys):
     assert len((tmp_path / "suite.json.partial.jsonl").read_text().splitlines()) == 5
     out = capsys.readouterr().out
     assert "mjx      forward" in out and "of rollout" in out
+
+
+def test_every_suite_part_is_registered_once_with_its_rows():
+    """`bench.PARTS` holds exactly the parts the command line offers, each a function of the
+    plan; a name outside them cannot be registered."""
+    from bioimp.bench import runner
+
+    assert sorted(bench.PARTS) == sorted(bench.SUITE_PARTS)
+    assert list(bench.PARTS)[0] == "parity" and list(bench.PARTS)[-1] == "cpu"
+    with pytest.raises(ValueError, match="'fast' is not a part"):
+        runner._part("fast")
+    with pytest.raises(ValueError, match="registered twice"):
+        runner._part("forward")
+
+
+def test_a_row_writes_its_common_fields_then_its_own():
+    """`bench.Row.as_dict`: a timed row's rate from its run time, the fields it did not measure
+    left out, its own fields after the common ones and never in their place."""
+    timed = bench.Row.timed(
+        "mjx", "forward", 4, 20, 0.5, 1.5, {"unroll": 2}, runs_s=[0.5]
+    )
+    assert list(timed.as_dict()) == [
+        "backend",
+        "mode",
+        "batch",
+        "steps",
+        "options",
+        "compile_s",
+        "run_s",
+        "steps_per_s",
+        "runs_s",
+    ]
+    assert timed.as_dict()["steps_per_s"] == 4 * 20 / 0.5
+    assert timed.with_extra(env={"XLA_FLAGS": "x"}).as_dict()["env"] == {
+        "XLA_FLAGS": "x"
+    }
+    verdict = bench.Row("mjx", "parity", 2, 20, extra={"max_rel_error": 1e-6})
+    assert list(verdict.as_dict()) == [
+        "backend",
+        "mode",
+        "batch",
+        "steps",
+        "options",
+        "max_rel_error",
+    ]
+    with pytest.raises(ValueError, match=r"\['run_s'\] are common fields"):
+        bench.Row("mjx", "parity", 2, 20, extra={"run_s": 1.0}).as_dict()
 
 
 @pytest.mark.parametrize(
@@ -189,7 +236,7 @@ def test_suite_variants_are_simulate_options_recorded_in_the_rows():
 def test_bench_parity_row_compares_mjx_with_the_c_oracle():
     """The suite's parity part: MJX against the C backend on this device, per metric."""
     model, params, _ = bench.workload(1)
-    row = bench.parity_row(model, params, 2, 2000)  # 1 s, as the oracle tests
+    row = bench.parity_row(model, params, 2, 2000).as_dict()  # 1 s, as the oracle tests
     assert row["within_tolerance"] and 0 < row["max_rel_error"] < bench.PARITY_RTOL
     assert set(row["rel_error"]) >= {"rmse", "effort"}
     assert row["device"] == sim.device_name()
@@ -234,7 +281,15 @@ def test_bench_package_uses_only_public_bioimp():
         "__init__",
         "_workload",
         "sizes",
-        "harness",
+        "row",
+        "timing",
+        "runner",
+        "throughput",
+        "host",
+        "parity",
+        "compile_cache",
+        "profiles",
+        "fitting",
         "profiling",
         "report",
     }

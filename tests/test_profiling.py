@@ -254,11 +254,14 @@ def test_copy_bandwidth_is_a_rate():
 def test_profile_rows_of_the_benchmark(tmp_path):
     """The suite's profile part end to end: both programs traced at their own batches, each
     with its step's traffic, which the gradient's many stored residuals make the larger."""
-    from bioimp.bench import _workload, harness
+    from bioimp.bench import _workload, profiles
 
     model, params = _workload.reference()
-    fwd, grad = harness.profile_rows(
-        model, params, 2, 20, str(tmp_path), forward_batch=4
+    fwd, grad = (
+        r.as_dict()
+        for r in profiles.profile_rows(
+            model, params, 2, 20, str(tmp_path), forward_batch=4
+        )
     )
     assert (fwd["mode"], fwd["batch"], grad["mode"], grad["batch"]) == (
         "profile-forward",

@@ -6,9 +6,11 @@ call minus a warm one) reported apart. Every result records the device, the vers
 sizes, so numbers can be compared only where those match.
 
 Modules: `sizes` (names and default sizes), `_workload` (what is measured: the package's
-`workload` function), `harness` (how it is timed: rows, `run`, `suite`), `profiling` (kernel
-summaries of profiler traces), `report` (text, markdown, JSON) and `first_result` (the
-compile-cache rows' child process). Only `sizes` loads with the package; every other name loads
+`workload` function), `row` (`Row`, one measurement), `timing` (how a compiled program is
+timed), one module per kind of row (`throughput`, `host`, `parity`, `compile_cache`,
+`profiles`, `fitting`), `runner` (`run`, the quick table, and `suite` over its registry of
+parts), `profiling` (kernel summaries of profiler traces), `report` (text, markdown, JSON) and
+`first_result` (the compile-cache rows' child process). Only `sizes` loads with the package; every other name loads
 on first use, so the command line's options get their defaults without importing JAX.
 """
 
@@ -31,22 +33,15 @@ from bioimp.bench.sizes import (
 _LAZY = {
     "profiling": None,
     **{
-        name: "harness"
-        for name in (
-            "PARITY_RTOL",
-            "check_names",
-            "check_variants",
-            "compiled_memory",
-            "fit_problem",
-            "fit_rows",
-            "forward_row",
-            "gradient_row",
-            "parity_row",
-            "relative_errors",
-            "run",
-            "suite",
-        )
+        name: "runner"
+        for name in ("PARTS", "check_names", "check_variants", "run", "suite")
     },
+    "Row": "row",
+    **{name: "throughput" for name in ("forward_row", "gradient_row", "random_plants")},
+    **{name: "parity" for name in ("PARITY_RTOL", "parity_row", "relative_errors")},
+    **{name: "fitting" for name in ("fit_problem", "fit_rows")},
+    "compiled_memory": "timing",
+    "warm_runs": "timing",
     **{
         name: "report"
         for name in (
@@ -84,7 +79,9 @@ __all__ = [
     "GRAD_BATCH",
     "JAX_BENCH_BACKENDS",
     "PARITY_RTOL",
+    "PARTS",
     "PROFILE_STEPS",
+    "Row",
     "SUITE_BACKENDS",
     "SUITE_BATCHES",
     "SUITE_PARTS",
@@ -102,11 +99,13 @@ __all__ = [
     "markdown",
     "parity_row",
     "profiling",
+    "random_plants",
     "relative_errors",
     "row_line",
     "run",
     "suite",
     "table",
+    "warm_runs",
     "workload",
     "write_json",
     "write_markdown",

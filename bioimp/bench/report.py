@@ -1,7 +1,7 @@
 """Benchmark results as text and files: the quick table, one line per row, markdown, JSON.
 
 A result is `bioimp.bench.run`'s or `bioimp.bench.suite`'s dict: ``environment`` (from
-`bioimp.provenance`) and ``results``, one row each (see `bioimp.bench.harness`).
+`bioimp.provenance`) and ``results``, one row each (`bioimp.bench.row.Row.as_dict`).
 """
 
 from __future__ import annotations
