@@ -70,6 +70,10 @@
 #                                                  # in float64 on the device, forward and gradient
 #   bash scripts/device_bench.sh "$OUT" kernel-fit  # the reverse-mode pouring fit against the
 #                                                  # sweep, each from a cold process
+#   bash scripts/device_bench.sh "$OUT" kernel-jvp  # the kernels' forward-mode rule: the
+#                                                  # forward-mode pouring fit against the sweep,
+#                                                  # the fit's rows in both modes, the tangent's
+#                                                  # float64 parity
 #   bash scripts/device_bench.sh "$OUT" kernel-block  # the kernels' gradient at 4,096 with
 #                                                  # blocks of 32, 16 and 8 configurations
 #                                                  # beside MJX; the forward with blocks of 16
@@ -105,22 +109,24 @@ timed() {  # timed SECONDS_FILE CMD...: the command's wall time, process start t
   python3 -c "import sys; print(float(sys.argv[2]) - float(sys.argv[1]))" "$t0" "$(date +%s.%N)" \
     > "$file"
 }
-fit_vs_sweep() {  # fit_vs_sweep TAG FIT_LIMIT_S: the pouring fit in reverse mode (the kernels'
-  # gradient on a GPU) against the 4,096-configuration Sobol sweep of the same 14 parameters,
-  # each from a cold process, in /tmp/TAG_out (packed by the caller); the comparison in
-  # $out/kernel_fit_vs_sweep.json
-  local tag=$1 limit=$2 dir=/tmp/$1_out
+fit_vs_sweep() {  # fit_vs_sweep TAG FIT_LIMIT_S [GRADIENT]: the pouring fit (reverse mode by
+  # default; on a GPU the kernels' rule of that mode) against the 4,096-configuration Sobol
+  # sweep of the same 14 parameters, each from a cold process, in /tmp/TAG_out (packed by the
+  # caller); the comparison in $out/kernel_fit_vs_sweep.json (reverse) or
+  # $out/kernel_GRADIENT_fit_vs_sweep.json
+  local tag=$1 limit=$2 gradient=${3:-reverse} dir=/tmp/$1_out name=kernel_fit_vs_sweep.json
+  [ "$gradient" = reverse ] || name="kernel_${gradient}_fit_vs_sweep.json"
   rm -rf "$dir" "/tmp/${tag}_sweep14" "/tmp/${tag}_fit" && mkdir -p "$dir"
   timed "$dir/sweep14.s" python3 -m bioimp.cli sweep sweeps/pouring_14.toml \
     --out "/tmp/${tag}_sweep14" --no-progress
-  sed 's/^gradient = .*/gradient = "reverse"/' fits/pouring.toml > "$dir/fit_reverse.toml"
+  sed "s/^gradient = .*/gradient = \"$gradient\"/" fits/pouring.toml > "$dir/fit_$gradient.toml"
   timed "$dir/fit.s" timeout -k 5 -s INT "$limit" python3 -m bioimp.cli fit \
-    "$dir/fit_reverse.toml" --out "/tmp/${tag}_fit" --no-progress
+    "$dir/fit_$gradient.toml" --out "/tmp/${tag}_fit" --no-progress
   cp "/tmp/${tag}_sweep14/sweep.json" "$dir/sweep14.json" 2>/dev/null
   cp "/tmp/${tag}_fit/fit.json" "$dir/fit.json" 2>/dev/null
   python3 scripts/fit_vs_sweep.py "/tmp/${tag}_sweep14" "/tmp/${tag}_fit" \
     --sweep-wall "$(cat "$dir/sweep14.s")" --fit-wall "$(cat "$dir/fit.s")" \
-    --json "$out/kernel_fit_vs_sweep.json"
+    --json "$out/$name"
 }
 for what in "$@"; do
 case "$what" in
@@ -452,6 +458,20 @@ PY
     # kernel-grad case's stage 3 alone
     fit_vs_sweep kf 400
     tar -czf "$out/kernel_fit.tar.gz" -C /tmp/kf_out .
+    ;;
+  kernel-jvp)
+    # the kernels' forward-mode rule (kernel="pallas-jvp", the tangent kernel): the pouring fit
+    # in forward mode against the sweep, each from a cold process
+    # ($out/kernel_forward_fit_vs_sweep.json, the runs' files in kernel_jvp_fit.tar.gz); the
+    # fit's step and loop at 8 starts x 10,000 in both modes ($out/kernel_jvp_fit_rows.json);
+    # the tangent against the XLA loop's in float64 ($out/kernel_jvp.jsonl)
+    rows="$out/kernel_jvp.jsonl"
+    fit_vs_sweep kj 240 forward
+    tar -czf "$out/kernel_jvp_fit.tar.gz" -C /tmp/kj_out .
+    timeout -k 5 200 python3 -m bioimp.cli bench --suite --backends chain --parts fit \
+      --grad-batch 8 --steps 10000 --json "$out/kernel_jvp_fit_rows.json" 2>&1 \
+      | grep --line-buffered -v "import warp"
+    kb 100 tangent-parity --batch 64 --steps 2000
     ;;
   kernel-block)
     # the kernels' block size: the gradient at 4,096 x 2000 with blocks of 32 (the default),

@@ -12,6 +12,9 @@
         --block as for forward
     python scripts/kernel_bench.py OUT.jsonl gradient-parity [--batch 64] [--steps 2000]
         the same gradient in float64 by the kernels and by the XLA loop: relative error
+    python scripts/kernel_bench.py OUT.jsonl tangent-parity [--batch 64] [--steps 2000]
+        `jax.jvp` of the same score along a random direction of the gains in float64 by the
+        kernels' forward-mode rule and by the XLA loop: relative error
     python scripts/kernel_bench.py OUT.jsonl reference [--batches 2000,10000]
         the DMP reference the kernel reads (`bioimp.dmp.rollout`, fused passes) beside the same
         rollout as `bioimp.dmp.step` after step, one scan step a control period, at each
@@ -92,9 +95,7 @@ def parity(path, batch, steps):
             pallas_vs_c=worst("pallas", "c"),
             xla_vs_c=worst("xla", "c"),
             pallas_vs_xla=worst("pallas", "xla"),
-            rel_error_pallas_vs_c=relative_errors(
-                metrics["pallas"], metrics["c"]
-            ),
+            rel_error_pallas_vs_c=relative_errors(metrics["pallas"], metrics["c"]),
             first_call_s=seconds,
         ),
     )
@@ -174,6 +175,41 @@ def gradient_parity(path, batch, steps):
     )
 
 
+def tangent_parity(path, batch, steps):
+    """`jax.jvp` of the bench's mean score along one random direction of every gain, in
+    float64, by the kernels' forward-mode rule (``kernel="pallas-jvp"``) and by the XLA
+    loop."""
+    with jax.enable_x64(True):
+        model, params, g = _float64_workload(batch)
+        rng = np.random.default_rng(0)
+        t = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(0.01 * rng.normal(size=np.shape(a)) * np.abs(a)), g
+        )
+        out, seconds = {}, {}
+        for name in ("pallas-jvp", "xla"):
+            score = _workload.loss(model, params, steps, "chain", kernel=name)
+            t0 = time.perf_counter()
+            out[name] = [
+                float(v)
+                for v in jax.jit(lambda g, t, f=score: jax.jvp(f, (g,), (t,)))(g, t)
+            ]
+            seconds[name] = time.perf_counter() - t0
+    (v_k, d_k), (v_x, d_x) = out["pallas-jvp"], out["xla"]
+    _emit(
+        path,
+        dict(
+            mode="tangent-parity-float64",
+            batch=batch,
+            steps=steps,
+            device=sim.device_name(),
+            value_rel_error=abs(v_k - v_x) / abs(v_x),
+            tangent_rel_error=abs(d_k - d_x) / abs(d_x),
+            tangent=d_x,
+            first_call_s=seconds,
+        ),
+    )
+
+
 def reference(path, step_counts):
     model, params = _workload.reference()
     dt = model.opt.timestep
@@ -209,7 +245,14 @@ def main():
     p.add_argument("out")
     p.add_argument(
         "what",
-        choices=("parity", "forward", "gradient", "gradient-parity", "reference"),
+        choices=(
+            "parity",
+            "forward",
+            "gradient",
+            "gradient-parity",
+            "tangent-parity",
+            "reference",
+        ),
     )
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--batches", default="4096,32768")
@@ -221,6 +264,8 @@ def main():
         parity(a.out, a.batch, a.steps)
     elif a.what == "gradient-parity":
         gradient_parity(a.out, a.batch, a.steps)
+    elif a.what == "tangent-parity":
+        tangent_parity(a.out, a.batch, a.steps)
     elif a.what == "reference":
         reference(a.out, [int(b) for b in a.batches.split(",")])
     elif a.what == "gradient":

@@ -2,6 +2,7 @@
 metric in float64 on the built-in arm (a plant and a force mix per configuration) and on a
 user's MJCF (both laws, the three compensations), float32 within its rounding, the gradient
 of the reverse-mode rule in float64 (gains, plants, mixes, reference, wrench; truncated too),
+the tangent of the forward-mode rule (``kernel="pallas-jvp"``), vmapped over tangents too,
 what ``kernel="pallas"`` refuses by name, what ``"auto"`` and a fit pick,
 and the kernels' lowering for CUDA. On a CPU the kernel runs in Pallas's interpreter: short runs keep it quick."""
 
@@ -207,7 +208,7 @@ def test_what_the_kernel_refuses_is_named(arm, baxter):
 def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch):
     """``"auto"``: the XLA loop on a CPU; on a GPU the kernel for an untraced call it runs,
     the XLA loop under a trace (jax.grad cannot be told from jax.jvp) or with traces. A fit's
-    reverse-mode gradient on a GPU asks for the kernels itself; forward mode does not."""
+    gradient on a GPU asks for the kernels itself, with the rule of its mode."""
     ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
     args = (_gains(2, 2, jnp.float32), ref, None, None, None)
     opts = sim.SimOptions(n_steps=20)
@@ -225,7 +226,7 @@ def test_auto_runs_the_kernel_on_a_gpu_for_untraced_calls_only(arm, monkeypatch)
     )
     assert seen == [False]
     assert fit_problem_mod._kernel(fit_problem("reverse")) == "pallas"
-    assert fit_problem_mod._kernel(fit_problem("forward")) == "auto"
+    assert fit_problem_mod._kernel(fit_problem("forward")) == "pallas-jvp"
 
 
 def _loss(model, ref, g, steps, kernel, **kwargs):
@@ -289,6 +290,62 @@ def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
     _assert_grads_close(got, want, PARITY_RTOL_F64)
 
 
+@pytest.mark.parametrize("truncate_every", [None, 7])
+def test_the_tangent_kernel_equals_the_xla_loops_jvp(arm, truncate_every):
+    """`jax.jvp` through ``kernel="pallas-jvp"`` (the tangent kernel) against the XLA loop's,
+    float64, along a random direction of the gains and the plant with two wrench profiles
+    mixed per configuration, whole or truncated; vmapped over three tangents as a
+    forward-mode fit pushes them (the values not batched); a tangent of the reference (the
+    DMP's goal) refused by name."""
+    steps, batch = 40, 5
+    force = np.zeros((2, steps, 6))
+    force[0, :, 2] = 5.0
+    force[1, :, 0] = 2.0 * np.sin(np.linspace(0.0, 3.0, steps))
+    rng = np.random.default_rng(6)
+    with jax.enable_x64(True):
+        ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
+        g = _gains(2, batch, jnp.float64, seed=5)
+        plant = throughput.random_plants(arm, batch, seed=4)
+        plant = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), plant)
+        weights = rng.uniform(0.5, 1.5, (batch, 2))
+        direction = lambda tree, scale: jax.tree_util.tree_map(
+            lambda a: jnp.asarray(scale * rng.normal(size=np.shape(a))), tree
+        )
+        t_g, t_plant = direction(g, 1.0), direction(plant, 0.01)
+
+        def loss(kernel):
+            return lambda g, plant: _loss(
+                arm,
+                ref,
+                g,
+                steps,
+                kernel,
+                force=force,
+                force_weights=weights,
+                plant=plant,
+                truncate_every=truncate_every,
+            )
+
+        got = jax.jvp(loss("pallas-jvp"), (g, plant), (t_g, t_plant))
+        want = jax.jvp(loss("xla"), (g, plant), (t_g, t_plant))
+        _assert_grads_close(got, want, PARITY_RTOL_F64)
+        assert abs(float(want[1])) > 1e-6  # the direction moves the loss
+
+        basis = jnp.stack([t_g.beta, 2.0 * t_g.beta, -t_g.beta])
+
+        def pushed(kernel):
+            f = lambda beta: loss(kernel)(dataclasses.replace(g, beta=beta), plant)
+            push = lambda t: jax.jvp(f, (g.beta,), (t,))
+            return jax.jit(jax.vmap(push, out_axes=(None, 0)))(basis)
+
+        _assert_grads_close(pushed("pallas-jvp"), pushed("xla"), PARITY_RTOL_F64)
+        moved_goal = lambda goal: _loss(
+            arm, dataclasses.replace(ref, goal=goal), g, steps, "pallas-jvp"
+        )
+        with pytest.raises(BioimpError, match="not of the reference"):
+            jax.jvp(moved_goal, (ref.goal,), (jnp.ones_like(ref.goal),))
+
+
 def test_the_kernel_lowers_for_cuda(baxter):
     """The kernels with plants and a per-configuration force mix lower to Triton programs for
     CUDA, forward and reverse (checked on any host: a lowering error surfaces here, not first
@@ -314,6 +371,33 @@ def test_the_kernel_lowers_for_cuda(baxter):
     text = exported.mlir_module()
     assert text.count("__gpu$xla.gpu.triton") == 3
     assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text
+    # the forward-mode rule: the forward kernel and the tangent kernel, batched over tangents
+    fn = _chain_kernel.batched(
+        prepared,
+        dataclasses.replace(opts, kernel="pallas-jvp"),
+        1,
+        True,
+        True,
+        interpret=False,
+    )
+    pushed = lambda g, *rest: jax.vmap(
+        lambda t: jax.jvp(
+            lambda a: fn(dataclasses.replace(g, alpha=a), *rest)[0]["rmse"],
+            (g.alpha,),
+            (t,),
+        ),
+        out_axes=(None, 0),
+    )(jnp.stack([jnp.ones_like(g.alpha), -jnp.ones_like(g.alpha)]))
+    exported = jax.export.export(
+        jax.jit(pushed),
+        platforms=["cuda"],
+        disabled_checks=[
+            jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
+        ],
+    )(g, ref, force, weights, plant)
+    text = exported.mlir_module()
+    assert text.count("__gpu$xla.gpu.triton") == 2
+    assert "bioimp_chain_loop_tangent" in text
 
 
 @pytest.mark.parametrize("count", [1, 2, 5, 29, 32, 46])

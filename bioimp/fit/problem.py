@@ -176,15 +176,13 @@ def _per_start_losses(problem: Problem, truncate_every=None):
 
 
 def _kernel(problem: Problem) -> str:
-    """The chain backend's loop for the fit's loss (`bioimp.sim.SimOptions.kernel`): its
-    Pallas kernels for a reverse-mode gradient on a GPU (``"auto"`` leaves them out of every
-    traced call, as it cannot tell `jax.grad` from `jax.jvp`), else ``"auto"``."""
-    if (
-        problem.backend == "chain"
-        and problem.gradient == "reverse"
-        and jax.default_backend() == "gpu"
-    ):
-        return "pallas"
+    """The chain backend's loop for the fit's loss (`bioimp.sim.SimOptions.kernel`): on a GPU
+    its Pallas kernels with the rule of the fit's gradient mode, ``"pallas"`` (reverse) or
+    ``"pallas-jvp"`` (forward: the tangent kernel, one program a tangent and block of starts),
+    as ``"auto"`` leaves them out of every traced call (it cannot tell `jax.grad` from
+    `jax.jvp`); else ``"auto"``."""
+    if problem.backend == "chain" and jax.default_backend() == "gpu":
+        return "pallas" if problem.gradient == "reverse" else "pallas-jvp"
     return "auto"
 
 

@@ -282,7 +282,7 @@ def simulate(
         other backends.
       truncate_every: JAX backends: truncated backpropagation, the loop state's gradient cut every this
         many steps (see `SimOptions`); no effect on the values.
-      kernel: chain backend: ``"auto"`` (default), ``"xla"`` or ``"pallas"``, how its forward
+      kernel: chain backend: ``"auto"`` (default), ``"xla"``, ``"pallas"`` or ``"pallas-jvp"``, how its forward
         loop runs (see `SimOptions`); the values agree to float rounding.
       plant: None (the simulated arm is ``model``, which the controller compensates exactly), or
         the simulated arm's parameters, `PlantParams` with the gains' batch shape
@@ -356,9 +356,9 @@ def simulate(
         truncate_every=truncate_every,
         kernel=kernel,
     )
-    if opts.kernel == "pallas" and backend != "chain":
+    if opts.kernel in ("pallas", "pallas-jvp") and backend != "chain":
         raise BioimpError(
-            f'kernel: "pallas" runs the chain backend\'s loop, not backend "{backend}"; give '
+            f'kernel: "{opts.kernel}" runs the chain backend\'s loop, not backend "{backend}"; give '
             'kernel="auto" (or backend="chain")'
         )
     wrench = external_force(force, opts.n_steps)
@@ -478,7 +478,7 @@ def _simulate_jax(
                 raise
             raise BioimpError(
                 'kernel: "pallas" differentiates in reverse mode only (jax.grad, jax.vjp); '
-                'under jax.jvp give kernel="xla" or "auto"'
+                'under jax.jvp give kernel="pallas-jvp", "xla" or "auto"'
             ) from None
     # kept on disk where a compilation cache is set: a later process reads it, untraced
     elif _programs.usable(args):
@@ -496,12 +496,14 @@ def _runs_kernel(opts, ref_batched, args) -> bool:
     if opts.kernel == "xla":
         return False
     why = _chain_kernel.unsupported(opts, ref_batched)
-    if opts.kernel == "pallas":
+    if opts.kernel in ("pallas", "pallas-jvp"):
         if why is not None:
             raise BioimpError(
-                f'kernel: "pallas" does not run {why}; give kernel="auto" or "xla"'
+                f'kernel: "{opts.kernel}" does not run {why}; give kernel="auto" or "xla"'
             )
-        return True  # under jax.jit and jax.grad too; jax.jvp is a named error
+        return (
+            True  # under jax.jit and jax.grad (jax.jvp) too; the other mode is an error
+        )
     # "auto" cannot tell jax.grad from jax.jvp by its tracers: only untraced calls
     untraced = not any(traced(a) for a in args)
     return why is None and untraced and jax.default_backend() == "gpu"

@@ -30,10 +30,17 @@ gains' (and plants') cotangents in registers. The reference's cotangent, shared 
 batch, is written per block and summed outside, only where it is asked for; the wrench
 profiles and their mixes are data to `bioimp.simulate` and get none. Truncated
 backpropagation (`SimOptions.truncate_every`) cuts the state's cotangent where the XLA loop
-cuts its gradient. Forward mode (`jax.jvp`) has no rule here (`bioimp.simulate` names the
+cuts its gradient. Forward mode (`jax.jvp`) has no rule there (`bioimp.simulate` names the
 error where `jax.jvp` is applied to it directly; under an outer `jax.jit` it is JAX's
-TypeError about a custom_vjp function); ``kernel="auto"`` runs the XLA loop for every traced
-call.
+TypeError about a custom_vjp function).
+
+Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): the forward kernel
+gives the values and a tangent kernel runs the steps again with each step's `jax.jvp`, the
+tangent of the gains (and plants) carried beside the state in registers, and writes the
+outputs' tangent. Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a
+parameter) only the tangent kernel is batched, one program a tangent and block. Reverse mode
+through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
+is refused by name. ``kernel="auto"`` runs the XLA loop for every traced call.
 
 What it runs: no traces, and one reference for the whole batch (a DMP is rolled out once,
 outside the kernel, as the loop would roll it out; a goal or tau per configuration is not
@@ -51,6 +58,7 @@ import numpy as np
 from jax.experimental import pallas as pl
 
 from bioimp import adaptation, dmp, metrics
+from bioimp.errors import BioimpError
 from bioimp.sim import _chain
 from bioimp.sim._options import SimOptions
 from bioimp.sim._plant import FRICTION_VELOCITY
@@ -489,6 +497,47 @@ def _backward_kernel(program: _Program, want_ref: bool):
     return kernel
 
 
+def _tangent_kernel(program: _Program):
+    """``(cfg, t_cfg, ref, force?) -> t_out`` refs: every step of the block with the
+    tangent of its inputs carried beside the carry (`jax.jvp` of each step, traced inside the
+    kernel), and the outputs' tangent written at the end.
+
+    The reference and the force rows carry no tangent (`_differentiable` refuses one for the
+    reference; the force profiles are data to `bioimp.simulate`). Truncated backpropagation
+    (`SimOptions.truncate_every`) zeroes the state's tangent where the XLA loop stops its
+    gradient: at the state entering every step ``k > 0`` with ``k % truncate_every == 0``."""
+    opts, n, n_profiles = program.opts, program.n, program.n_profiles
+    steps, every = opts.n_steps, opts.truncate_every
+
+    def kernel(cfg_ref, tcfg_ref, ref_ref, *rest):
+        force_ref = rest[0] if n_profiles else None
+        t_out_ref = rest[-1]
+        theta = program.load_theta(cfg_ref)
+        t_theta = program.load_theta(tcfg_ref)  # the load is a selection: linear
+        x0 = [ref_ref[0, j] for j in range(n)]
+        carry, t_carry = jax.jvp(lambda th: program.init(th, x0), (theta,), (t_theta,))
+
+        def body(t, state):
+            carry, t_carry = state
+            if every is not None:  # the state's tangent stops at a window start
+                cut = (jax.lax.rem(t, jnp.asarray(every, t.dtype)) == 0) & (t > 0)
+                t_carry = [
+                    jnp.where(cut, jnp.zeros_like(g), g) if c < 4 * n else g
+                    for c, g in enumerate(t_carry)
+                ]
+            x_row, f_row = program.rows(ref_ref, force_ref, t)
+            return jax.jvp(
+                lambda c, th: program.step(c, th, x_row, f_row),
+                (carry, theta),
+                (t_carry, t_theta),
+            )
+
+        _, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
+        t_out_ref[...] = _joined(program.outputs(t_carry))
+
+    return kernel
+
+
 def batched(
     plant,
     opts: SimOptions,
@@ -551,7 +600,10 @@ def batched(
         # the force operand's profiles: each mixed in the kernel, or the one premixed wrench
         profiles = 0 if force is None else (n_profiles if per_config_mix else 1)
         program = _Program(plant, opts, layout, profiles, mix_rows, has_plant, dtype)
-        out = _differentiable(program, n_out, padded, interpret)(cfg, ref, *operands)
+        mode = "forward" if opts.kernel == "pallas-jvp" else "reverse"
+        out = _differentiable(program, n_out, padded, interpret, mode)(
+            cfg, ref, *operands
+        )
         out = out[:, :size].reshape((n_out,) + tuple(batch_shape))
         sums = dict(zip(_ACC_SCALARS, out[: len(_ACC_SCALARS)], strict=True))
         joints = lambda a: jnp.moveaxis(a, 0, -1)
@@ -568,12 +620,19 @@ def batched(
     return fn
 
 
-def _differentiable(program: _Program, n_out: int, padded: int, interpret: bool):
-    """``(cfg, ref, force?) -> out`` by the forward kernel, with a reverse-mode rule
-    (`jax.custom_vjp`): the forward kernel that also stores each step's carry, then the
-    reverse kernel. Forward mode (`jax.jvp`) through it is JAX's TypeError, which
-    `bioimp.simulate` names where it sees it (``kernel="auto"`` runs traced calls on the XLA
-    loop)."""
+def _differentiable(
+    program: _Program, n_out: int, padded: int, interpret: bool, mode: str = "reverse"
+):
+    """``(cfg, ref, force?) -> out`` by the forward kernel, with one derivative rule.
+
+    ``mode="reverse"``: a reverse-mode rule (`jax.custom_vjp`), the forward kernel that also
+    stores each step's carry, then the reverse kernel; forward mode (`jax.jvp`) through it is
+    JAX's TypeError, which `bioimp.simulate` names where it sees it. ``mode="forward"``: a
+    forward-mode rule (`jax.custom_jvp`), the forward kernel for the values beside the
+    tangent kernel (`_tangent_kernel`) for the tangent of ``cfg``, so that `jax.vmap` over
+    tangents (a fit's forward-mode gradient) batches the tangent kernel alone; reverse mode
+    through it is JAX's error (a Pallas call has no transpose). ``kernel="auto"`` runs traced
+    calls on the XLA loop."""
     grid = padded // BLOCK
     n_rows = len(program.layout)
     n_kept = len(program.residual_positions())
@@ -607,6 +666,9 @@ def _differentiable(program: _Program, n_out: int, padded: int, interpret: bool)
             name="bioimp_chain_loop",
         )(by_config(cfg, p_rows), ref, *operands)
         return (by_row(outs[0], n_out), *outs[1:])
+
+    if mode == "forward":
+        return _forward_mode(program, run, n_out, padded, interpret)
 
     @jax.custom_vjp
     def fn(cfg, ref, *operands):
@@ -647,6 +709,53 @@ def _differentiable(program: _Program, n_out: int, padded: int, interpret: bool)
         return (by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
 
     fn.defvjp(fwd, bwd, symbolic_zeros=True)
+    return fn
+
+
+def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bool):
+    """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
+    values, with a `jax.custom_jvp` rule that launches `_tangent_kernel`."""
+    grid = padded // BLOCK
+    p_rows, p_out = _pow2(len(program.layout)), _pow2(n_out)
+    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
+    block = lambda width: pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
+    by_config = lambda a, width: jnp.pad(a, ((0, width - a.shape[0]), (0, 0))).T
+    by_row = lambda a, rows: a[:, _joined_positions(rows)].T
+    SymbolicZero = jax.custom_derivatives.SymbolicZero
+
+    @jax.custom_jvp
+    def fn(cfg, ref, *operands):
+        return run(False, cfg, ref, *operands)[0]
+
+    def jvp(primals, tangents):
+        cfg, ref, *operands = primals
+        t_cfg, t_ref = tangents[:2]  # the force profiles' are left out: data
+        if not isinstance(t_ref, SymbolicZero):
+            raise BioimpError(
+                'kernel: "pallas-jvp" carries the tangents of the gains and plants, not of '
+                'the reference (a DMP goal or tau); give kernel="xla" or "auto"'
+            )
+        out = run(False, cfg, ref, *operands)[0]
+        if isinstance(t_cfg, SymbolicZero):
+            return out, jnp.zeros_like(out)
+        t_out = pl.pallas_call(
+            _tangent_kernel(program),
+            out_shape=jax.ShapeDtypeStruct((padded, p_out), program.dtype),
+            grid=(grid,),
+            in_specs=[
+                block(p_rows),
+                block(p_rows),
+                whole(ref),
+                *(whole(a) for a in operands),
+            ],
+            out_specs=block(p_out),
+            interpret=interpret,
+            compiler_params=_compiler_params(),
+            name="bioimp_chain_loop_tangent",
+        )(by_config(cfg, p_rows), by_config(t_cfg, p_rows), ref, *operands)
+        return out, by_row(t_out, n_out)
+
+    fn.defjvp(jvp, symbolic_zeros=True)
     return fn
 
 

@@ -11,7 +11,7 @@ COMPENSATIONS = ("bias", "gravity", "none")
 JOINT_LIMITS = ("off", "on")
 STATIC_INDEXING = ("auto", "slices", "gathers")
 DAMPING_SOLVES = ("unrolled", "mjx")
-KERNELS = ("auto", "xla", "pallas")
+KERNELS = ("auto", "xla", "pallas", "pallas-jvp")
 # Steps per `jax.checkpoint`ed block of the JAX backends' scan under reverse mode: each step alone stores
 # the loop state every step and recomputes each step without stacking its residuals (the fastest
 # gradient measured, within the memory goal; BENCHMARKS.md).
@@ -62,12 +62,16 @@ class SimOptions:
         (`bioimp.sim._chain_kernel`: values and reverse-mode derivatives, `jax.grad` and
         `jax.vjp`, under `jax.jit` too; `jax.jvp` through them is an error, named where
         `jax.jvp` is applied to `bioimp.simulate` directly; no traces, one reference for the
-        batch; on a CPU, Pallas's interpreter), or ``"auto"`` (default): ``"pallas"`` on a
+        batch; on a CPU, Pallas's interpreter), ``"pallas-jvp"`` the same kernels with a
+        forward-mode rule instead (values and `jax.jvp`, vmapped over tangents too: a tangent
+        kernel carries the gains' and plants' tangents beside the state; reverse mode through
+        them is JAX's error), or ``"auto"`` (default): ``"pallas"`` on a
         GPU for a call they run that JAX does not trace (a sweep's chunk, a study's
         evaluation), else ``"xla"`` (JAX's tracers do not tell `jax.grad` from `jax.jvp`;
-        `bioimp.fit` asks for ``"pallas"`` itself for its reverse-mode gradient on a GPU).
+        `bioimp.fit` asks for ``"pallas"`` itself for its reverse-mode gradient on a GPU and
+        for ``"pallas-jvp"`` for its forward-mode one).
         The values and gradients agree to float rounding. No effect on the other backends
-        (which refuse ``"pallas"``).
+        (which refuse ``"pallas"`` and ``"pallas-jvp"``).
     """
 
     n_steps: int
