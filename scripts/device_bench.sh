@@ -74,6 +74,8 @@
 #                                                  # forward-mode pouring fit against the sweep,
 #                                                  # the fit's rows in both modes, the tangent's
 #                                                  # float64 parity
+#   bash scripts/device_bench.sh "$OUT" fit-compile  # the fit step's trace, lower, compile and
+#                                                  # first run per gradient mode, fresh processes
 #   bash scripts/device_bench.sh "$OUT" kernel-block  # the kernels' gradient at 4,096 with
 #                                                  # blocks of 32, 16 and 8 configurations
 #                                                  # beside MJX; the forward with blocks of 16
@@ -472,6 +474,16 @@ PY
       --grad-batch 8 --steps 10000 --json "$out/kernel_jvp_fit_rows.json" 2>&1 \
       | grep --line-buffered -v "import warp"
     kb 100 tangent-parity --batch 64 --steps 2000
+    ;;
+  fit-compile)
+    # where the fit's compile goes (scripts/fit_compile.py: trace, lower, compile, first run of
+    # the fit's step at 8 starts x 10,000), each mode in a fresh process: forward (the tangent
+    # kernel), reverse, and forward with ptxas told one program an SM is enough; rows in
+    # $out/fit_compile.jsonl
+    timeout -k 5 150 python3 scripts/fit_compile.py "$out/fit_compile.jsonl" --gradient forward
+    timeout -k 5 150 python3 scripts/fit_compile.py "$out/fit_compile.jsonl" --gradient reverse
+    JAX_TRITON_PTXAS_EXTRA_FLAGS="--minnctapersm=1" timeout -k 5 150 \
+      python3 scripts/fit_compile.py "$out/fit_compile.jsonl" --gradient forward
     ;;
   kernel-block)
     # the kernels' block size: the gradient at 4,096 x 2000 with blocks of 32 (the default),
