@@ -346,6 +346,18 @@ def test_the_tangent_kernel_equals_the_xla_loops_jvp(arm, truncate_every):
             jax.jvp(moved_goal, (ref.goal,), (jnp.ones_like(ref.goal),))
 
 
+def _cuda_module(fn, args) -> str:
+    """``fn`` jitted and exported for CUDA on this host: its MLIR text, Triton calls and all."""
+    exported = jax.export.export(
+        jax.jit(fn),
+        platforms=["cuda"],
+        disabled_checks=[
+            jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
+        ],
+    )(*args)
+    return exported.mlir_module()
+
+
 def test_the_kernel_lowers_for_cuda(baxter):
     """The kernels with plants and a per-configuration force mix lower to Triton programs for
     CUDA, forward and reverse (checked on any host: a lowering error surfaces here, not first
@@ -361,14 +373,10 @@ def test_the_kernel_lowers_for_cuda(baxter):
     weights = jnp.ones((64, 2), jnp.float32)
     # the forward kernel, the one that stores the carry, and the reverse kernel
     loss = lambda *a: fn(*a)[0]["rmse"].sum()
-    exported = jax.export.export(
-        jax.jit(lambda *a: (fn(*a), jax.grad(loss, argnums=(0, 2, 3, 4))(*a))),
-        platforms=["cuda"],
-        disabled_checks=[
-            jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
-        ],
-    )(g, ref, force, weights, plant)
-    text = exported.mlir_module()
+    args = (g, ref, force, weights, plant)
+    text = _cuda_module(
+        lambda *a: (fn(*a), jax.grad(loss, argnums=(0, 2, 3, 4))(*a)), args
+    )
     assert text.count("__gpu$xla.gpu.triton") == 3
     assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text
     # the forward-mode rule: the forward kernel and the tangent kernel, batched over tangents
@@ -388,14 +396,7 @@ def test_the_kernel_lowers_for_cuda(baxter):
         ),
         out_axes=(None, 0),
     )(jnp.stack([jnp.ones_like(g.alpha), -jnp.ones_like(g.alpha)]))
-    exported = jax.export.export(
-        jax.jit(pushed),
-        platforms=["cuda"],
-        disabled_checks=[
-            jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")
-        ],
-    )(g, ref, force, weights, plant)
-    text = exported.mlir_module()
+    text = _cuda_module(pushed, args)
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert "bioimp_chain_loop_tangent" in text
 
