@@ -208,7 +208,10 @@ class _Program:
 
     def load_theta(self, cfg_ref) -> list:
         """The block's inputs from the (BLOCK, rows) ref, in one load (`_columns`)."""
-        columns = _columns(cfg_ref[...], len(self.layout))
+        return self.theta_of(_columns(cfg_ref[...], len(self.layout)))
+
+    def theta_of(self, columns) -> list:
+        """The block's inputs from its `_layout` rows as (BLOCK, 1) columns."""
         return [
             columns[i][:, 0] if name in _LAW_SCALARS[self.opts.law] else columns[i]
             for i, (name, _) in enumerate(self.layout)
@@ -498,7 +501,7 @@ def _backward_kernel(program: _Program, want_ref: bool):
 
 
 def _tangent_kernel(program: _Program):
-    """``(cfg, t_cfg, ref, force?) -> t_out`` refs: every step of the block with the
+    """``(cfg and t_cfg, ref, force?) -> t_out`` refs: every step of the block with the
     tangent of its inputs carried beside the carry (`jax.jvp` of each step, traced inside the
     kernel), and the outputs' tangent written at the end.
 
@@ -509,11 +512,16 @@ def _tangent_kernel(program: _Program):
     opts, n, n_profiles = program.opts, program.n, program.n_profiles
     steps, every = opts.n_steps, opts.truncate_every
 
-    def kernel(cfg_ref, tcfg_ref, ref_ref, *rest):
+    width = _pow2(len(program.layout))
+
+    def kernel(both_ref, ref_ref, *rest):
         force_ref = rest[0] if n_profiles else None
         t_out_ref = rest[-1]
-        theta = program.load_theta(cfg_ref)
-        t_theta = program.load_theta(tcfg_ref)  # the load is a selection: linear
+        # the rows and their tangents side by side, one load: each memory access of a tensor
+        # costs Triton's coalescing pass a walk over the whole kernel (`_columns`)
+        columns = _columns(both_ref[...], 2 * width)
+        theta = program.theta_of(columns[:width])
+        t_theta = program.theta_of(columns[width:])  # a selection: linear
         x0 = [ref_ref[0, j] for j in range(n)]
         carry, t_carry = jax.jvp(lambda th: program.init(th, x0), (theta,), (t_theta,))
 
@@ -742,17 +750,16 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
             _tangent_kernel(program),
             out_shape=jax.ShapeDtypeStruct((padded, p_out), program.dtype),
             grid=(grid,),
-            in_specs=[
-                block(p_rows),
-                block(p_rows),
-                whole(ref),
-                *(whole(a) for a in operands),
-            ],
+            in_specs=[block(2 * p_rows), whole(ref), *(whole(a) for a in operands)],
             out_specs=block(p_out),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop_tangent",
-        )(by_config(cfg, p_rows), by_config(t_cfg, p_rows), ref, *operands)
+        )(
+            jnp.concatenate([by_config(cfg, p_rows), by_config(t_cfg, p_rows)], axis=1),
+            ref,
+            *operands,
+        )
         return out, by_row(t_out, n_out)
 
     fn.defjvp(jvp, symbolic_zeros=True)
