@@ -432,8 +432,9 @@ def _forward_kernel(program: _Program, store_residuals: bool):
 
 
 def _backward_kernel(program: _Program, want_ref: bool):
-    """``(cfg, ref, force?, residuals, g_out) -> d_cfg (, d_ref)`` refs: the steps in
-    reverse, each step's `jax.vjp` at its stored carry.
+    """``(cfg and g_out, ref, force?, residuals) -> d_cfg (, d_ref)`` refs: the steps in
+    reverse, each step's `jax.vjp` at its stored carry. The block's rows and the outputs'
+    cotangent come side by side in one table (`_side_by_side`), one load.
 
     With ``want_ref`` the reference's cotangent is written too, as this block's partial sum
     (its configurations' share), summed over the blocks outside; the force rows get none
@@ -445,15 +446,18 @@ def _backward_kernel(program: _Program, want_ref: bool):
     kept, dtype = program.residual_positions(), program.dtype
     n_carry = 5 * n + len(_ACC_SCALARS)
 
-    def kernel(cfg_ref, ref_ref, *rest):
+    p_rows, n_out = _pow2(len(program.layout)), len(program.output_positions())
+
+    def kernel(both_ref, ref_ref, *rest):
         force_ref = rest[0] if n_profiles else None
         rest = rest[1:] if n_profiles else rest
-        res_ref, g_ref, dcfg_ref, *dref = rest
+        res_ref, dcfg_ref, *dref = rest
         dref_ref = dref[0] if want_ref else None
-        theta = program.load_theta(cfg_ref)
+        columns = _columns(both_ref[...], both_ref.shape[1])
+        theta = program.theta_of(columns[:p_rows])
         zero = jnp.zeros((BLOCK, 1), dtype)
         g_carry = [zero] * n_carry
-        g_out = _columns(g_ref[...], len(program.output_positions()))
+        g_out = columns[p_rows : p_rows + n_out]
         for i, c in enumerate(program.output_positions()):
             g_carry[c] = g_carry[c] + g_out[i]
         g_theta = [jnp.zeros_like(a) for a in theta]
@@ -697,22 +701,22 @@ def _differentiable(
         if want_ref:  # each block's share, summed below
             shapes.append(jax.ShapeDtypeStruct((grid, *ref.shape), dtype))
             specs.append(pl.BlockSpec((1, *ref.shape), lambda i: (i, 0, 0)))
+        both = _side_by_side(by_config(cfg, p_rows), by_config(g_out, p_out))
         grads = pl.pallas_call(
             kernel,
             out_shape=tuple(shapes),
             grid=(grid,),
             in_specs=[
-                block(p_rows),
+                block(both.shape[1]),
                 whole(ref),
                 *(whole(a) for a in operands),
                 res_spec,
-                block(p_out),
             ],
             out_specs=tuple(specs),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop_reverse",
-        )(by_config(cfg, p_rows), ref, *operands, res, by_config(g_out, p_out))
+        )(both, ref, *operands, res)
         d_ref = grads[1].sum(axis=0) if want_ref else None
         return (by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
 
@@ -756,7 +760,7 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop_tangent",
         )(
-            jnp.concatenate([by_config(cfg, p_rows), by_config(t_cfg, p_rows)], axis=1),
+            _side_by_side(by_config(cfg, p_rows), by_config(t_cfg, p_rows)),
             ref,
             *operands,
         )
@@ -764,6 +768,15 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
 
     fn.defjvp(jvp, symbolic_zeros=True)
     return fn
+
+
+def _side_by_side(a, b):
+    """Two (padded, width) tables as one, zero columns after them to a power of two: a kernel
+    reads both in one load (`_columns`), as each memory access of a tensor costs Triton's
+    coalescing pass a walk over the whole kernel."""
+    width = a.shape[1] + b.shape[1]
+    pad = jnp.zeros((a.shape[0], _pow2(width) - width), a.dtype)
+    return jnp.concatenate([a, b, pad], axis=1)
 
 
 def _pow2(n: int) -> int:
