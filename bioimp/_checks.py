@@ -66,6 +66,12 @@ def choice(value, allowed, where: str, *, quoted: bool = False):
     except (TypeError, ValueError):  # unhashable against a set or a dict, or an array
         ok = False
     if not ok:
-        shown = ", ".join(map(repr if quoted else str, allowed))
-        raise BioimpError(f"{where}: {value!r} is not one of {shown}")
+        raise not_one_of(value, allowed, where, quoted=quoted)
     return value
+
+
+def not_one_of(value, allowed, where: str, *, quoted: bool = False) -> BioimpError:
+    """The error `choice` raises, for the last branch of a dispatch on ``value``: it names
+    ``where`` and every allowed value (their reprs where ``quoted``)."""
+    shown = ", ".join(map(repr if quoted else str, allowed))
+    return BioimpError(f"{where}: {value!r} is not one of {shown}")

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from bioimp import _checks
 from bioimp.errors import BioimpError
 
 LAWS = ("biomimetic", "original")
@@ -387,7 +388,7 @@ def update(
         gamma = scalar(gains.gamma)  # Eq. 22
         relax = 1.0 - scalar(gains.mu)  # Eq. 23
     else:
-        raise BioimpError(f"law: {law!r} is not one of {', '.join(map(repr, LAWS))}")
+        raise _checks.not_one_of(law, LAWS, "law", quoted=True)
     k = xp.clip(
         state.k + gains.beta * abs_eps - gamma, gains.k_min, gains.k_max
     )  # Eq. 22

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from bioimp.errors import BioimpError
+from bioimp import _checks
 
 METHODS = ("morris", "sobol", "dgsm")
 CONF_LEVEL = 0.95
@@ -104,7 +104,7 @@ def sample(method: str, names, settings: dict, seed: int) -> np.ndarray:
         return qmc.Sobol(d=len(names), scramble=True, seed=seed).random(
             settings["base_samples"]
         )
-    raise BioimpError(f"method: {method!r} is not one of {', '.join(METHODS)}")
+    raise _checks.not_one_of(method, METHODS, "method")
 
 
 def analyze(
