@@ -651,19 +651,13 @@ def _differentiable(
     steps, dtype = program.opts.n_steps, program.dtype
     # in the kernels a block's rows are one (BLOCK, 2^k) load or store (`_columns`, `_joined`)
     p_rows, p_out, p_kept = _pow2(n_rows), _pow2(n_out), _pow2(n_kept)
-    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
-    block = lambda width: pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
     res_shape = jax.ShapeDtypeStruct((steps, padded, p_kept), dtype)
     res_spec = pl.BlockSpec((steps, BLOCK, p_kept), lambda i: (0, i, 0))
-    # (rows, padded) -> (padded, width), the rows in order, zeros after them
-    by_config = lambda a, width: jnp.pad(a, ((0, width - a.shape[0]), (0, 0))).T
-    # what a kernel stored with `_joined` -> (rows, padded)
-    by_row = lambda a, rows: a[:, _joined_positions(rows)].T
 
     def run(store, cfg, ref, *operands):
         kernel = _forward_kernel(program, store)
         shapes = [jax.ShapeDtypeStruct((padded, p_out), dtype)]
-        specs = [block(p_out)]
+        specs = [_block(p_out)]
         if store:
             shapes.append(res_shape)
             specs.append(res_spec)
@@ -671,13 +665,13 @@ def _differentiable(
             kernel,
             out_shape=tuple(shapes),
             grid=(grid,),
-            in_specs=[block(p_rows), whole(ref), *(whole(a) for a in operands)],
+            in_specs=[_block(p_rows), _whole(ref), *(_whole(a) for a in operands)],
             out_specs=tuple(specs),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop",
-        )(by_config(cfg, p_rows), ref, *operands)
-        return (by_row(outs[0], n_out), *outs[1:])
+        )(_by_config(cfg, p_rows), ref, *operands)
+        return (_by_row(outs[0], n_out), *outs[1:])
 
     if mode == "forward":
         return _forward_mode(program, run, n_out, padded, interpret)
@@ -697,19 +691,19 @@ def _differentiable(
             g_out = jnp.zeros(g_out.shape, g_out.dtype)
         kernel = _backward_kernel(program, want_ref)
         shapes = [jax.ShapeDtypeStruct((padded, p_rows), dtype)]
-        specs = [block(p_rows)]
+        specs = [_block(p_rows)]
         if want_ref:  # each block's share, summed below
             shapes.append(jax.ShapeDtypeStruct((grid, *ref.shape), dtype))
             specs.append(pl.BlockSpec((1, *ref.shape), lambda i: (i, 0, 0)))
-        both = _side_by_side(by_config(cfg, p_rows), by_config(g_out, p_out))
+        both = _side_by_side(_by_config(cfg, p_rows), _by_config(g_out, p_out))
         grads = pl.pallas_call(
             kernel,
             out_shape=tuple(shapes),
             grid=(grid,),
             in_specs=[
-                block(both.shape[1]),
-                whole(ref),
-                *(whole(a) for a in operands),
+                _block(both.shape[1]),
+                _whole(ref),
+                *(_whole(a) for a in operands),
                 res_spec,
             ],
             out_specs=tuple(specs),
@@ -718,7 +712,7 @@ def _differentiable(
             name="bioimp_chain_loop_reverse",
         )(both, ref, *operands, res)
         d_ref = grads[1].sum(axis=0) if want_ref else None
-        return (by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
+        return (_by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
 
     fn.defvjp(fwd, bwd, symbolic_zeros=True)
     return fn
@@ -729,10 +723,6 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
     values, with a `jax.custom_jvp` rule that launches `_tangent_kernel`."""
     grid = padded // BLOCK
     p_rows, p_out = _pow2(len(program.layout)), _pow2(n_out)
-    whole = lambda a: pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
-    block = lambda width: pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
-    by_config = lambda a, width: jnp.pad(a, ((0, width - a.shape[0]), (0, 0))).T
-    by_row = lambda a, rows: a[:, _joined_positions(rows)].T
     SymbolicZero = jax.custom_derivatives.SymbolicZero
 
     @jax.custom_jvp
@@ -754,20 +744,40 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
             _tangent_kernel(program),
             out_shape=jax.ShapeDtypeStruct((padded, p_out), program.dtype),
             grid=(grid,),
-            in_specs=[block(2 * p_rows), whole(ref), *(whole(a) for a in operands)],
-            out_specs=block(p_out),
+            in_specs=[_block(2 * p_rows), _whole(ref), *(_whole(a) for a in operands)],
+            out_specs=_block(p_out),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop_tangent",
         )(
-            _side_by_side(by_config(cfg, p_rows), by_config(t_cfg, p_rows)),
+            _side_by_side(_by_config(cfg, p_rows), _by_config(t_cfg, p_rows)),
             ref,
             *operands,
         )
-        return out, by_row(t_out, n_out)
+        return out, _by_row(t_out, n_out)
 
     fn.defjvp(jvp, symbolic_zeros=True)
     return fn
+
+
+def _whole(a) -> pl.BlockSpec:
+    """The whole array ``a`` in every program."""
+    return pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
+
+
+def _block(width: int) -> pl.BlockSpec:
+    """Program ``i``'s `BLOCK` configurations of a (padded, width) table."""
+    return pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
+
+
+def _by_config(a, width: int):
+    """(rows, padded) -> (padded, width): the rows in order, zeros after them."""
+    return jnp.pad(a, ((0, width - a.shape[0]), (0, 0))).T
+
+
+def _by_row(a, rows: int):
+    """What a kernel stored with `_joined`, (padded, 2^k) -> (rows, padded)."""
+    return a[:, _joined_positions(rows)].T
 
 
 def _side_by_side(a, b):
