@@ -3,6 +3,7 @@
 import atexit
 import contextlib
 import os
+import pathlib
 import shutil
 import tempfile
 
@@ -56,6 +57,10 @@ NEUTRAL = np.array(
 REACH = np.array(
     [0.6, 0.3, -0.4, 0.5, 0.3, -0.4, 0.8]
 )  # rad, a reach that moves every joint
+# a task on a three-hinge arm (joints j1-j3, `tests/data/small_arm/`): its JAX programs trace and
+# compile in about a third of the Baxter arm's time (an MJX gradient 7 s against 20 s on 2
+# cores), for the tests whose property does not depend on the arm (fits, studies, autodiff)
+SMALL_ARM_TASK = str(pathlib.Path(__file__).parent / "data" / "small_arm" / "task.toml")
 
 
 @pytest.fixture(scope="package")

@@ -14,6 +14,8 @@ from bioimp.errors import BioimpError
 from bioimp.sensitivity import spec as sens_spec
 from bioimp.sweep import evaluate, results
 
+from .conftest import SMALL_ARM_TASK
+
 # x1..x3 of the Ishigami function on three unbounded task conditions (rad added to DMP goals)
 ISHIGAMI = """
 name = "ishigami"
@@ -358,19 +360,19 @@ def test_sobol_needs_a_power_of_two(tmp_path):
         sens_spec.load(_write(tmp_path, text))
 
 
-LOCAL = """
+LOCAL = f"""
 name = "tiny_local"
-task = "pouring"
+task = '{SMALL_ARM_TASK}'
 duration = 0.3
 method = "local"
 metrics = ["rmse", "effort", "score"]
 [axes]
-pi = { range = [0.8, 1.6] }
-"beta.scale" = { range = [0.25, 4.0], scale = "log" }
-"alpha.W2" = { range = [1.0, 40.0], scale = "log" }
-"model.mass_scale" = { range = [0.8, 1.25] }
+pi = {{ range = [0.8, 1.6] }}
+"beta.scale" = {{ range = [0.25, 4.0], scale = "log" }}
+"alpha.j3" = {{ range = [1.0, 40.0], scale = "log" }}
+"model.mass_scale" = {{ range = [0.8, 1.25] }}
 [fixed]
-beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
+beta = [30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
 [score]
 effort = 0.005
 """
@@ -382,12 +384,11 @@ def test_local_elasticities_match_central_differences(tmp_path):
     import jax
     import jax.numpy as jnp
 
-    import bioimp
     from bioimp.sensitivity import local
 
     spec = sens_spec.load(_write(tmp_path, LOCAL))
     with jax.enable_x64(True):
-        model = bioimp.robots.load("baxter_left")  # a fresh model: a float64 plant
+        model = tasks.get(SMALL_ARM_TASK).model()  # a fresh model: a float64 plant
         rows, nominal = local.elasticities(spec, jnp.float64, model)
         fn, _ = local.metric_function(spec, jnp.float64, model)
         fn = jax.jit(fn)
@@ -460,13 +461,13 @@ def test_a_local_study_writes_its_indices(tmp_path, capsys):
     assert meta["nominal_values"] == {
         "pi": 1.2,
         "beta.scale": 1.0,
-        "alpha.W2": 8.0,
+        "alpha.j3": 4.0,
         "model.mass_scale": 1.0,
     }
     assert (out / "heatmap.png").stat().st_size > 0
     rows = pq.read_table(out / "indices.parquet").to_pylist()
     assert len(rows) == 3 * 4 and {r["index"] for r in rows} == {"elasticity"}
-    bad = LOCAL.replace('"alpha.W2" = { range', '"task.tau" = { range')
+    bad = LOCAL.replace('"alpha.j3" = { range', '"task.tau" = { range')
     with pytest.raises(
         BioimpError, match="axes.task.tau: local elasticities are taken for gains"
     ):
@@ -542,20 +543,20 @@ def test_dgsm_through_the_study_path_gives_the_ishigami_functions_measures(tmp_p
     assert (tmp_path / "out" / "dgsm.png").stat().st_size > 0
 
 
-DGSM_POURING = """
+DGSM_POURING = f"""
 name = "tiny_dgsm"
-task = "pouring"
+task = '{SMALL_ARM_TASK}'
 duration = 0.05
 method = "dgsm"
 metrics = ["rmse", "effort", "score"]
 [axes]
-"beta.scale" = { range = [0.25, 4.0], scale = "log" }
-a = { range = [0.01, 0.2] }
-"model.mass_scale" = { range = [0.8, 1.25] }
-"task.goal_offset.E1" = { range = [-0.2, 0.2] }
-"task.tau" = { range = [0.8, 1.25] }
+"beta.scale" = {{ range = [0.25, 4.0], scale = "log" }}
+a = {{ range = [0.01, 0.2] }}
+"model.mass_scale" = {{ range = [0.8, 1.25] }}
+"task.goal_offset.j2" = {{ range = [-0.2, 0.2] }}
+"task.tau" = {{ range = [0.8, 1.25] }}
 [fixed]
-beta = [30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
+beta = [30.0, 30.0, 50.0]   # K leaves K_min early: beta has an effect
 [dgsm]
 base_samples = 2
 bootstrap = 10
