@@ -17,6 +17,8 @@ from bioimp.fit import problem as fit_problem
 from bioimp.fit import spec as fit_spec
 from bioimp.sweep import spec as sweep_spec
 
+from .conftest import SMALL_ARM_TASK
+
 # one worker under -n: several fits compile the same programs (the tiny problem's reverse-mode
 # step, its float64 evaluations), which then come from that process's compilation cache
 pytestmark = pytest.mark.xdist_group("fit")
@@ -42,6 +44,14 @@ name = "adam"
 learning_rate = 0.2
 clip = 5.0
 """
+# the same fit on the small arm (`SMALL_ARM_TASK`, joints j1-j3), for the tests that compile and
+# run its gradient (about a third of the pouring task's compile): j3's K stays at K_min over
+# 0.1 s, as S0's does in pouring
+SMALL = (
+    TINY.replace('task = "pouring"', f"task = '{SMALL_ARM_TASK}'")
+    .replace('"alpha.S0"', '"alpha.j3"')
+    .replace('"beta.S0"', '"beta.j3"')
+)
 
 
 def _write(tmp_path, text, name="f.toml"):
@@ -364,7 +374,7 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     """The CLI: the loss falls, every file is written, the fitted gains load back as a sweep's
     [fixed], every number reported is re-evaluated on MJX and on the C engine in float64, and
     the parameter whose joint stays at K_min is reported as having no gradient."""
-    path = _write(tmp_path, TINY)
+    path = _write(tmp_path, SMALL)
     out = tmp_path / "out"
     assert cli.main(["fit", str(path), "--out", str(out), "--no-progress"]) == 0
     text = capsys.readouterr().out
@@ -394,7 +404,7 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
         meta["loss"]["fitted"],
         rtol=1e-5,
     )
-    assert meta["no_gradient"] == ["beta.S0"]  # S0's K stays at K_min over 0.1 s
+    assert meta["no_gradient"] == ["beta.j3"]  # j3's K stays at K_min over 0.1 s
     history = pq.read_table(out / "history.parquet")
     assert history.num_rows == 2 * meta["iterations"]
     # the two losses reported are the fit's own: the best start's at iteration 0, its best
@@ -405,17 +415,17 @@ def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     ]
     assert meta["loss"]["initial"] == first[0]
     assert meta["iterations_this_run"] == meta["iterations"]
-    assert {"loss", "alpha.S0", "grad.alpha.S0", "grad_norm", "rmse"} <= set(
+    assert {"loss", "alpha.j3", "grad.alpha.j3", "grad_norm", "rmse"} <= set(
         history.column_names
     )
     fitted = tomllib.loads((out / "fitted.toml").read_text())["fixed"]
-    assert set(fitted) == {"alpha", "beta", "pi"} and len(fitted["alpha"]) == 7
-    assert fitted["alpha"][0] == pytest.approx(
-        meta["fitted_values"]["alpha.S0"], rel=1e-6
+    assert set(fitted) == {"alpha", "beta", "pi"} and len(fitted["alpha"]) == 3
+    assert fitted["alpha"][2] == pytest.approx(
+        meta["fitted_values"]["alpha.j3"], rel=1e-6
     )
     swept = _write(
         tmp_path,
-        "task = 'pouring'\nduration = 0.1\n[fixed]\n"
+        f"task = '{SMALL_ARM_TASK}'\nduration = 0.1\n[fixed]\n"
         + (out / "fitted.toml").read_text().split("[fixed]\n", 1)[1]
         + "[axes]\na = { values = [0.05] }\n",
         "sweep.toml",
@@ -482,7 +492,7 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path, tiny_problem):
     np.testing.assert_array_equal(resumed_from_disk.values, whole.values)
     assert run._read_checkpoint(str(path), spec, print)["iteration"] == 1
     other = fit_spec.load(
-        _write(tmp_path, TINY.replace("seed = 1", "seed = 2"), "o.toml")
+        _write(tmp_path, SMALL.replace("seed = 1", "seed = 2"), "o.toml")
     )
     with pytest.raises(BioimpError, match="interrupted fit of another spec"):
         run._read_checkpoint(str(path), other, print)
@@ -505,11 +515,11 @@ def test_a_resumed_fit_gives_what_an_unbroken_one_gives(tmp_path, tiny_problem):
 
 @pytest.fixture(scope="module")
 def tiny_problem(tmp_path_factory):
-    """The tiny spec and its problem, shared: its reverse-mode step is traced once for the
+    """The small arm's tiny spec (`SMALL`) and its problem, shared: its reverse-mode step is traced once for the
     tests that run it in this process (tracing the loop's gradient takes seconds)."""
     from bioimp.fit import run
 
-    spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), TINY))
+    spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), SMALL))
     return spec, run.problem_of(spec)
 
 
@@ -788,7 +798,7 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
     fit.json records the draws, and every reported loss is the worst of its per-plant losses, on
     MJX and on the C engine alike. 40 steps: the cost is the one forward-mode compile."""
     text = (
-        TINY.replace("duration = 0.1", "duration = 0.02").replace(
+        SMALL.replace("duration = 0.1", "duration = 0.02").replace(
             "iterations = 3", 'iterations = 2\ngradient = "forward"'
         )
         + '[robust]\nplants = 2\naggregate = "worst"\n'
@@ -836,7 +846,7 @@ def test_a_fit_under_jax_enable_x64_runs_its_jax_backend_in_float64(tmp_path):
 
     from bioimp.fit import run
 
-    text = TINY.replace("duration = 0.1", "duration = 0.02").replace(
+    text = SMALL.replace("duration = 0.1", "duration = 0.02").replace(
         "iterations = 3", "iterations = 2"
     )
     spec = fit_spec.load(_write(tmp_path, text))
