@@ -14,7 +14,7 @@ from bioimp import adaptation, demos, dmp
 from bioimp.errors import BioimpError
 from bioimp.sim import _remat, mjx_backend
 
-from .conftest import DT, NEUTRAL, REACH
+from .conftest import DT, NEUTRAL, REACH, SMALL_ARM_TASK
 
 ONE_SECOND = 2000  # control steps at 2000 Hz
 JAX_BACKENDS = ("mjx", "chain")  # held to the C backend by the same tests
@@ -885,23 +885,23 @@ def _projection(grad, direction) -> float:
         pytest.param(2, marks=pytest.mark.slow),
     ],
 )
-def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
+def test_gradient_along_random_directions_in_gain_space(seed):
     """jax.grad w.r.t. every gain field, projected on a random direction, against a central
-    difference along it (float64). The gains stiffen the arm (beta x 10), so K leaves K_min and
-    the law's every term has an effect; the relative error is held to 1e-5, or to 4x the
-    central difference's own error where that is larger. Along the first
+    difference along it (float64), on the small arm's task (MJX; the Baxter arm's MJX gradient
+    is checked with a perturbed plant in test_plant.py). The gains stiffen the arm (beta x 10),
+    so K leaves K_min and the law's every term has an effect; the relative error is held to
+    1e-5, or to 4x the central difference's own error where that is larger. Along the first
     direction the float32 gradient (the precision fits run at) is held to 1e-2 of the float64
     difference."""
+    task = bioimp.tasks.get(SMALL_ARM_TASK)
     with jax.enable_x64(True):
-        model = bioimp.robots.load(
-            "baxter_left"
-        )  # a fresh model: a fresh float64 plant
+        model = task.model()  # a fresh model: a fresh float64 plant
         params = jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, jnp.float64), reach_dmp
+            lambda a: jnp.asarray(a, jnp.float64), task.reference()
         )
-        base = adaptation.paper(
-            "pouring",
-            beta=np.multiply(adaptation.PAPER_GAINS["pouring"]["beta"], 10.0),
+        base = adaptation.make(
+            model.nu,
+            **{**task.gains, "beta": np.multiply(task.gains["beta"], 10.0)},
             k_init=5.0,
             u_init=0.1,
             dtype=jnp.float64,
@@ -955,9 +955,9 @@ def test_gradient_along_random_directions_in_gain_space(reach_dmp, seed):
             jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), t)
             for t in (base, direction)
         )
-        model32 = bioimp.robots.load("baxter_left")  # a fresh model: a float32 plant
+        model32 = task.model()  # a fresh model: a float32 plant
         params32 = jax.tree_util.tree_map(
-            lambda a: jnp.asarray(a, jnp.float32), reach_dmp
+            lambda a: jnp.asarray(a, jnp.float32), task.reference()
         )
 
         def loss32(g):
