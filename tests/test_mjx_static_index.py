@@ -10,10 +10,12 @@ import pytest
 from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import scan as mjx_scan
 
-from bioimp import bench
+from bioimp import adaptation, bench, tasks
 from bioimp.errors import BioimpError
 from bioimp.sim import SimOptions, mjx_backend
 from bioimp.sim import _mjx_static_index as msi
+
+from .conftest import SMALL_ARM_TASK
 
 
 @pytest.mark.parametrize(
@@ -167,10 +169,24 @@ def _primitive_counts(jaxpr, counts):
     return counts
 
 
-def _slices_against_gathers(run_gradient: bool):
+def _small_arm_workload():
+    """The small arm's task (`SMALL_ARM_TASK`): its model, DMP reference and two gain sets."""
+    task = tasks.get(SMALL_ARM_TASK)
+    gains = adaptation.make(
+        3,
+        **{
+            **task.gains,
+            "beta": np.asarray(task.gains["beta"]) * np.array([[1.0], [1.5]]),
+            "pi": np.array([1.1, 1.3]),
+        },
+    )
+    return task.model(), task.reference(), gains
+
+
+def _slices_against_gathers(run_gradient: bool, small: bool = False):
     """Slices against MJX's gathers on the loop: (metrics, gradient or None, indexing ops left
     in the gradient's jaxpr) per mode."""
-    model, params, gains = bench.workload(2)
+    model, params, gains = _small_arm_workload() if small else bench.workload(2)
     plant = mjx_backend.Plant(model)
 
     def run(
@@ -202,12 +218,12 @@ def _slices_against_gathers(run_gradient: bool):
 
 def test_rollout_values_unchanged_with_far_fewer_gathers_in_the_gradient():
     """The loop's values with slices equal those with MJX's gathers, and the gradient's jaxpr
-    keeps a fifth of the indexing operations at most (traced, not compiled: the gradient's
-    values are the slow test below and the GPU test's)."""
-    (m, _, n), (m0, _, n0) = _slices_against_gathers(run_gradient=False)
+    keeps a fifth of the indexing operations at most, on the small arm (traced, not compiled:
+    the gradient's values on the Baxter arm are the slow test below and the GPU test's)."""
+    (m, _, n), (m0, _, n0) = _slices_against_gathers(run_gradient=False, small=True)
     for k in ("rmse", "effort", "stiffness_final", "max_abs_error"):
         np.testing.assert_allclose(m[k], m0[k], rtol=1e-6)
-    assert n < n0 / 5, (n, n0)  # 50 against 638 when written
+    assert n < n0 / 5, (n, n0)  # 27 against 308 when written (Baxter: 50 against 638)
 
 
 @pytest.mark.slow  # two gradient compiles, ~55 s on 2 cores; run with -m slow
