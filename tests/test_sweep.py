@@ -17,6 +17,8 @@ from bioimp import adaptation, cli, tasks
 from bioimp.errors import BioimpError
 from bioimp.sweep import design, execute, plan, results, spec, store
 
+from .conftest import SMALL_ARM_TASK
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -475,11 +477,16 @@ def test_overlapped_chunks_write_what_the_serial_loop_writes(tmp_path, monkeypat
 
 def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
     """MJX backend, float32: one device vs the configuration axis sharded over 4 simulated CPU
-    devices. The partitioned program runs 1 configuration per device instead of 4 in one, so XLA
-    fuses and vectorises the float32 arithmetic differently; over 500 steps the metrics agree to
-    1e-5 relative (seen: up to 2e-6), not bitwise. The design columns are bitwise equal."""
+    devices, on the small arm (`SMALL` on its task: the sharding is the property, not the arm).
+    The partitioned program runs 1 configuration per device instead of 4 in one, so XLA fuses
+    and vectorises the float32 arithmetic differently; over 500 steps the metrics agree to 1e-5
+    relative (seen: up to 2e-6), not bitwise. The design columns are bitwise equal."""
     path = tmp_path / "s.toml"
-    path.write_text(SMALL)
+    path.write_text(
+        SMALL.replace('task = "handover"', f"task = '{SMALL_ARM_TASK}'")
+        .replace('"beta.S1"', '"beta.j2"')
+        .replace('"task.goal_offset.E1"', '"task.goal_offset.j2"')
+    )
     outs = {}
     for n_dev in (1, 4):
         env = dict(os.environ)
@@ -504,9 +511,9 @@ def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
             "config_id",
             "chunk_id",
             "pi",
-            "beta.S1",
+            "beta.j2",
             "task.payload_mass",
-            "task.goal_offset.E1",
+            "task.goal_offset.j2",
             "diverged",
             "out_of_range",
         ):
