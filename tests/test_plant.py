@@ -325,18 +325,23 @@ def test_the_nominal_compensation_in_the_plants_frame_is_the_nominal_models_own(
         dtype=np.float32,
     )
     mx_plant, _ = mjx_backend.plant_model(prepared, plant)
+    # compiled once, not run op by op: MJX's passes dispatched eagerly take seconds a state
+    passes = jax.jit(lambda m, d: mjx.fwd_velocity(m, mjx.fwd_position(m, d)))
+    compensate = jax.jit(
+        lambda d: mjx_backend._nominal_compensation(mx, d, compensation)
+    )
     for _ in range(3):
         d = mjx.make_data(model).replace(
             qpos=jnp.asarray(rng.uniform(-1, 1, model.nq), jnp.float32),
             qvel=jnp.asarray(rng.uniform(-2, 2, model.nv), jnp.float32),
         )
-        nominal = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))  # its own whole pass
-        d = mjx.fwd_velocity(mx_plant, mjx.fwd_position(mx_plant, d))
-        got = mjx_backend._nominal_compensation(mx, d, compensation)
+        nominal = passes(mx, d)  # its own whole pass
+        d = passes(mx_plant, d)
+        got = compensate(d)
         if compensation == "bias":
             want = nominal.qfrc_bias
         else:
-            want = _mjx_gravity(mx, nominal)
+            want = jax.jit(_mjx_gravity)(mx, nominal)
         plant_own = d.qfrc_bias
         scale = float(jnp.max(jnp.abs(want)))
         assert (

@@ -32,17 +32,25 @@ def reach_dmp():
     return dmp.fit(demo, DT)
 
 
-def _random_gains(n, seed=0, dtype=None):
-    """The pouring gains (Sec. 4.1) first, then random ones around the paper's ranges."""
+@pytest.fixture(scope="module")
+def small_arm():
+    """The small arm's task (`SMALL_ARM_TASK`): its model and DMP reference."""
+    task = bioimp.tasks.get(SMALL_ARM_TASK)
+    return task.model(), task.reference()
+
+
+def _random_gains(n, seed=0, dtype=None, joints=7):
+    """The pouring gains (Sec. 4.1) first (their first ``joints`` joints), then random ones
+    around the paper's ranges."""
     rng = np.random.default_rng(seed)
     pour = adaptation.PAPER_GAINS["pouring"]
     b = n - 1
     return adaptation.make(
-        7,
+        joints,
         pi=np.r_[pour["pi"], rng.uniform(0.8, 1.5, b)],
         delta=np.r_[pour["delta"], rng.uniform(0.005, 0.012, b)],
-        alpha=np.r_[[pour["alpha"]], rng.uniform(2, 8, (b, 7))],
-        beta=np.r_[[pour["beta"]], rng.uniform(0.2, 5, (b, 7))],
+        alpha=np.r_[[pour["alpha"][:joints]], rng.uniform(2, 8, (b, joints))],
+        beta=np.r_[[pour["beta"][:joints]], rng.uniform(0.2, 5, (b, joints))],
         a=np.r_[pour["a"], rng.uniform(0.05, 0.8, b)],
         b=np.r_[pour["b"], rng.uniform(8, 12, b)],
         k_min=np.r_[pour["k_min"], rng.uniform(2, 15, b)][:, None],
@@ -272,18 +280,19 @@ def test_one_compilation_per_shape(reach_dmp, monkeypatch):
         )
 
 
-def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
-    gains = _random_gains(3, seed=5)
+def test_jit_eager_vmap_and_loop_agree(small_arm):
+    """A batch, each configuration alone, and the unjitted loop give the same metrics (on the
+    small arm: the property is the loop's)."""
+    model, reference = small_arm
+    gains = _random_gains(3, seed=5, joints=3)
     n = 200
-    batched = bioimp.simulate(
-        baxter, reach_dmp, gains, n_steps=n, backend="mjx"
-    ).metrics
-    plant = mjx_backend.Plant(baxter)
+    batched = bioimp.simulate(model, reference, gains, n_steps=n, backend="mjx").metrics
+    plant = mjx_backend.Plant(model)
     opts = bioimp.sim.SimOptions(n_steps=n)
     for i in range(3):
         one = jax.tree_util.tree_map(lambda a, i=i: a[i], gains)
         looped = bioimp.simulate(
-            baxter, reach_dmp, one, n_steps=n, backend="mjx"
+            model, reference, one, n_steps=n, backend="mjx"
         ).metrics
         for name in batched:
             np.testing.assert_allclose(
@@ -294,7 +303,7 @@ def test_jit_eager_vmap_and_loop_agree(baxter, reach_dmp):
             )
         if i:  # unjitted, once: each eager call traces and compiles its scan anew
             continue
-        eager, _ = mjx_backend.rollout(plant, opts, one, reach_dmp)
+        eager, _ = mjx_backend.rollout(plant, opts, one, reference)
         for name in batched:
             np.testing.assert_allclose(
                 np.asarray(eager[name], float),
@@ -454,13 +463,15 @@ def test_a_model_edited_in_place_is_simulated_as_edited_on_mjx(tmp_path):
     assert abs(after[1] - before[1]) > 10 * PARITY_RTOL_F32 * before[1]
 
 
-def test_first_use_inside_jit_does_not_leak_tracers(reach_dmp):
+def test_first_use_inside_jit_does_not_leak_tracers(small_arm):
     """The MJX plant is built and cached on a model's first use; when that first use is inside
-    jax.jit, the cached arrays must still be concrete, or every later call fails."""
-    model = bioimp.robots.load("baxter_left")  # a model object never simulated before
-    gains = _random_gains(2)
+    jax.jit, the cached arrays must still be concrete, or every later call fails (the small
+    arm's)."""
+    _, reference = small_arm
+    model = bioimp.tasks.get(SMALL_ARM_TASK).model()  # a model never simulated before
+    gains = _random_gains(2, joints=3)
     run = lambda g: (
-        bioimp.simulate(model, reach_dmp, g, n_steps=20, backend="mjx").metrics
+        bioimp.simulate(model, reference, g, n_steps=20, backend="mjx").metrics
     )
     first = jax.jit(run)(gains)
     again = jax.jit(lambda g: run(g))(gains)
