@@ -46,6 +46,15 @@ effort = 0.001
 """
 
 
+# `SMALL` on the small arm's task (`SMALL_ARM_TASK`): for the tests of how a sweep runs (devices,
+# overlap) rather than of what the arm does; its MJX program compiles in about a third of the time
+SMALL_ARM = (
+    SMALL.replace('task = "handover"', f"task = '{SMALL_ARM_TASK}'")
+    .replace('"beta.S1"', '"beta.j2"')
+    .replace('"task.goal_offset.E1"', '"task.goal_offset.j2"')
+)
+
+
 def _metric_columns(table):
     return {c: table[c].to_numpy(zero_copy_only=False) for c in table.column_names}
 
@@ -439,7 +448,7 @@ def test_overlapped_chunks_write_what_the_serial_loop_writes(tmp_path, monkeypat
     """MJX, three chunks: dispatching chunk i+1 before chunk i is read and written (the
     default) gives the same Parquet files, row for row and bit for bit, as one chunk after the
     other; and the overlap is real: each chunk is dispatched before the one before it is read."""
-    s = _spec(tmp_path, SMALL.replace("duration = 0.25", "duration = 0.05"))
+    s = _spec(tmp_path, SMALL_ARM.replace("duration = 0.25", "duration = 0.05"))
     events = []
     launch = execute.launch
 
@@ -482,11 +491,7 @@ def test_sharded_over_4_cpu_devices_equals_one_device(tmp_path):
     and vectorises the float32 arithmetic differently; over 500 steps the metrics agree to 1e-5
     relative (seen: up to 2e-6), not bitwise. The design columns are bitwise equal."""
     path = tmp_path / "s.toml"
-    path.write_text(
-        SMALL.replace('task = "handover"', f"task = '{SMALL_ARM_TASK}'")
-        .replace('"beta.S1"', '"beta.j2"')
-        .replace('"task.goal_offset.E1"', '"task.goal_offset.j2"')
-    )
+    path.write_text(SMALL_ARM)
     outs = {}
     for n_dev in (1, 4):
         env = dict(os.environ)
