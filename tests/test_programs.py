@@ -20,7 +20,7 @@ from bioimp.sim import _programs, mjx_backend
 from bioimp.sweep import execute, store
 from bioimp.sweep import spec as sweep_spec
 
-from .conftest import DT
+from .conftest import DT, SMALL_ARM_TASK
 
 ARM = """
 <mujoco>
@@ -283,9 +283,9 @@ def test_a_second_process_reads_the_program_back_untraced(tmp_path):
     assert child("read") == exported
 
 
-SWEEP = """
+SWEEP = f"""
 name = "kept"
-task = "handover"
+task = '{SMALL_ARM_TASK}'
 design = "lhs"
 samples = 6
 seed = 3
@@ -293,9 +293,9 @@ duration = 0.05
 backend = "mjx"
 chunk_size = 4
 [axes]
-pi = { range = [1.0, 1.6] }
-"task.payload_mass" = { range = [0.0, 1.0] }
-"task.goal_offset.E1" = { values = [-0.05, 0.0, 0.05] }
+pi = {{ range = [1.0, 1.6] }}
+"task.payload_mass" = {{ range = [0.0, 1.0] }}
+"task.goal_offset.j2" = {{ values = [-0.05, 0.0, 0.05] }}
 """
 
 
