@@ -12,12 +12,21 @@ import bioimp
 from bioimp import adaptation, robots, sim, tasks
 from bioimp.errors import BioimpError
 
+from .conftest import SMALL_ARM_TASK
+
 B, STEPS = 4, 400
 
 
 @pytest.fixture(scope="module")
 def pouring():
     task = tasks.get("pouring")
+    return task.model(), task.reference(), task.gains
+
+
+@pytest.fixture(scope="module")
+def small_arm():
+    """The small arm's task (`SMALL_ARM_TASK`), as `pouring`."""
+    task = tasks.get(SMALL_ARM_TASK)
     return task.model(), task.reference(), task.gains
 
 
@@ -34,11 +43,11 @@ def _random_plants(model, seed=0, batch=B):
     )
 
 
-def test_the_nominal_plant_gives_todays_results(pouring):
+def test_the_nominal_plant_gives_todays_results(small_arm):
     """No perturbation given as a plant: bitwise the run without one on the C backend (the
     compensation from a second batch of the same model is the same arithmetic); on MJX within
-    float32 rounding of the other program."""
-    model, ref, gains = pouring
+    float32 rounding of the other program (on the small arm: the property is the plant's)."""
+    model, ref, gains = small_arm
     g = adaptation.make(model.nu, **gains, batch_shape=(B,), xp=np)
     plain = sim.simulate(model, ref, g, n_steps=STEPS, backend="mujoco").metrics
     same = sim.simulate(

@@ -269,15 +269,15 @@ def test_divergence_is_flagged_with_nan_metrics(tmp_path):
         assert np.isnan(float(r.metrics["rmse"])), backend
 
 
-def test_one_compilation_per_shape(reach_dmp, monkeypatch):
-    model = bioimp.robots.load("baxter_left")  # fresh: nothing compiled yet
+def test_one_compilation_per_shape(small_arm, monkeypatch):
+    _, reference = small_arm
+    model = bioimp.tasks.get(SMALL_ARM_TASK).model()  # fresh: nothing compiled yet
     monkeypatch.setattr(
         mjx_backend, "rollout", chex.assert_max_traces(mjx_backend.rollout, n=1)
     )
     for seed in range(3):  # new values, same shapes: no retrace
-        bioimp.simulate(
-            model, reach_dmp, _random_gains(4, seed=seed), n_steps=100, backend="mjx"
-        )
+        gains = _random_gains(4, seed=seed, joints=3)
+        bioimp.simulate(model, reference, gains, n_steps=100, backend="mjx")
 
 
 def test_jit_eager_vmap_and_loop_agree(small_arm):
@@ -692,11 +692,15 @@ def test_own_smooth_force_with_a_wrench_equals_mjx_acceleration(baxter):
     plant = mjx_backend.Plant(baxter)
     assert not plant.has_constraints and plant.mx_advance is not None
     d = plant.d0.replace(qvel=jnp.asarray(np.linspace(-1, 1, baxter.nv), jnp.float32))
-    d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
+    # compiled, not run op by op: MJX's passes dispatched eagerly take seconds
+    d = jax.jit(lambda d: mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d)))(d)
     ctrl = jnp.asarray(np.linspace(-5, 5, baxter.nu), jnp.float32)
     wrench = jnp.asarray([3.0, -2.0, 5.0, 0.4, -0.3, 0.2], jnp.float32)
-    step = lambda w, solve: mjx_backend._physics_step(
-        plant, plant.mx, plant.mx_advance, d, ctrl, w, None, solve
+    step = jax.jit(
+        lambda w, solve: mjx_backend._physics_step(
+            plant, plant.mx, plant.mx_advance, d, ctrl, w, None, solve
+        ),
+        static_argnums=1,
     )
     a, b = step(wrench, "unrolled"), step(wrench, "mjx")
     _assert_same_fields(a, b, ("qpos", "qvel", "qacc", "time"))
@@ -715,14 +719,18 @@ def test_unrolled_damping_step_with_active_limits_equals_mjx_euler(baxter):
     q = np.array(model.jnt_range[:, 1]) + 0.05  # every joint just past its upper limit
     ctrl = jnp.asarray(np.linspace(-5, 5, model.nu), jnp.float32)
     out = []
+    # compiled, not run op by op: MJX's passes and its solver dispatched eagerly take seconds
+    passes = jax.jit(
+        lambda d: mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
+    )
     for solve in ("unrolled", "mjx"):
         d = plant.d0.replace(qpos=jnp.asarray(q, plant.d0.qpos.dtype))
-        d = mjx.fwd_velocity(plant.mx, mjx.fwd_position(plant.mx, d))
-        out.append(
-            mjx_backend._physics_step(
+        step = jax.jit(
+            lambda d, solve=solve: mjx_backend._physics_step(
                 plant, plant.mx, plant.mx_advance, d, ctrl, None, None, solve
             )
         )
+        out.append(step(passes(d)))
     a, b = out
     assert float(jnp.abs(b.qacc).max()) > 1.0  # the limits push back
     _assert_same_fields(a, b, ("qpos", "qvel", "qacc", "qacc_warmstart", "time"))
