@@ -602,12 +602,14 @@ def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp):
         bioimp.sim.SimOptions(n_steps=1, damping_solve="lu")
 
 
-def test_every_matrix_product_runs_at_full_float32(baxter, reach_dmp):
-    """No TF32 on a GPU: each dot in the forward loop and in its gradient is traced HIGHEST."""
-    gains = _random_gains(2)
+def test_every_matrix_product_runs_at_full_float32(small_arm):
+    """No TF32 on a GPU: each dot in the forward loop and in its gradient is traced HIGHEST
+    (the small arm's loop: the same MJX passes and controller as the Baxter arm's)."""
+    model, reference = small_arm
+    gains = _random_gains(2, joints=3)
 
     def loss(g):
-        m = bioimp.simulate(baxter, reach_dmp, g, n_steps=5, backend="mjx").metrics
+        m = bioimp.simulate(model, reference, g, n_steps=5, backend="mjx").metrics
         return jnp.mean(m["rmse"])
 
     def dots(jaxpr):
@@ -626,13 +628,13 @@ def test_every_matrix_product_runs_at_full_float32(baxter, reach_dmp):
         assert all(p == highest for p in found), set(found)
 
 
-def test_compiled_loop_calls_no_linear_algebra_library(baxter, reach_dmp):
-    """The fused step is arithmetic only: no LAPACK/cuSOLVER/cuBLAS call left in the program."""
-    gains = _random_gains(2)
+def test_compiled_loop_calls_no_linear_algebra_library(small_arm):
+    """The fused step is arithmetic only: no LAPACK/cuSOLVER/cuBLAS call left in the program
+    (the small arm's loop: the step's code is the Baxter arm's, its mass matrix 3x3)."""
+    model, reference = small_arm
+    gains = _random_gains(2, joints=3)
     fn = jax.jit(
-        lambda g: (
-            bioimp.simulate(baxter, reach_dmp, g, n_steps=5, backend="mjx").metrics
-        )
+        lambda g: bioimp.simulate(model, reference, g, n_steps=5, backend="mjx").metrics
     )
     hlo = fn.lower(gains).compile().as_text()
     assert "custom-call" not in hlo and "triangular-solve" not in hlo
