@@ -271,7 +271,7 @@ def test_an_mjx_sweep_under_jax_enable_x64_runs_in_float64_and_is_another_identi
 
     s = _spec(
         tmp_path,
-        "task = 'pouring'\nduration = 0.002\n[axes]\npi = { values = [1, 1.2] }",
+        f"task = '{SMALL_ARM_TASK}'\nduration = 0.002\n[axes]\npi = {{ values = [1, 1.2] }}",
     )
     out = tmp_path / "out"
     with jax.enable_x64(True):
