@@ -69,6 +69,13 @@ def baxter():
 
 
 @pytest.fixture(scope="package")
+def small_arm():
+    """The small arm's task (`SMALL_ARM_TASK`): its model, DMP reference and gains (a dict)."""
+    task = bioimp.tasks.get(SMALL_ARM_TASK)
+    return task.model(), task.reference(), task.gains
+
+
+@pytest.fixture(scope="package")
 def smooth_demo():
     """Minimum-jerk reach plus a sine detour, 7 joints, 2000 Hz, 3 s (the issue's test movement)."""
     return bioimp.demos.reach_with_detour(

@@ -12,21 +12,12 @@ import bioimp
 from bioimp import adaptation, robots, sim, tasks
 from bioimp.errors import BioimpError
 
-from .conftest import SMALL_ARM_TASK
-
 B, STEPS = 4, 400
 
 
 @pytest.fixture(scope="module")
 def pouring():
     task = tasks.get("pouring")
-    return task.model(), task.reference(), task.gains
-
-
-@pytest.fixture(scope="module")
-def small_arm():
-    """The small arm's task (`SMALL_ARM_TASK`), as `pouring`."""
-    task = tasks.get(SMALL_ARM_TASK)
     return task.model(), task.reference(), task.gains
 
 

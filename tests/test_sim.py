@@ -32,13 +32,6 @@ def reach_dmp():
     return dmp.fit(demo, DT)
 
 
-@pytest.fixture(scope="module")
-def small_arm():
-    """The small arm's task (`SMALL_ARM_TASK`): its model and DMP reference."""
-    task = bioimp.tasks.get(SMALL_ARM_TASK)
-    return task.model(), task.reference()
-
-
 def _random_gains(n, seed=0, dtype=None, joints=7):
     """The pouring gains (Sec. 4.1) first (their first ``joints`` joints), then random ones
     around the paper's ranges."""
@@ -270,7 +263,7 @@ def test_divergence_is_flagged_with_nan_metrics(tmp_path):
 
 
 def test_one_compilation_per_shape(small_arm, monkeypatch):
-    _, reference = small_arm
+    reference = small_arm[1]
     model = bioimp.tasks.get(SMALL_ARM_TASK).model()  # fresh: nothing compiled yet
     monkeypatch.setattr(
         mjx_backend, "rollout", chex.assert_max_traces(mjx_backend.rollout, n=1)
@@ -283,7 +276,7 @@ def test_one_compilation_per_shape(small_arm, monkeypatch):
 def test_jit_eager_vmap_and_loop_agree(small_arm):
     """A batch, each configuration alone, and the unjitted loop give the same metrics (on the
     small arm: the property is the loop's)."""
-    model, reference = small_arm
+    model, reference, _ = small_arm
     gains = _random_gains(3, seed=5, joints=3)
     n = 200
     batched = bioimp.simulate(model, reference, gains, n_steps=n, backend="mjx").metrics
@@ -467,7 +460,7 @@ def test_first_use_inside_jit_does_not_leak_tracers(small_arm):
     """The MJX plant is built and cached on a model's first use; when that first use is inside
     jax.jit, the cached arrays must still be concrete, or every later call fails (the small
     arm's)."""
-    _, reference = small_arm
+    reference = small_arm[1]
     model = bioimp.tasks.get(SMALL_ARM_TASK).model()  # a model never simulated before
     gains = _random_gains(2, joints=3)
     run = lambda g: (
@@ -605,7 +598,7 @@ def test_unrolled_damping_solve_equals_mjx_euler(baxter, reach_dmp):
 def test_every_matrix_product_runs_at_full_float32(small_arm):
     """No TF32 on a GPU: each dot in the forward loop and in its gradient is traced HIGHEST
     (the small arm's loop: the same MJX passes and controller as the Baxter arm's)."""
-    model, reference = small_arm
+    model, reference, _ = small_arm
     gains = _random_gains(2, joints=3)
 
     def loss(g):
@@ -631,7 +624,7 @@ def test_every_matrix_product_runs_at_full_float32(small_arm):
 def test_compiled_loop_calls_no_linear_algebra_library(small_arm):
     """The fused step is arithmetic only: no LAPACK/cuSOLVER/cuBLAS call left in the program
     (the small arm's loop: the step's code is the Baxter arm's, its mass matrix 3x3)."""
-    model, reference = small_arm
+    model, reference, _ = small_arm
     gains = _random_gains(2, joints=3)
     fn = jax.jit(
         lambda g: bioimp.simulate(model, reference, g, n_steps=5, backend="mjx").metrics
