@@ -57,9 +57,10 @@ NEUTRAL = np.array(
 REACH = np.array(
     [0.6, 0.3, -0.4, 0.5, 0.3, -0.4, 0.8]
 )  # rad, a reach that moves every joint
-# a task on a three-hinge arm (joints j1-j3, `tests/data/small_arm/`): its JAX programs trace and
-# compile in about a third of the Baxter arm's time (an MJX gradient 7 s against 20 s on 2
-# cores), for the tests whose property does not depend on the arm (fits, studies, autodiff)
+# a task on a three-hinge arm (joints j1-j3, `tests/data/small_arm/`), for the tests whose
+# property does not depend on the arm (fits, studies, autodiff, how sweeps run): its JAX programs
+# are smaller than the Baxter arm's, and those tests take a third to a half of the time they took
+# on the Baxter tasks (`pytest --durations`, 2 cores)
 SMALL_ARM_TASK = str(pathlib.Path(__file__).parent / "data" / "small_arm" / "task.toml")
 
 

@@ -45,7 +45,7 @@ learning_rate = 0.2
 clip = 5.0
 """
 # the same fit on the small arm (`SMALL_ARM_TASK`, joints j1-j3), for the tests that compile and
-# run its gradient (about a third of the pouring task's compile): j3's K stays at K_min over
+# run its gradient (its compile smaller than the pouring task's): j3's K stays at K_min over
 # 0.1 s, as S0's does in pouring
 SMALL = (
     TINY.replace('task = "pouring"', f"task = '{SMALL_ARM_TASK}'")

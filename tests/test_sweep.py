@@ -47,7 +47,7 @@ effort = 0.001
 
 
 # `SMALL` on the small arm's task (`SMALL_ARM_TASK`): for the tests of how a sweep runs (devices,
-# overlap) rather than of what the arm does; its MJX program compiles in about a third of the time
+# overlap) rather than of what the arm does; its MJX program is smaller than the Baxter arm's
 SMALL_ARM = (
     SMALL.replace('task = "handover"', f"task = '{SMALL_ARM_TASK}'")
     .replace('"beta.S1"', '"beta.j2"')
