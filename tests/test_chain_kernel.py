@@ -379,7 +379,7 @@ def test_the_kernel_lowers_for_cuda(baxter):
     )
     assert text.count("__gpu$xla.gpu.triton") == 3
     assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text
-    # the forward-mode rule: the forward kernel and the tangent kernel, batched over tangents
+    # the forward-mode rule: the tangent kernel alone, batched over tangents, gives the values
     fn = _chain_kernel.batched(
         prepared,
         dataclasses.replace(opts, kernel="pallas-jvp"),
@@ -397,7 +397,7 @@ def test_the_kernel_lowers_for_cuda(baxter):
         out_axes=(None, 0),
     )(jnp.stack([jnp.ones_like(g.alpha), -jnp.ones_like(g.alpha)]))
     text = _cuda_module(pushed, args)
-    assert text.count("__gpu$xla.gpu.triton") == 2
+    assert text.count("__gpu$xla.gpu.triton") == 1
     assert "bioimp_chain_loop_tangent" in text
 
 

@@ -34,11 +34,12 @@ cuts its gradient. Forward mode (`jax.jvp`) has no rule there (`bioimp.simulate`
 error where `jax.jvp` is applied to it directly; under an outer `jax.jit` it is JAX's
 TypeError about a custom_vjp function).
 
-Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): the forward kernel
-gives the values and a tangent kernel runs the steps again with each step's `jax.jvp`, the
-tangent of the gains (and plants) carried beside the state in registers, and writes the
-outputs' tangent. Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a
-parameter) only the tangent kernel is batched, one program a tangent and block. Reverse mode
+Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): a tangent kernel
+runs the steps with each step's `jax.jvp`, the tangent of the gains (and plants) carried beside
+the state in registers, and writes the outputs and their tangent (the forward kernel runs only
+where no tangent is asked for). Under `jax.vmap` over tangents (a fit's forward-mode gradient:
+one tangent a parameter) the tangent kernel is batched, one program a tangent and block, and
+the values stay unbatched. Reverse mode
 through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
 is refused by name. ``kernel="auto"`` runs the XLA loop for every traced call.
 
@@ -505,9 +506,10 @@ def _backward_kernel(program: _Program, want_ref: bool):
 
 
 def _tangent_kernel(program: _Program):
-    """``(cfg and t_cfg, ref, force?) -> t_out`` refs: every step of the block with the
+    """``(cfg and t_cfg, ref, force?) -> out and t_out`` refs: every step of the block with the
     tangent of its inputs carried beside the carry (`jax.jvp` of each step, traced inside the
-    kernel), and the outputs' tangent written at the end.
+    kernel), and at the end the outputs and their tangent side by side, in one store
+    (`_joined` of both lists).
 
     The reference and the force rows carry no tangent (`_differentiable` refuses one for the
     reference; the force profiles are data to `bioimp.simulate`). Truncated backpropagation
@@ -544,8 +546,8 @@ def _tangent_kernel(program: _Program):
                 (t_carry, t_theta),
             )
 
-        _, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
-        t_out_ref[...] = _joined(program.outputs(t_carry))
+        carry, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
+        t_out_ref[...] = _joined(program.outputs(carry) + program.outputs(t_carry))
 
     return kernel
 
@@ -640,9 +642,8 @@ def _differentiable(
     ``mode="reverse"``: a reverse-mode rule (`jax.custom_vjp`), the forward kernel that also
     stores each step's carry, then the reverse kernel; forward mode (`jax.jvp`) through it is
     JAX's TypeError, which `bioimp.simulate` names where it sees it. ``mode="forward"``: a
-    forward-mode rule (`jax.custom_jvp`), the forward kernel for the values beside the
-    tangent kernel (`_tangent_kernel`) for the tangent of ``cfg``, so that `jax.vmap` over
-    tangents (a fit's forward-mode gradient) batches the tangent kernel alone; reverse mode
+    forward-mode rule (`jax.custom_jvp`), the tangent kernel (`_tangent_kernel`) for the
+    values and the tangent of ``cfg`` in one launch (`_forward_mode`); reverse mode
     through it is JAX's error (a Pallas call has no transpose). ``kernel="auto"`` runs traced
     calls on the XLA loop."""
     grid = padded // BLOCK
@@ -720,10 +721,49 @@ def _differentiable(
 
 def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bool):
     """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
-    values, with a `jax.custom_jvp` rule that launches `_tangent_kernel`."""
+    values, with a `jax.custom_jvp` rule that launches `_tangent_kernel` alone: it computes
+    the values beside their tangent, so a tangent costs one kernel and one compile.
+
+    Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a parameter)
+    the tangent kernel runs one program a tangent and block, and each program computes the
+    same values; the rule (`jax.custom_batching.custom_vmap`) returns the first tangent's as
+    the values, unbatched, where nothing but the tangent is batched, as the values of
+    `jax.jvp` are (``jax.vmap(push, out_axes=(None, 0))`` holds)."""
     grid = padded // BLOCK
-    p_rows, p_out = _pow2(len(program.layout)), _pow2(n_out)
+    p_rows, p_both = _pow2(len(program.layout)), _pow2(2 * n_out)
     SymbolicZero = jax.custom_derivatives.SymbolicZero
+
+    def launch(cfg, t_cfg, ref, *operands):
+        """``(out, t_out)``, each (n_out, padded): the tangent kernel's one launch."""
+        both = pl.pallas_call(
+            _tangent_kernel(program),
+            out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
+            grid=(grid,),
+            in_specs=[_block(2 * p_rows), _whole(ref), *(_whole(a) for a in operands)],
+            out_specs=_block(p_both),
+            interpret=interpret,
+            compiler_params=_compiler_params(),
+            name="bioimp_chain_loop_tangent",
+        )(
+            _side_by_side(_by_config(cfg, p_rows), _by_config(t_cfg, p_rows)),
+            ref,
+            *operands,
+        )
+        rows = _by_row(both, 2 * n_out)
+        return rows[:n_out], rows[n_out:]
+
+    tangent = jax.custom_batching.custom_vmap(launch)
+
+    @tangent.def_vmap
+    def _batched(axis_size, in_batched, cfg, t_cfg, ref, *operands):
+        values_batched = any(b for i, b in enumerate(in_batched) if i != 1)
+        in_axes = [0 if b else None for b in in_batched]
+        out, t_out = jax.vmap(launch, in_axes=in_axes, axis_size=axis_size)(
+            cfg, t_cfg, ref, *operands
+        )
+        if not values_batched:  # every program computed the same values
+            out = out[0]
+        return (out, t_out), (values_batched, True)
 
     @jax.custom_jvp
     def fn(cfg, ref, *operands):
@@ -737,24 +777,10 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
                 'kernel: "pallas-jvp" carries the tangents of the gains and plants, not of '
                 'the reference (a DMP goal or tau); give kernel="xla" or "auto"'
             )
-        out = run(False, cfg, ref, *operands)[0]
         if isinstance(t_cfg, SymbolicZero):
+            out = run(False, cfg, ref, *operands)[0]
             return out, jnp.zeros_like(out)
-        t_out = pl.pallas_call(
-            _tangent_kernel(program),
-            out_shape=jax.ShapeDtypeStruct((padded, p_out), program.dtype),
-            grid=(grid,),
-            in_specs=[_block(2 * p_rows), _whole(ref), *(_whole(a) for a in operands)],
-            out_specs=_block(p_out),
-            interpret=interpret,
-            compiler_params=_compiler_params(),
-            name="bioimp_chain_loop_tangent",
-        )(
-            _side_by_side(_by_config(cfg, p_rows), _by_config(t_cfg, p_rows)),
-            ref,
-            *operands,
-        )
-        return out, _by_row(t_out, n_out)
+        return tangent(cfg, t_cfg, ref, *operands)
 
     fn.defjvp(jvp, symbolic_zeros=True)
     return fn
