@@ -4,6 +4,7 @@ import json
 import os
 import tomllib
 
+import jax
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -373,10 +374,17 @@ def test_a_problem_built_in_python_takes_partial_weights_and_checks_its_starts()
 def test_a_tiny_fit_end_to_end(tmp_path, capsys):
     """The CLI: the loss falls, every file is written, the fitted gains load back as a sweep's
     [fixed], every number reported is re-evaluated on MJX and on the C engine in float64, and
-    the parameter whose joint stays at K_min is reported as having no gradient."""
+    the parameter whose joint stays at K_min is reported as having no gradient. With no
+    compilation cache set, the fit compiles into $BIOIMP_CACHE_DIR's, as a sweep does."""
     path = _write(tmp_path, SMALL)
     out = tmp_path / "out"
-    assert cli.main(["fit", str(path), "--out", str(out), "--no-progress"]) == 0
+    tests_cache = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert cli.main(["fit", str(path), "--out", str(out), "--no-progress"]) == 0
+        assert jax.config.jax_compilation_cache_dir == os.environ["BIOIMP_CACHE_DIR"]
+    finally:
+        jax.config.update("jax_compilation_cache_dir", tests_cache)
     text = capsys.readouterr().out
     assert "fitted: loss" in text and "configuration-steps of gradient/s" in text
     for name in (

@@ -13,6 +13,11 @@
                          fitted gains (the layout of the paper's Figs. 3-5)
     OUT/spec.toml        the spec as given (a relative task path written as an absolute one)
 
+The step compiles into JAX's persistent compilation cache, as a sweep's chunks do
+(`bioimp.enable_compilation_cache`: a directory already set is kept, else ``$BIOIMP_CACHE_DIR`` or
+``~/.cache/bioimp/jax``), so a later fit of the same problem (task, parameters, starts, horizon,
+gradient mode; any values, bounds or optimiser) reads its compile from there.
+
 The directory rules are every run's (`bioimp.rundir`): a directory is used only if it holds
 nothing but a fit's files, and one that holds a finished fit (fit.json) only with ``overwrite``;
 only the files above are replaced; one writer at a time; every file is written atomically. While
@@ -192,6 +197,9 @@ def run(
 def _run_locked(spec, problem, starts, out_dir, overwrite, progress, plots, log):
     init, seeded = starts  # the starting values, and what the init sweep gave them
     started = rundir.now()
+    # as a sweep's: the step's compile (most of a fit's wait for its first iteration on a
+    # GPU) is kept for the next fit of the same problem, whatever its values and optimiser
+    _xla.ensure_compilation_cache()
 
     def report(it, losses, norms):
         if progress:
