@@ -4,6 +4,8 @@ refuses, the default backend's choice, and the sweep and fit records of the back
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -360,6 +362,25 @@ def test_each_backend_has_its_own_plant_and_program_cache(arm):
     assert type(mjx[0]).__module__ == "bioimp.sim.mjx_backend"
     assert chain[1] is not mjx[1] and chain[2] is not mjx[2]
     assert sim._plant_and_cache(arm, "off", "chain") is chain
+
+
+def test_a_chain_run_never_imports_mjx():
+    """MJX is imported where a run first asks for it (its import takes seconds on a GPU host):
+    a fit's and a sweep's modules and a chain simulation in a fresh interpreter leave it out,
+    and ``bioimp.sim.mjx_backend`` still resolves afterwards."""
+    code = (
+        "import sys, bioimp, bioimp.cli, bioimp.fit.run, bioimp.sweep.execute\n"
+        "from bioimp import adaptation, sim, tasks\n"
+        "t = tasks.get('pouring')\n"
+        "sim.simulate(t.model(), t.reference(), adaptation.make(7, **t.gains), n_steps=3,"
+        " backend='chain')\n"
+        "print('mujoco.mjx' in sys.modules)\n"
+        "print(sim.mjx_backend.static_indexing('gathers'), 'mujoco.mjx' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split("\n")
+    assert out[:2] == ["False", "gathers True"]
 
 
 def test_the_suite_times_the_jax_backends_named_and_refuses_none(capsys):

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 import weakref
 from typing import Literal
 
@@ -40,7 +41,6 @@ from bioimp.sim import (
     _plant,
     _programs,
     chain_backend,
-    mjx_backend,
     mujoco_backend,
 )
 from bioimp.sim._control import TRACE_FIELDS
@@ -61,8 +61,10 @@ from bioimp.sim._options import (
 )
 from bioimp.sim._plant import FRICTION_VELOCITY, PlantParams, plant_params
 
-# the JAX backends: name -> module with ``Plant(model, joint_limits)`` and ``batched``
-_JAX_MODULES = {"chain": chain_backend, "mjx": mjx_backend}
+# the JAX backends: name -> the module with ``Plant(model, joint_limits)`` and ``batched``,
+# imported where first used (`_backend_module`): importing MJX takes seconds, and a run on the
+# chain backend never touches it
+_JAX_MODULES = {"chain": chain_backend.__name__, "mjx": "bioimp.sim.mjx_backend"}
 JAX_BACKENDS = tuple(_JAX_MODULES)
 BACKENDS = (*JAX_BACKENDS, "mujoco")
 __all__ = [
@@ -110,7 +112,20 @@ class SimResult:
 
 def device_name() -> str:
     """Where the JAX backends run, e.g. ``"gpu:NVIDIA H100 80GB HBM3"`` or ``"cpu:cpu"``."""
-    return mjx_backend.device_name()
+    dev = jax.devices()[0]
+    return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
+
+
+def _backend_module(backend: str):
+    """The module of JAX backend ``backend`` (a name in `JAX_BACKENDS`), imported now if it is
+    not yet."""
+    return importlib.import_module(_JAX_MODULES[backend])
+
+
+def __getattr__(name: str):
+    if name == "mjx_backend":  # ``bioimp.sim.mjx_backend`` before anything imported it
+        return _backend_module("mjx")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def check_backend(backend, model=None) -> str:
@@ -196,7 +211,7 @@ def _plant_and_cache(model, joint_limits, backend="mjx"):
         # concrete device arrays even when the first call is traced (simulate inside jax.jit or
         # jax.grad): the plant is cached, and a cached tracer would leak into later traces
         with jax.ensure_compile_time_eval():
-            plant = _JAX_MODULES[backend].Plant(model, joint_limits)
+            plant = _backend_module(backend).Plant(model, joint_limits)
             plants[key] = (plant, {}, {}, key)
     return plants[key]
 
@@ -439,7 +454,7 @@ def _simulate_jax(
     )
     if key not in compiled:
         compiled[key] = jax.jit(
-            _JAX_MODULES[backend].batched(
+            _backend_module(backend).batched(
                 prepared,
                 opts,
                 batch_ndim,

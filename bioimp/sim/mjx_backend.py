@@ -415,8 +415,3 @@ def static_indexing(mode: str = "auto") -> str:
     """``"slices"`` or ``"gathers"``: how a rollout traced now with ``mode`` indexes MJX's tree
     (`_mjx_static_index`)."""
     return "slices" if _mjx_static_index.wanted(mode) else "gathers"
-
-
-def device_name() -> str:
-    dev = jax.devices()[0]
-    return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}"
