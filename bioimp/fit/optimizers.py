@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -134,9 +135,10 @@ def make_optimizer(
         raise BioimpError(f"optimizer.name: optax.{name} is not an optimiser")
     for key, value in args.items():  # the ones it takes, against their meaning
         _check_argument(str(name), key, value)
-    z = jnp.zeros(1)
-    try:  # the loop gives each update the gradient and the parameters, nothing else
-        opt.update(z, opt.init(z), z)
+    z = jax.ShapeDtypeStruct((1,), jnp.float32)
+    try:  # the loop gives each update the gradient and the parameters, nothing else; traced
+        # abstractly, so loading a spec runs nothing on the device
+        jax.eval_shape(lambda z: opt.update(z, opt.init(z), z), z)
     except TypeError as err:
         # a line search's value function, which the loop does not pass
         if "required keyword-only argument" in str(err):
