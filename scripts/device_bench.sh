@@ -74,6 +74,15 @@
 #                                                  # forward-mode pouring fit against the sweep,
 #                                                  # the fit's rows in both modes, the tangent's
 #                                                  # float64 parity
+#   bash scripts/device_bench.sh "$OUT" fit-phases  # where the cold sweep's and the cold fit's
+#                                                  # wall times go, from each process's start
+#                                                  # (scripts/phases.py), a profile of the fit's
+#                                                  # start, then both again on a warm cache
+#   bash scripts/device_bench.sh "$OUT" fit-race   # the pouring fit as written against the sweep,
+#                                                  # each a cold process timed from its start
+#                                                  # (scripts/phases.py), on an empty compilation
+#                                                  # cache, then again on the cache they filled;
+#                                                  # the tangent kernel's float64 parity
 #   bash scripts/device_bench.sh "$OUT" fit-compile  # the fit step's trace, lower, compile and
 #                                                  # first run per gradient mode, fresh processes
 #   bash scripts/device_bench.sh "$OUT" kernel-block  # the kernels' gradient at 4,096 with
@@ -475,6 +484,61 @@ PY
       | grep --line-buffered -v "import warp"
     kb 100 tangent-parity --batch 64 --steps 2000
     ;;
+  fit-phases)
+    # the pouring sweep and fit (forward mode, the first 14 iterations: it first beats the
+    # sweep's best at iteration 11) each from a cold process on an empty compilation cache,
+    # every stderr line and JAX compile event stamped from the process's start
+    # ($out/phases.jsonl, a "run" field naming each); the fit's start under cProfile
+    # ($out/fit_start.pstats, 2 iterations); then both again on the cache the first runs filled
+    p="$out/phases.jsonl" d=/tmp/phases
+    rm -rf "$d" && mkdir -p "$d"
+    sed "s/^iterations = .*/iterations = 14/" fits/pouring.toml > "$d/fit14.toml"
+    sed "s/^iterations = .*/iterations = 2/" fits/pouring.toml > "$d/fit2.toml"
+    ph() {  # ph NAME LIMIT_S CLI_ARGS...: one cold process, its rows tagged NAME
+      local name=$1 limit=$2; shift 2
+      RUN_NAME=$name timeout -k 5 "$limit" python3 scripts/phases.py "$p" -- "$@" --no-progress 2>&1 \
+        | grep --line-buffered -v "import warp" | grep --line-buffered -v '"secs": 0.0'
+    }
+    export BIOIMP_CACHE_DIR="$d/cache" JAX_COMPILATION_CACHE_DIR="$d/cache"
+    ph sweep-cold 90 sweep sweeps/pouring_14.toml --out "$d/s1"
+    RUN_NAME=fit-cold timeout -k 5 150 python3 scripts/phases.py "$p" -- fit "$d/fit14.toml" \
+      --out "$d/f1" 2>&1 | grep --line-buffered -v "import warp" | grep -v '"secs": 0.0'
+    ph sweep-warm 90 sweep sweeps/pouring_14.toml --out "$d/s2"
+    RUN_NAME=fit-warm timeout -k 5 150 python3 scripts/phases.py "$p" -- fit "$d/fit14.toml" \
+      --out "$d/f2" 2>&1 | grep --line-buffered -v "import warp" | grep -v '"secs": 0.0'
+    RUN_NAME=fit-profile timeout -k 5 150 python3 scripts/phases.py "$p" --profile \
+      "$out/fit_start.pstats" -- fit "$d/fit2.toml" --out "$d/f3" --no-plots --no-progress 2>&1 \
+      | grep --line-buffered -v "import warp" | head -80
+    ;;
+  fit-race)
+    # `bioimp sweep sweeps/pouring_14.toml` then `bioimp fit fits/pouring.toml` (as written:
+    # forward mode, 100 iterations), each a cold process under scripts/phases.py (the fit
+    # with its progress lines, so the iteration that first beats the sweep's best is timed
+    # from the process's start), first on an empty compilation cache, then on the one they
+    # filled; the comparisons in $out/race_cold.json and $out/race_warm.json, every row in
+    # $out/race.jsonl, the runs' fit.json and sweep.json in $out/race.tar.gz; then the
+    # tangent kernel against the XLA loop in float64 ($out/kernel_jvp.jsonl)
+    p="$out/race.jsonl" d=/tmp/race
+    rm -rf "$d" && mkdir -p "$d/keep"
+    export BIOIMP_CACHE_DIR="$d/cache"
+    wall() { python3 -c "import json,sys; print([json.loads(l)['t'] for l in open(sys.argv[1]) if json.loads(l).get('run')==sys.argv[2] and json.loads(l)['what']=='exit'][-1])" "$p" "$1"; }
+    for heat in cold warm; do
+      RUN_NAME=sweep-$heat timeout -k 5 120 python3 scripts/phases.py "$p" -- sweep \
+        sweeps/pouring_14.toml --out "$d/sweep-$heat" --no-progress 2>&1 \
+        | grep --line-buffered -v "import warp" | grep --line-buffered -v '"secs": 0.0'
+      RUN_NAME=fit-$heat timeout -k 5 -s INT 200 python3 scripts/phases.py "$p" -- fit \
+        fits/pouring.toml --out "$d/fit-$heat" 2>&1 | grep --line-buffered -v "import warp" \
+        | grep --line-buffered -v '"secs": 0.0' | grep --line-buffered -v "iteration [2-9][0-9]/"
+      python3 scripts/fit_vs_sweep.py "$d/sweep-$heat" "$d/fit-$heat" \
+        --sweep-wall "$(wall sweep-$heat)" --fit-wall "$(wall fit-$heat)" \
+        --fit-phases "$p" --fit-run "fit-$heat" --json "$out/race_$heat.json" | grep -v '^    "'
+      cp "$d/sweep-$heat/sweep.json" "$d/keep/sweep-$heat.json" 2>/dev/null
+      cp "$d/fit-$heat/fit.json" "$d/keep/fit-$heat.json" 2>/dev/null
+      tar -czf "$out/race.tar.gz" -C "$d/keep" .
+    done
+    rows="$out/kernel_jvp.jsonl"
+    kb 100 tangent-parity --batch 64 --steps 2000
+    ;;
   fit-compile)
     # where the fit's compile goes (scripts/fit_compile.py: trace, lower, compile, first run of
     # the fit's step at 8 starts x 10,000), each mode in a fresh process: forward (the tangent
@@ -517,7 +581,7 @@ PY
       --variants '[{}]' --json "$out/r3.json"
     ;;
   *)
-    echo "unknown case $what: chain, kernel, kernel-grad, kernel-block, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
+    echo "unknown case $what: fit-race, fit-phases, chain, kernel, kernel-grad, kernel-block, c-ceiling, quickstart-profile, gpu-tests, compile-ab, gradient-base-ab, forward-ab, fit-plant-sensitivity (fit-throughput, plant, sensitivity-walls), sweep-e2e, fit-compare, fit-bench, suite, gradient-blocks, variants, survey, gradient-ab, headline, profile" >&2
     exit 2
     ;;
 esac
