@@ -144,6 +144,35 @@ def test_a_later_process_runs_the_kept_program_untraced_to_the_same_values(
     assert len(list(folder.iterdir())) == 1
 
 
+def test_the_chain_kernels_program_is_kept_too(small_arm, folder, monkeypatch):
+    """The chain backend's Pallas kernel (a Triton call on a GPU, its interpreter here) is kept
+    and read back untraced by a later process, to the same values; under its own key, beside
+    the XLA loop's program of the same inputs."""
+    from bioimp.sim import _chain_kernel
+
+    model, reference, fields = small_arm
+    gains = adaptation.make(3, **fields, batch_shape=(3,))
+    gains = dataclasses.replace(gains, pi=jnp.asarray([0.9, 1.0, 1.3], jnp.float32))
+
+    def run(kernel):
+        out = bioimp.simulate(
+            model, reference, gains, n_steps=20, backend="chain", kernel=kernel
+        )
+        return {k: np.asarray(v) for k, v in out.metrics.items()}
+
+    first = run("pallas")
+    assert len(list(folder.iterdir())) == 1
+    monkeypatch.setattr(sim, "_PLANTS", weakref.WeakKeyDictionary())
+
+    def no_trace(*args, **kwargs):
+        raise AssertionError("the kernel was traced")
+
+    monkeypatch.setattr(_chain_kernel, "_forward_kernel", no_trace)
+    _assert_identical(run("pallas"), first)
+    run("xla")
+    assert len(list(folder.iterdir())) == 2
+
+
 def test_a_damaged_program_file_is_exported_again(
     tmp_path, reference, folder, monkeypatch
 ):

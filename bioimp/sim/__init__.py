@@ -471,12 +471,11 @@ def _simulate_jax(
     if plant is not None:
         plant = jax.tree_util.tree_map(lambda a: jax.numpy.asarray(a, dtype), plant)
     args = (gains, ref, force, weights, plant)
-    if backend == "chain" and _runs_kernel(opts, ref_batched, args):
-        # one Pallas kernel for the whole run; not kept on disk (JAX does not export Triton
-        # programs), its compile is kept in the compilation cache
-        kernel_key = ("pallas", *key)
-        if kernel_key not in compiled:
-            compiled[kernel_key] = jax.jit(
+    kernel = backend == "chain" and _runs_kernel(opts, ref_batched, args)
+    if kernel:  # one Pallas kernel for the whole run
+        key = ("pallas", *key)
+        if key not in compiled:
+            compiled[key] = jax.jit(
                 _chain_kernel.batched(
                     prepared,
                     opts,
@@ -486,8 +485,14 @@ def _simulate_jax(
                     interpret=jax.default_backend() != "gpu",
                 )
             )
+    # kept on disk where a compilation cache is set: a later process reads it, untraced
+    if _programs.usable(args):
+        metrics, traces = _programs.call(
+            compiled[key], (plant_key, key), args, programs
+        )
+    elif kernel:
         try:
-            metrics, traces = compiled[kernel_key](*args)
+            metrics, traces = compiled[key](*args)
         except TypeError as err:  # jax.jvp: the kernels have a reverse-mode rule only
             if "custom_vjp" not in str(err):
                 raise
@@ -495,11 +500,6 @@ def _simulate_jax(
                 'kernel: "pallas" differentiates in reverse mode only (jax.grad, jax.vjp); '
                 'under jax.jvp give kernel="pallas-jvp", "xla" or "auto"'
             ) from None
-    # kept on disk where a compilation cache is set: a later process reads it, untraced
-    elif _programs.usable(args):
-        metrics, traces = _programs.call(
-            compiled[key], (plant_key, key), args, programs
-        )
     else:
         metrics, traces = compiled[key](*args)
     return SimResult(metrics, traces, backend, device_name(), dt)

@@ -21,6 +21,9 @@ warning, not the run. Nothing is evicted: another model, option set, shape or ve
 file (about 100 kB for the arm's loop); deleting the folder is safe, it fills again as programs
 are traced.
 
+The chain backend's Pallas kernels are kept too: their Triton calls have no stability
+guarantee across JAX versions, which the key's versions make moot.
+
 Used only in a process with one local device, for concrete inputs placed on it (no default
 device set elsewhere). Under `jax.grad`, `jax.jit` or `jax.vmap` the inputs are tracers and
 `simulate` traces as before (an exported program carries no derivative). A program JAX cannot
@@ -51,6 +54,10 @@ _CONFIG = (  # JAX settings that change what a trace produces
     "jax_numpy_rank_promotion",
 )
 _WARNED: set[str] = set()  # the kinds of warning given in this process, once each
+# custom calls JAX does not promise to read back in another version, exported all the same: the
+# chain backend's Pallas kernels are Triton calls, and a kept program is read back only by the
+# package versions it was exported with, on the same kind of device (both are in its key)
+_SAME_VERSIONS_ONLY = (export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton"),)
 
 
 def directory() -> str | None:
@@ -140,7 +147,8 @@ def _program(fn, tree, leaves, path: str):
         flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(tree, xs)))
         flat.trace(*leaves)  # the program's own errors are raised here, as by fn
         try:  # the export reuses that trace
-            body = bytes(export.export(flat)(*leaves).serialize())
+            exported = export.export(flat, disabled_checks=_SAME_VERSIONS_ONLY)
+            body = bytes(exported(*leaves).serialize())
         except Exception as err:
             _warn_once(
                 "export",
