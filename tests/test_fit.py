@@ -1,10 +1,12 @@
 """Gain fitting (`bioimp.fit`, `bioimp fit`): bounds, specs refused by name, a tiny fit end to end."""
 
+import dataclasses
 import json
 import os
 import tomllib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -529,6 +531,46 @@ def tiny_problem(tmp_path_factory):
 
     spec = fit_spec.load(_write(tmp_path_factory.mktemp("fit"), SMALL))
     return spec, run.problem_of(spec)
+
+
+def test_a_later_fit_of_the_same_problem_reads_its_step_back_untraced(
+    tiny_problem, monkeypatch
+):
+    """A fit keeps its compiled step on disk (with the tests' compilation cache set): a
+    later process's fit of the same problem runs it to the same values without tracing the
+    loop. The step's identity leaves out what the step does not depend on (the starting
+    values, the optimiser, the iterations, the name) and follows what it does (a bound, a
+    truncation, a task gain)."""
+    from bioimp.fit import run
+
+    spec, problem = tiny_problem
+    z = jnp.asarray(
+        bounds.to_z(problem.fit_params, fit_spec.initial_values(spec)), jnp.float32
+    )
+    first = problem.step(z)
+    later = run.problem_of(spec)  # as a new process builds it
+
+    def no_trace(*args, **kwargs):
+        raise AssertionError("the loop was traced")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(fit_problem.sim, "simulate", no_trace)
+        again = later.step(z)
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    identity = lambda text: fit_problem._step_identity(
+        run.problem_of(fit_spec.from_dict(tomllib.loads(text)))
+    )
+    ours = fit_problem._step_identity(problem)
+    other = SMALL.replace("learning_rate = 0.2", "learning_rate = 0.05")
+    other = other.replace("iterations = 3", "iterations = 7").replace(
+        "seed = 1", "seed = 4"
+    )
+    assert identity(other.replace('name = "tiny_fit"', 'name = "b"')) == ours
+    assert identity(SMALL.replace("[1.0, 20.0]", "[1.0, 25.0]")) != ours
+    assert identity(SMALL.replace("[loss]", "[fixed]\ndelta = 0.01\n[loss]")) != ours
+    cut = dataclasses.replace(problem, truncate_every=50)
+    assert fit_problem._step_identity(cut) != ours
 
 
 def _frozen_problem(tmp_path, losses_of, text=TINY):

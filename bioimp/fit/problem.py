@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import re
 
 import jax
@@ -22,6 +24,7 @@ from bioimp import _checks, _fields, _xla, adaptation, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 from bioimp.fit import robust as robust_mod
+from bioimp.sim import _programs
 
 GRADIENTS = ("reverse", "forward")
 
@@ -83,8 +86,64 @@ class Problem:
 
     @functools.cached_property
     def step(self):
-        """The compiled ``value_and_grad`` of the summed loss, built once per problem."""
-        return jax.jit(_setup(self))
+        """The compiled ``value_and_grad`` of the summed loss, built once per problem.
+
+        Where a compilation cache is set, the traced step is kept on disk beside it
+        (`bioimp.sim._programs`, under `_step_identity` with the starts' shape, the versions,
+        the device and bioimp's sources), as `bioimp.simulate` keeps its programs: a later
+        process's fit of the same problem, whatever its starting values, optimiser or
+        iterations, reads the step back instead of tracing it, and its compile is a hit in
+        the compilation cache."""
+        jitted = jax.jit(_setup(self))
+        loaded = {}  # the program read in this process
+
+        def step(z):
+            if _programs.usable((z,)):
+                return _programs.call(jitted, _step_identity(self), (z,), loaded)
+            return jitted(z)
+
+        return step
+
+
+def _step_identity(problem: Problem) -> str:
+    """A digest of everything `Problem.step` depends on besides the starts' shape: the values
+    it closes over (the model's content, the reference, the wrench and the sampled plants,
+    the task's and the fixed gains), the fitted parameters with their bounds and scales, the
+    loss weights, the horizon, the gradient's mode and truncation, the backend and the loop
+    the chain backend runs (`_kernel`)."""
+    model, reference, wrench, plants = _scene(problem, np.float64, np)
+
+    def arrays(tree):
+        leaves, structure = jax.tree_util.tree_flatten(tree)
+        digest = hashlib.sha256(str(structure).encode())
+        for a in map(np.asarray, leaves):
+            digest.update(f"{a.dtype}{a.shape}".encode())
+            digest.update(np.ascontiguousarray(a).tobytes())
+        return digest.hexdigest()
+
+    robust = problem.robust
+    parts = {
+        "model": robots.content_sha256(model),
+        "reference": arrays(reference),
+        "wrench": arrays(wrench),
+        "plants": arrays(plants),
+        "robust": None
+        if robust is None
+        else [robust.aggregate, robust.cvar_alpha, robust.n_plants],
+        "gains": arrays({**problem.task.gains, **problem.fixed}),
+        "parameters": [
+            [repr(p.param), p.lo, p.hi, p.scale] for p in problem.fit_params
+        ],
+        "weights": problem.weights,
+        "n_steps": problem.n_steps,
+        "gradient": problem.gradient,
+        "truncate_every": problem.truncate_every,
+        "backend": problem.backend,
+        "kernel": _kernel(problem),
+    }
+    return hashlib.sha256(
+        json.dumps(parts, sort_keys=True, default=repr).encode()
+    ).hexdigest()
 
 
 def _check_corners(problem: Problem) -> None:
