@@ -162,6 +162,12 @@ def test_the_chain_kernels_program_is_kept_too(small_arm, folder, monkeypatch):
 
     first = run("pallas")
     assert len(list(folder.iterdir())) == 1
+    # inputs committed to the device (a kept program's outputs, fed back) run the one
+    # compiled program that fresh ones do
+    gains = jax.device_put(gains, jax.devices()[0])
+    _assert_identical(run("pallas"), first)
+    (program,) = sim._plant_and_cache(model, "off", "chain")[2].values()
+    assert program._cache_size() == 1
     monkeypatch.setattr(sim, "_PLANTS", weakref.WeakKeyDictionary())
 
     def no_trace(*args, **kwargs):

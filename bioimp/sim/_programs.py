@@ -131,6 +131,9 @@ def call(fn, identity, args, loaded: dict):
       ``fn(*args)``'s value.
     """
     leaves, tree = jax.tree_util.tree_flatten(args)
+    # committed to the device, as the program's own outputs are: a fresh (uncommitted) input
+    # and an output fed back (a fit's next starts) would otherwise each compile the program
+    leaves = jax.device_put(leaves, jax.devices()[0])
     name = key(identity, leaves, tree)
     run = loaded.get(name)
     if run is None:
