@@ -518,8 +518,14 @@ PY
     # filled; the comparisons in $out/race_cold.json and $out/race_warm.json, every row in
     # $out/race.jsonl, the runs' fit.json and sweep.json in $out/race.tar.gz; then the
     # tangent kernel against the XLA loop in float64 ($out/kernel_jvp.jsonl)
-    p="$out/race.jsonl" d=/tmp/race
+    # RACE_ITERATIONS=N runs the fit's first N iterations only (it first beats the sweep at
+    # its 12th); RACE_PARITY=0 leaves out the parity
+    p="$out/race.jsonl" d=/tmp/race fit=fits/pouring.toml
     rm -rf "$d" && mkdir -p "$d/keep"
+    if [ -n "${RACE_ITERATIONS:-}" ]; then
+      fit="$d/pouring.toml"
+      sed "s/^iterations = .*/iterations = $RACE_ITERATIONS/" fits/pouring.toml > "$fit"
+    fi
     export BIOIMP_CACHE_DIR="$d/cache"
     wall() { python3 -c "import json,sys; print([json.loads(l)['t'] for l in open(sys.argv[1]) if json.loads(l).get('run')==sys.argv[2] and json.loads(l)['what']=='exit'][-1])" "$p" "$1"; }
     for heat in cold warm; do
@@ -527,7 +533,7 @@ PY
         sweeps/pouring_14.toml --out "$d/sweep-$heat" --no-progress 2>&1 \
         | grep --line-buffered -v "import warp" | grep --line-buffered -v '"secs": 0.0'
       RUN_NAME=fit-$heat timeout -k 5 -s INT 200 python3 scripts/phases.py "$p" -- fit \
-        fits/pouring.toml --out "$d/fit-$heat" 2>&1 | grep --line-buffered -v "import warp" \
+        "$fit" --out "$d/fit-$heat" 2>&1 | grep --line-buffered -v "import warp" \
         | grep --line-buffered -v '"secs": 0.0' | grep --line-buffered -v "iteration [2-9][0-9]/"
       python3 scripts/fit_vs_sweep.py "$d/sweep-$heat" "$d/fit-$heat" \
         --sweep-wall "$(wall sweep-$heat)" --fit-wall "$(wall fit-$heat)" \
@@ -537,7 +543,7 @@ PY
       tar -czf "$out/race.tar.gz" -C "$d/keep" .
     done
     rows="$out/kernel_jvp.jsonl"
-    kb 100 tangent-parity --batch 64 --steps 2000
+    [ "${RACE_PARITY:-1}" = 0 ] || kb 100 tangent-parity --batch 64 --steps 2000
     ;;
   fit-compile)
     # where the fit's compile goes (scripts/fit_compile.py: trace, lower, compile, first run of
