@@ -378,7 +378,9 @@ def update(
       ``(new_state, tau_c, v)``: the adapted state, the control torque u + v (Eq. 8) and the
       feedback part v = K e + D e_dot (Eq. 9), both in N m.
     """
-    scalar = lambda x: x[..., None]
+    # a shared gain against the joints' last axis; a 0-d one (a Pallas program's scalar)
+    # broadcasts as it is
+    scalar = lambda x: x[..., None] if jnp.ndim(x) else x
     eps = scalar(gains.pi) * (e + scalar(gains.delta) * e_dot)  # Eq. 18
     abs_eps = xp.abs(eps)
     if law == "biomimetic":

@@ -290,14 +290,14 @@ def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
     _assert_grads_close(got, want, PARITY_RTOL_F64)
 
 
-@pytest.mark.parametrize("truncate_every", [None, 7])
-def test_the_tangent_kernel_equals_the_xla_loops_jvp(arm, truncate_every):
+@pytest.mark.parametrize("truncate_every, batch", [(None, 5), (7, 5), (None, 33)])
+def test_the_tangent_kernel_equals_the_xla_loops_jvp(arm, truncate_every, batch):
     """`jax.jvp` through ``kernel="pallas-jvp"`` (the tangent kernel) against the XLA loop's,
     float64, along a random direction of the gains and the plant with two wrench profiles
     mixed per configuration, whole or truncated; vmapped over three tangents as a
     forward-mode fit pushes them (the values not batched); a tangent of the reference (the
-    DMP's goal) refused by name."""
-    steps, batch = 40, 5
+    DMP's goal) refused by name. 5 configurations run a program each, 33 a block each."""
+    steps = 40
     force = np.zeros((2, steps, 6))
     force[0, :, 2] = 5.0
     force[1, :, 0] = 2.0 * np.sin(np.linspace(0.0, 3.0, steps))
@@ -399,6 +399,17 @@ def test_the_kernel_lowers_for_cuda(baxter):
     text = _cuda_module(pushed, args)
     assert text.count("__gpu$xla.gpu.triton") == 1
     assert "bioimp_chain_loop_tangent" in text
+    # a fit's few starts: a program a configuration, its values scalars
+    few = lambda a: a[:8]
+    args = (
+        jax.tree_util.tree_map(few, g),
+        ref,
+        force,
+        few(weights),
+        jax.tree_util.tree_map(few, plant),
+    )
+    text = _cuda_module(pushed, args)
+    assert text.count("__gpu$xla.gpu.triton") == 1
 
 
 @pytest.mark.parametrize("count", [1, 2, 5, 29, 32, 46])

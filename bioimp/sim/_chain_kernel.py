@@ -199,7 +199,11 @@ class _Program:
         per_config_mix,
         has_plant,
         dtype,
+        one_each: bool = False,
     ):
+        # one_each: a program a configuration, every value a scalar (`_tangent_kernel`)
+        self.one_each = one_each
+        self.shape = () if one_each else (BLOCK, 1)
         self.plant, self.opts, self.layout = plant, opts, layout
         self.n_profiles, self.per_config_mix = n_profiles, per_config_mix
         self.has_plant, self.dtype = has_plant, dtype
@@ -212,7 +216,10 @@ class _Program:
         return self.theta_of(_columns(cfg_ref[...], len(self.layout)))
 
     def theta_of(self, columns) -> list:
-        """The block's inputs from its `_layout` rows as (BLOCK, 1) columns."""
+        """The block's inputs from its `_layout` rows as (BLOCK, 1) columns (scalars with
+        ``one_each``)."""
+        if self.one_each:
+            return list(columns)
         return [
             columns[i][:, 0] if name in _LAW_SCALARS[self.opts.law] else columns[i]
             for i, (name, _) in enumerate(self.layout)
@@ -261,7 +268,7 @@ class _Program:
         """The carry before the first step: at rest at the reference's first row ``x0`` (n
         scalars), K and u at their initial gains, the sums at zero."""
         n = self.n
-        zero = jnp.zeros((BLOCK, 1), self.dtype)
+        zero = jnp.zeros(self.shape, self.dtype)
         gains, _, _ = self._inputs(theta)
         return [
             *[zero + x0[j] for j in range(n)],
@@ -281,7 +288,7 @@ class _Program:
         q, qd, k, u = (carry[i * n : (i + 1) * n] for i in range(4))
         sums = carry[4 * n : 4 * n + len(_ACC_SCALARS)]
         k_sum = carry[4 * n + len(_ACC_SCALARS) :]
-        zero = jnp.zeros((BLOCK, 1), dtype)
+        zero = jnp.zeros(self.shape, dtype)
         kin = _chain.kinematics(chain, q)
         if opts.compensation == "none":
             comp = [zero] * n
@@ -506,10 +513,19 @@ def _backward_kernel(program: _Program, want_ref: bool):
 
 
 def _tangent_kernel(program: _Program):
-    """``(cfg and t_cfg, ref, force?) -> out and t_out`` refs: every step of the block with the
-    tangent of its inputs carried beside the carry (`jax.jvp` of each step, traced inside the
-    kernel), and at the end the outputs and their tangent side by side, in one store
-    (`_joined` of both lists).
+    """``(cfg and t_cfg, ref, force?) -> out and t_out`` refs: every step with the tangent of
+    its inputs carried beside the carry (`jax.jvp` of each step, traced inside the kernel),
+    and at the end the outputs and their tangent side by side.
+
+    A program runs one configuration (``program.one_each``: every value a scalar, its row read
+    and its outputs written value by value, in order) or a block of `BLOCK` (one load of the
+    block's rows and one store, `_columns` and `_joined`). Triton's coalescing pass walks the
+    whole kernel from every load and store of a tensor, in a time that grows with the square
+    of the kernel's size, and the tangent kernel is 2.7 times the forward kernel's size: with
+    scalars there are none to walk from, and its Triton compile falls by about 60 % (on the
+    2-core host, Triton 3.9 for sm_90: 24.7 s to 9.3 s, the pass from 12.2 s to 0.1 s). With
+    a few configurations (a fit's starts) a program each loses nothing, each step's latency
+    being one thread's either way.
 
     The reference and the force rows carry no tangent (`_differentiable` refuses one for the
     reference; the force profiles are data to `bioimp.simulate`). Truncated backpropagation
@@ -517,17 +533,18 @@ def _tangent_kernel(program: _Program):
     gradient: at the state entering every step ``k > 0`` with ``k % truncate_every == 0``."""
     opts, n, n_profiles = program.opts, program.n, program.n_profiles
     steps, every = opts.n_steps, opts.truncate_every
-
-    width = _pow2(len(program.layout))
+    rows = len(program.layout)
+    width = _pow2(rows)
 
     def kernel(both_ref, ref_ref, *rest):
         force_ref = rest[0] if n_profiles else None
         t_out_ref = rest[-1]
-        # the rows and their tangents side by side, one load: each memory access of a tensor
-        # costs Triton's coalescing pass a walk over the whole kernel (`_columns`)
-        columns = _columns(both_ref[...], 2 * width)
-        theta = program.theta_of(columns[:width])
-        t_theta = program.theta_of(columns[width:])  # a selection: linear
+        if program.one_each:
+            columns = [both_ref[0, j] for j in range(2 * width)]
+        else:  # the rows and their tangents side by side, one load (`_columns`)
+            columns = _columns(both_ref[...], 2 * width)
+        theta = program.theta_of(columns[:rows])
+        t_theta = program.theta_of(columns[width : width + rows])  # a selection: linear
         x0 = [ref_ref[0, j] for j in range(n)]
         carry, t_carry = jax.jvp(lambda th: program.init(th, x0), (theta,), (t_theta,))
 
@@ -547,7 +564,12 @@ def _tangent_kernel(program: _Program):
             )
 
         carry, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
-        t_out_ref[...] = _joined(program.outputs(carry) + program.outputs(t_carry))
+        values = program.outputs(carry) + program.outputs(t_carry)
+        if program.one_each:
+            for j, v in enumerate(values):
+                t_out_ref[0, j] = v
+        else:
+            t_out_ref[...] = _joined(values)
 
     return kernel
 
@@ -722,14 +744,28 @@ def _differentiable(
 def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bool):
     """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
     values, with a `jax.custom_jvp` rule that launches `_tangent_kernel` alone: it computes
-    the values beside their tangent, so a tangent costs one kernel and one compile.
+    the values beside their tangent, so a tangent costs one kernel and one compile. Where the
+    batch is one block (``padded == BLOCK``: a fit's few starts) it runs a program a
+    configuration (`_Program.one_each`), else a program a block.
 
     Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a parameter)
-    the tangent kernel runs one program a tangent and block, and each program computes the
-    same values; the rule (`jax.custom_batching.custom_vmap`) returns the first tangent's as
-    the values, unbatched, where nothing but the tangent is batched, as the values of
-    `jax.jvp` are (``jax.vmap(push, out_axes=(None, 0))`` holds)."""
-    grid = padded // BLOCK
+    the tangent kernel runs one program a tangent and configuration or block, and each
+    computes the values; the rule (`jax.custom_batching.custom_vmap`) returns the first
+    tangent's as the values, unbatched, where nothing but the tangent is batched, as the
+    values of `jax.jvp` are (``jax.vmap(push, out_axes=(None, 0))`` holds)."""
+    one_each = padded == BLOCK
+    if one_each:
+        program = _Program(
+            program.plant,
+            program.opts,
+            program.layout,
+            program.n_profiles,
+            program.per_config_mix,
+            program.has_plant,
+            program.dtype,
+            one_each=True,
+        )
+    block = 1 if one_each else BLOCK
     p_rows, p_both = _pow2(len(program.layout)), _pow2(2 * n_out)
     SymbolicZero = jax.custom_derivatives.SymbolicZero
 
@@ -738,9 +774,13 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
         both = pl.pallas_call(
             _tangent_kernel(program),
             out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
-            grid=(grid,),
-            in_specs=[_block(2 * p_rows), _whole(ref), *(_whole(a) for a in operands)],
-            out_specs=_block(p_both),
+            grid=(padded // block,),
+            in_specs=[
+                _block(2 * p_rows, block),
+                _whole(ref),
+                *(_whole(a) for a in operands),
+            ],
+            out_specs=_block(p_both, block),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop_tangent",
@@ -749,7 +789,7 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
             ref,
             *operands,
         )
-        rows = _by_row(both, 2 * n_out)
+        rows = both[:, : 2 * n_out].T if one_each else _by_row(both, 2 * n_out)
         return rows[:n_out], rows[n_out:]
 
     tangent = jax.custom_batching.custom_vmap(launch)
@@ -791,9 +831,9 @@ def _whole(a) -> pl.BlockSpec:
     return pl.BlockSpec(a.shape, lambda i: (0,) * a.ndim)
 
 
-def _block(width: int) -> pl.BlockSpec:
-    """Program ``i``'s `BLOCK` configurations of a (padded, width) table."""
-    return pl.BlockSpec((BLOCK, width), lambda i: (i, 0))
+def _block(width: int, block: int = BLOCK) -> pl.BlockSpec:
+    """Program ``i``'s ``block`` configurations of a (padded, width) table."""
+    return pl.BlockSpec((block, width), lambda i: (i, 0))
 
 
 def _by_config(a, width: int):
