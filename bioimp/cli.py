@@ -724,6 +724,8 @@ def main(argv: list[str] | None = None) -> int:
         previous = {s: signal.signal(s, errors.request_stop) for s in STOP_SIGNALS}
     except ValueError:  # not the main thread: leave the signals alone
         previous = None
+    unraisable = sys.unraisablehook
+    sys.unraisablehook = errors.ignore_lost_interrupts(unraisable)
     try:
         return args.func(args)
     except BioimpError as err:
@@ -741,6 +743,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {where}{err.strerror or err}", file=sys.stderr)
         return 1
     finally:
+        sys.unraisablehook = unraisable
         for s, handler in (previous or {}).items():
             signal.signal(s, handler)
 

@@ -31,6 +31,21 @@ def check_stop() -> None:
         raise KeyboardInterrupt
 
 
+def ignore_lost_interrupts(previous):
+    """A `sys.unraisablehook` that drops the KeyboardInterrupt of a stop Python could not
+    raise (`request_stop` ran inside a callback whose exceptions Python ignores, such as JAX's
+    garbage collector callback) instead of printing its traceback: the stop is recorded, and
+    `check_stop` raises it at the run's next stopping point, whose one line says what is kept.
+    Anything else goes to ``previous``."""
+
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and _stop_requested:
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def clear_stop() -> None:
     global _stop_requested
     _stop_requested = False

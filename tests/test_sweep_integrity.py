@@ -571,6 +571,29 @@ def test_a_stop_whose_exception_python_dropped_still_stops_the_run(tiny, tmp_pat
     assert execute.run(s, out, backend="mujoco", progress=False)["status"] == "complete"
 
 
+def test_a_dropped_stop_prints_no_traceback_and_other_lost_errors_still_do():
+    """The CLI's unraisable hook while a command runs: the KeyboardInterrupt of a recorded
+    stop that Python dropped (it would print "Exception ignored ... Traceback" between the
+    run's lines) is silent; any other dropped exception, or an interrupt with no stop
+    recorded, reaches the previous hook."""
+    import types
+
+    from bioimp import errors
+
+    seen = []
+    hook = errors.ignore_lost_interrupts(seen.append)
+    lost = lambda exc: types.SimpleNamespace(exc_value=exc, object=None)
+    hook(lost(KeyboardInterrupt()))  # no stop recorded: not ours to drop
+    try:
+        errors.request_stop()
+    except KeyboardInterrupt as err:
+        hook(lost(err))
+    finally:
+        errors.clear_stop()
+    hook(lost(ValueError("a real bug")))
+    assert [type(u.exc_value) for u in seen] == [KeyboardInterrupt, ValueError]
+
+
 def test_results_of_two_specs_are_not_loaded_as_one_even_without_a_manifest(
     finished, tmp_path
 ):
