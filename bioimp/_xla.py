@@ -74,10 +74,9 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
     The directory is ``path``, else ``$BIOIMP_CACHE_DIR``, else ``~/.cache/bioimp/jax``. Programs
     that compile in under a second are not stored. While a cache is set, `bioimp.simulate` also
-    keeps the traced MJX programs of its concrete calls in a process with one device in the
-    cache's ``bioimp-programs`` folder (`bioimp.sim._programs`), so a later process skips
-    tracing them too. Returns the directory
-    used.
+    keeps the traced programs of its concrete calls, and a fit its step, in a process with one
+    device in the cache's ``bioimp-programs`` folder (`bioimp.sim._programs`), so a later
+    process skips tracing them too. Returns the directory used.
     """
     import jax
 
