@@ -573,6 +573,28 @@ def test_a_later_fit_of_the_same_problem_reads_its_step_back_untraced(
     assert fit_problem._step_identity(cut) != ours
 
 
+def test_the_loop_compiles_its_update_once(tiny_problem):
+    """The optimiser's update takes the starts fresh at the first iteration and as its own
+    outputs after: it compiles once, not once for each (committed and uncommitted arrays)."""
+    from bioimp.fit import optimize
+
+    spec, problem = tiny_problem
+    compiled = []
+
+    def listen(name, secs, **kwargs):
+        if name.endswith("backend_compile_duration") and "apply" in str(
+            kwargs.get("fun_name")
+        ):
+            compiled.append(secs)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        optimize.fit(problem, fit_spec.initial_values(spec), iterations=3)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert len(compiled) == 1
+
+
 def _frozen_problem(tmp_path, losses_of, text=TINY):
     """The tiny problem (or ``text``'s) with its compiled step replaced by ``losses_of(iteration)
     -> (S,)``: the fit loop's bookkeeping without a simulation."""

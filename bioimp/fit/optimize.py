@@ -145,6 +145,12 @@ def fit(
     )
     launch = _launcher(problem, optimizer, clip, n_starts)
     running_dev = jnp.asarray(loop.running())
+    if _devices.count() == 1:
+        # committed to the device, as the update's outputs are: fresh (uncommitted) inputs
+        # at the first iteration and committed ones after would compile it twice
+        loop.z, loop.opt_state, running_dev = jax.device_put(
+            (loop.z, loop.opt_state, running_dev), jax.devices()[0]
+        )
     compile_s, t0, stopped = 0.0, time.perf_counter(), False
     # Iteration i+1 is dispatched before the host reads iteration i's results: the device never
     # waits for the bookkeeping below (the update and the freeze run on the device, `_launcher`).
