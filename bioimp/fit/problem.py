@@ -80,6 +80,17 @@ class Problem:
         object.__setattr__(self, "weights", loss.weights(self.weights))
         _check_corners(self)
 
+    @functools.cached_property
+    def task_reference(self):
+        """The task's reference (`bioimp.tasks.Task.reference`: a DMP fit, a fifth of a second
+        for pouring), fitted once for every simulation of the problem."""
+        return self.task.reference()
+
+    @functools.cached_property
+    def task_wrench(self):
+        """The task's external wrench (`bioimp.tasks.Task.wrench`), built once."""
+        return self.task.wrench()
+
     @property
     def names(self) -> list[str]:
         return [p.name for p in self.fit_params]
@@ -179,7 +190,7 @@ def _scene(problem: Problem, dtype, xp=jnp):
     the task's model and reference, its wrench cut to the horizon (or None), and the robust
     loss's sampled plants in ``dtype`` (or None)."""
     task = problem.task
-    wrench = task.wrench()
+    wrench = problem.task_wrench
     if wrench is not None:
         wrench = wrench[: problem.n_steps]
     plants = None
@@ -187,7 +198,7 @@ def _scene(problem: Problem, dtype, xp=jnp):
         plants = jax.tree_util.tree_map(
             lambda a: xp.asarray(a, dtype), problem.robust.plants
         )
-    return task.model(), task.reference(), wrench, plants
+    return task.model(), problem.task_reference, wrench, plants
 
 
 def _per_start_losses(problem: Problem, truncate_every=None):

@@ -43,7 +43,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from bioimp import _fields as fields
-from bioimp import _xla, figures, provenance, reproduce, rundir
+from bioimp import _xla, provenance, rundir
 from bioimp.errors import BioimpError, Interrupted
 from bioimp.fit import checkpoint, optimize
 from bioimp.fit import problem as problem_mod
@@ -320,6 +320,9 @@ def _run_locked(spec, problem, starts, out_dir, overwrite, progress, plots, log)
         os.path.join(out_dir, "fitted.toml"), fitted_toml(spec, meta, fitted)
     )
     if plots:
+        # matplotlib is imported here, after the loop, not before a fit's first iteration
+        from bioimp import figures, reproduce
+
         _loss_plot(table, spec, os.path.join(out_dir, "loss.png"))
         for label, values in (("before", init[best]), ("after", result.values[best])):
             gains = {
@@ -386,6 +389,8 @@ def _shortened(task, n_steps: int):
 
 
 def _loss_plot(table: pa.Table, spec: FitSpec, path: str) -> str:
+    from bioimp import figures
+
     plt = figures.plt
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     it = table["iteration"].to_numpy()
