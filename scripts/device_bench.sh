@@ -519,7 +519,9 @@ PY
     # $out/race.jsonl, the runs' fit.json and sweep.json in $out/race.tar.gz; then the
     # tangent kernel against the XLA loop in float64 ($out/kernel_jvp.jsonl)
     # RACE_ITERATIONS=N runs the fit's first N iterations only (it first beats the sweep at
-    # its 12th); RACE_PARITY=0 leaves out the parity
+    # its 12th); RACE_HEATS=cold runs the first pair only; RACE_FIT_LIMIT=S stops the fit
+    # (SIGINT) after S seconds, its rows kept (no comparison then); RACE_PARITY=0 leaves out
+    # the parity
     p="$out/race.jsonl" d=/tmp/race fit=fits/pouring.toml
     rm -rf "$d" && mkdir -p "$d/keep"
     if [ -n "${RACE_ITERATIONS:-}" ]; then
@@ -528,11 +530,11 @@ PY
     fi
     export BIOIMP_CACHE_DIR="$d/cache"
     wall() { python3 -c "import json,sys; print([json.loads(l)['t'] for l in open(sys.argv[1]) if json.loads(l).get('run')==sys.argv[2] and json.loads(l)['what']=='exit'][-1])" "$p" "$1"; }
-    for heat in cold warm; do
+    for heat in ${RACE_HEATS:-cold warm}; do
       RUN_NAME=sweep-$heat timeout -k 5 120 python3 scripts/phases.py "$p" -- sweep \
         sweeps/pouring_14.toml --out "$d/sweep-$heat" --no-progress 2>&1 \
         | grep --line-buffered -v "import warp" | grep --line-buffered -v '"secs": 0.0'
-      RUN_NAME=fit-$heat timeout -k 5 -s INT 200 python3 scripts/phases.py "$p" -- fit \
+      RUN_NAME=fit-$heat timeout -k 5 -s INT "${RACE_FIT_LIMIT:-200}" python3 scripts/phases.py "$p" -- fit \
         "$fit" --out "$d/fit-$heat" 2>&1 | grep --line-buffered -v "import warp" \
         | grep --line-buffered -v '"secs": 0.0' | grep --line-buffered -v "iteration [2-9][0-9]/"
       python3 scripts/fit_vs_sweep.py "$d/sweep-$heat" "$d/fit-$heat" \

@@ -637,7 +637,7 @@ def batched(
         profiles = 0 if force is None else (n_profiles if per_config_mix else 1)
         program = _Program(plant, opts, layout, profiles, mix_rows, has_plant, dtype)
         mode = "forward" if opts.kernel == "pallas-jvp" else "reverse"
-        out = _differentiable(program, n_out, padded, interpret, mode)(
+        out = _differentiable(program, n_out, padded, interpret, mode, size)(
             cfg, ref, *operands
         )
         out = out[:, :size].reshape((n_out,) + tuple(batch_shape))
@@ -657,7 +657,12 @@ def batched(
 
 
 def _differentiable(
-    program: _Program, n_out: int, padded: int, interpret: bool, mode: str = "reverse"
+    program: _Program,
+    n_out: int,
+    padded: int,
+    interpret: bool,
+    mode: str = "reverse",
+    size: int | None = None,
 ):
     """``(cfg, ref, force?) -> out`` by the forward kernel, with one derivative rule.
 
@@ -697,7 +702,7 @@ def _differentiable(
         return (_by_row(outs[0], n_out), *outs[1:])
 
     if mode == "forward":
-        return _forward_mode(program, run, n_out, padded, interpret)
+        return _forward_mode(program, run, n_out, padded, interpret, size or padded)
 
     @jax.custom_vjp
     def fn(cfg, ref, *operands):
@@ -741,12 +746,16 @@ def _differentiable(
     return fn
 
 
-def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bool):
+def _forward_mode(
+    program: _Program, run, n_out: int, padded: int, interpret: bool, size: int
+):
     """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
     values, with a `jax.custom_jvp` rule that launches `_tangent_kernel` alone: it computes
     the values beside their tangent, so a tangent costs one kernel and one compile. Where the
     batch is one block (``padded == BLOCK``: a fit's few starts) it runs a program a
-    configuration (`_Program.one_each`), else a program a block.
+    configuration (`_Program.one_each`), for the ``size`` configurations there are and not
+    for the block's padding (their outputs are never read, nor written), else a program a
+    block.
 
     Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a parameter)
     the tangent kernel runs one program a tangent and configuration or block, and each
@@ -774,7 +783,7 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
         both = pl.pallas_call(
             _tangent_kernel(program),
             out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
-            grid=(padded // block,),
+            grid=(size if one_each else padded // block,),
             in_specs=[
                 _block(2 * p_rows, block),
                 _whole(ref),
@@ -789,7 +798,10 @@ def _forward_mode(program: _Program, run, n_out: int, padded: int, interpret: bo
             ref,
             *operands,
         )
-        rows = both[:, : 2 * n_out].T if one_each else _by_row(both, 2 * n_out)
+        if one_each:  # the padding's rows, never written, as zeros
+            rows = jnp.pad(both[:size, : 2 * n_out].T, ((0, 0), (0, padded - size)))
+        else:
+            rows = _by_row(both, 2 * n_out)
         return rows[:n_out], rows[n_out:]
 
     tangent = jax.custom_batching.custom_vmap(launch)
