@@ -82,8 +82,8 @@ class Problem:
 
     @functools.cached_property
     def task_reference(self):
-        """The task's reference (`bioimp.tasks.Task.reference`: a DMP fit, a fifth of a second
-        for pouring), fitted once for every simulation of the problem."""
+        """The task's reference (`bioimp.tasks.Task.reference`: a DMP fit), fitted once for
+        every simulation of the problem."""
         return self.task.reference()
 
     @functools.cached_property
@@ -248,7 +248,7 @@ def _per_start_losses(problem: Problem, truncate_every=None):
 def _kernel(problem: Problem) -> str:
     """The chain backend's loop for the fit's loss (`bioimp.sim.SimOptions.kernel`): on a GPU
     its Pallas kernels with the rule of the fit's gradient mode, ``"pallas"`` (reverse) or
-    ``"pallas-jvp"`` (forward: the tangent kernel, one program a tangent and block of starts),
+    ``"pallas-jvp"`` (forward: the tangent kernel, one program a tangent and start),
     as ``"auto"`` leaves them out of every traced call (it cannot tell `jax.grad` from
     `jax.jvp`); else ``"auto"``."""
     if problem.backend == "chain" and jax.default_backend() == "gpu":

@@ -38,8 +38,8 @@ Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): a tan
 runs the steps with each step's `jax.jvp`, the tangent of the gains (and plants) carried beside
 the state in registers, and writes the outputs and their tangent (the forward kernel runs only
 where no tangent is asked for). Under `jax.vmap` over tangents (a fit's forward-mode gradient:
-one tangent a parameter) the tangent kernel is batched, one program a tangent and block, and
-the values stay unbatched. Reverse mode
+one tangent a parameter) the tangent kernel is batched, one program a tangent and block (a
+tangent and configuration, where the batch is one block), and the values stay unbatched. Reverse mode
 through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
 is refused by name. ``kernel="auto"`` runs the XLA loop for every traced call.
 
@@ -520,12 +520,11 @@ def _tangent_kernel(program: _Program):
     A program runs one configuration (``program.one_each``: every value a scalar, its row read
     and its outputs written value by value, in order) or a block of `BLOCK` (one load of the
     block's rows and one store, `_columns` and `_joined`). Triton's coalescing pass walks the
-    whole kernel from every load and store of a tensor, in a time that grows with the square
-    of the kernel's size, and the tangent kernel is 2.7 times the forward kernel's size: with
-    scalars there are none to walk from, and its Triton compile falls by about 60 % (on the
-    2-core host, Triton 3.9 for sm_90: 24.7 s to 9.3 s, the pass from 12.2 s to 0.1 s). With
-    a few configurations (a fit's starts) a program each loses nothing, each step's latency
-    being one thread's either way.
+    whole kernel from every load and store of a tensor, in a time that grows faster than the
+    kernel's size, and the tangent kernel is the largest: with scalars there is no
+    tensor access to walk from, and most of its compile goes (BENCHMARKS.md). With a few
+    configurations (a fit's starts) a program each loses nothing, each step's latency being
+    one thread's either way.
 
     The reference and the force rows carry no tangent (`_differentiable` refuses one for the
     reference; the force profiles are data to `bioimp.simulate`). Truncated backpropagation
