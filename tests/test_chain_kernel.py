@@ -251,13 +251,17 @@ def _assert_grads_close(got, want, rtol):
         np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max())
 
 
-@pytest.mark.parametrize("truncate_every, mix", [(None, "per-config"), (7, "shared")])
-def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix):
+@pytest.mark.parametrize(
+    "truncate_every, mix, batch",
+    [(None, "per-config", 5), (7, "shared", 5), (None, "per-config", 33)],
+)
+def test_the_kernels_gradient_equals_the_xla_loops(arm, truncate_every, mix, batch):
     """`jax.grad` through the kernels' reverse-mode rule against the XLA loop's, float64:
     with respect to the gains, the plant and the DMP's goal (the reference's cotangent,
     shared by the batch), whole or truncated, with two wrench profiles mixed per
-    configuration or once for the batch."""
-    steps, batch = 40, 5
+    configuration or once for the batch. 5 configurations run a program each, 33 a block
+    each."""
+    steps = 40
     rng = np.random.default_rng(4)
     force = np.zeros((2, steps, 6))
     force[0, :, 2] = 5.0
@@ -379,6 +383,19 @@ def test_the_kernel_lowers_for_cuda(baxter):
     )
     assert text.count("__gpu$xla.gpu.triton") == 3
     assert "bioimp_chain_loop" in text and "bioimp_chain_loop_reverse" in text
+    # a fit's few starts: a program a configuration, its values scalars
+    few = lambda a: a[:8]
+    few_args = (
+        jax.tree_util.tree_map(few, g),
+        ref,
+        force,
+        few(weights),
+        jax.tree_util.tree_map(few, plant),
+    )
+    text = _cuda_module(
+        lambda *a: (fn(*a), jax.grad(loss, argnums=(0, 2, 3, 4))(*a)), few_args
+    )
+    assert text.count("__gpu$xla.gpu.triton") == 3
     # the forward-mode rule: the tangent kernel alone, batched over tangents, gives the values
     fn = _chain_kernel.batched(
         prepared,
@@ -399,16 +416,7 @@ def test_the_kernel_lowers_for_cuda(baxter):
     text = _cuda_module(pushed, args)
     assert text.count("__gpu$xla.gpu.triton") == 1
     assert "bioimp_chain_loop_tangent" in text
-    # a fit's few starts: a program a configuration, its values scalars
-    few = lambda a: a[:8]
-    args = (
-        jax.tree_util.tree_map(few, g),
-        ref,
-        force,
-        few(weights),
-        jax.tree_util.tree_map(few, plant),
-    )
-    text = _cuda_module(pushed, args)
+    text = _cuda_module(pushed, few_args)  # a program a configuration
     assert text.count("__gpu$xla.gpu.triton") == 1
 
 

@@ -43,6 +43,13 @@ tangent and configuration, where the batch is one block), and the values stay un
 through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
 is refused by name. ``kernel="auto"`` runs the XLA loop for every traced call.
 
+A batch of one block (up to `BLOCK` configurations: a fit's starts) runs a program a
+configuration instead, every value a scalar, read and written value by value
+(`_Program.one_each`): Triton's coalescing pass walks the whole kernel from each load and store
+of a tensor, in a time that grows faster than the kernel's size, so the large kernels (the
+tangent and the reverse ones) compile in a fraction of the time (BENCHMARKS.md), while a few
+configurations lose nothing, each step's latency being one thread's either way.
+
 What it runs: no traces, and one reference for the whole batch (a DMP is rolled out once,
 outside the kernel, as the loop would roll it out; a goal or tau per configuration is not
 run here). `unsupported` names what keeps a call out. On a CPU the kernels run in Pallas's
@@ -212,8 +219,20 @@ class _Program:
         self.nominal = _constant_params(plant.chain)
 
     def load_theta(self, cfg_ref) -> list:
-        """The block's inputs from the (BLOCK, rows) ref, in one load (`_columns`)."""
+        """The block's inputs from the (BLOCK, rows) ref, in one load (`_columns`), or with
+        ``one_each`` the configuration's from its (1, rows) ref, value by value."""
+        if self.one_each:
+            return [cfg_ref[0, j] for j in range(len(self.layout))]
         return self.theta_of(_columns(cfg_ref[...], len(self.layout)))
+
+    def store(self, ref, values, at=()) -> None:
+        """``values`` into ``ref[at]``: one store of the block (`_joined`), or with
+        ``one_each`` value by value, in order."""
+        if self.one_each:
+            for j, v in enumerate(values):
+                ref[(*at, 0, j)] = v
+        else:
+            ref[at if at else ...] = _joined(values)
 
     def theta_of(self, columns) -> list:
         """The block's inputs from its `_layout` rows as (BLOCK, 1) columns (scalars with
@@ -429,12 +448,12 @@ def _forward_kernel(program: _Program, store_residuals: bool):
 
         def body(t, carry):
             if store_residuals:
-                outs[1][t] = _joined([carry[c] for c in kept])
+                program.store(outs[1], [carry[c] for c in kept], (t,))
             x_row, f_row = program.rows(ref_ref, force_ref, t)
             return program.step(carry, theta, x_row, f_row)
 
         carry = jax.lax.fori_loop(0, steps, body, program.init(theta, x0))
-        out_ref[...] = _joined(program.outputs(carry))
+        program.store(out_ref, program.outputs(carry))
 
     return kernel
 
@@ -461,11 +480,16 @@ def _backward_kernel(program: _Program, want_ref: bool):
         rest = rest[1:] if n_profiles else rest
         res_ref, dcfg_ref, *dref = rest
         dref_ref = dref[0] if want_ref else None
-        columns = _columns(both_ref[...], both_ref.shape[1])
-        theta = program.theta_of(columns[:p_rows])
-        zero = jnp.zeros((BLOCK, 1), dtype)
+        if program.one_each:
+            n_rows = len(program.layout)
+            theta = [both_ref[0, j] for j in range(n_rows)]
+            g_out = [both_ref[0, p_rows + i] for i in range(n_out)]
+        else:
+            columns = _columns(both_ref[...], both_ref.shape[1])
+            theta = program.theta_of(columns[:p_rows])
+            g_out = columns[p_rows : p_rows + n_out]
+        zero = jnp.zeros(program.shape, dtype)
         g_carry = [zero] * n_carry
-        g_out = columns[p_rows : p_rows + n_out]
         for i, c in enumerate(program.output_positions()):
             g_carry[c] = g_carry[c] + g_out[i]
         g_theta = [jnp.zeros_like(a) for a in theta]
@@ -475,9 +499,15 @@ def _backward_kernel(program: _Program, want_ref: bool):
             g_carry, g_theta = state
             t = steps - 1 - i
             carry = [zero] * n_carry
-            stored = _columns(res_ref[t], _pow2(len(kept)))  # as `_joined` wrote them
-            for c, at in zip(kept, _joined_positions(len(kept)), strict=True):
-                carry[c] = stored[at]
+            if program.one_each:
+                for k, c in enumerate(kept):
+                    carry[c] = res_ref[t, 0, k]
+            else:
+                stored = _columns(
+                    res_ref[t], _pow2(len(kept))
+                )  # as `_joined` wrote them
+                for c, at in zip(kept, _joined_positions(len(kept)), strict=True):
+                    carry[c] = stored[at]
             x_row, f_row = program.rows(ref_ref, force_ref, t)
             if want_ref:
                 _, pull = jax.vjp(
@@ -504,7 +534,12 @@ def _backward_kernel(program: _Program, want_ref: bool):
         _, pull = jax.vjp(program.init, theta, x0)
         g_th, g_x0 = pull(g_carry)
         totals = [a + b for a, b in zip(g_theta, g_th, strict=True)]
-        dcfg_ref[...] = _joined([a if a.ndim == 2 else a[:, None] for a in totals])
+        program.store(
+            dcfg_ref,
+            totals
+            if program.one_each
+            else [a if a.ndim == 2 else a[:, None] for a in totals],
+        )
         if want_ref:
             for j in range(n):
                 dref_ref[0, 0, j] = dref_ref[0, 0, j] + block_sum(g_x0[j])
@@ -517,14 +552,8 @@ def _tangent_kernel(program: _Program):
     its inputs carried beside the carry (`jax.jvp` of each step, traced inside the kernel),
     and at the end the outputs and their tangent side by side.
 
-    A program runs one configuration (``program.one_each``: every value a scalar, its row read
-    and its outputs written value by value, in order) or a block of `BLOCK` (one load of the
-    block's rows and one store, `_columns` and `_joined`). Triton's coalescing pass walks the
-    whole kernel from every load and store of a tensor, in a time that grows faster than the
-    kernel's size, and the tangent kernel is the largest: with scalars there is no
-    tensor access to walk from, and most of its compile goes (BENCHMARKS.md). With a few
-    configurations (a fit's starts) a program each loses nothing, each step's latency being
-    one thread's either way.
+    A program runs one configuration (``program.one_each``) or a block of `BLOCK`, as every
+    kernel here (the module docstring).
 
     The reference and the force rows carry no tangent (`_differentiable` refuses one for the
     reference; the force profiles are data to `bioimp.simulate`). Truncated backpropagation
@@ -539,7 +568,7 @@ def _tangent_kernel(program: _Program):
         force_ref = rest[0] if n_profiles else None
         t_out_ref = rest[-1]
         if program.one_each:
-            columns = [both_ref[0, j] for j in range(2 * width)]
+            columns = [both_ref[0, j] for j in range(width + rows)]
         else:  # the rows and their tangents side by side, one load (`_columns`)
             columns = _columns(both_ref[...], 2 * width)
         theta = program.theta_of(columns[:rows])
@@ -563,12 +592,7 @@ def _tangent_kernel(program: _Program):
             )
 
         carry, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
-        values = program.outputs(carry) + program.outputs(t_carry)
-        if program.one_each:
-            for j, v in enumerate(values):
-                t_out_ref[0, j] = v
-        else:
-            t_out_ref[...] = _joined(values)
+        program.store(t_out_ref, program.outputs(carry) + program.outputs(t_carry))
 
     return kernel
 
@@ -634,7 +658,17 @@ def batched(
         n_out = len(_ACC_SCALARS) + 2 * n
         # the force operand's profiles: each mixed in the kernel, or the one premixed wrench
         profiles = 0 if force is None else (n_profiles if per_config_mix else 1)
-        program = _Program(plant, opts, layout, profiles, mix_rows, has_plant, dtype)
+        # a batch of one block runs a program a configuration (`_Program.one_each`)
+        program = _Program(
+            plant,
+            opts,
+            layout,
+            profiles,
+            mix_rows,
+            has_plant,
+            dtype,
+            one_each=padded == BLOCK,
+        )
         mode = "forward" if opts.kernel == "pallas-jvp" else "reverse"
         out = _differentiable(program, n_out, padded, interpret, mode, size)(
             cfg, ref, *operands
@@ -672,19 +706,29 @@ def _differentiable(
     values and the tangent of ``cfg`` in one launch (`_forward_mode`); reverse mode
     through it is JAX's error (a Pallas call has no transpose). ``kernel="auto"`` runs traced
     calls on the XLA loop."""
-    grid = padded // BLOCK
+    size = size or padded
+    # a program a configuration (the batch's, not the block's padding) or a block
+    block = 1 if program.one_each else BLOCK
+    grid = size if program.one_each else padded // BLOCK
     n_rows = len(program.layout)
     n_kept = len(program.residual_positions())
     steps, dtype = program.opts.n_steps, program.dtype
     # in the kernels a block's rows are one (BLOCK, 2^k) load or store (`_columns`, `_joined`)
     p_rows, p_out, p_kept = _pow2(n_rows), _pow2(n_out), _pow2(n_kept)
     res_shape = jax.ShapeDtypeStruct((steps, padded, p_kept), dtype)
-    res_spec = pl.BlockSpec((steps, BLOCK, p_kept), lambda i: (0, i, 0))
+    res_spec = pl.BlockSpec((steps, block, p_kept), lambda i: (0, i, 0))
+
+    def rows_of(table, count):
+        """What a kernel stored, (padded, 2^k) -> (count, padded); the padding's rows, which a
+        program a configuration never writes, as zeros."""
+        if program.one_each:
+            return jnp.pad(table[:size, :count].T, ((0, 0), (0, padded - size)))
+        return _by_row(table, count)
 
     def run(store, cfg, ref, *operands):
         kernel = _forward_kernel(program, store)
         shapes = [jax.ShapeDtypeStruct((padded, p_out), dtype)]
-        specs = [_block(p_out)]
+        specs = [_block(p_out, block)]
         if store:
             shapes.append(res_shape)
             specs.append(res_spec)
@@ -692,16 +736,22 @@ def _differentiable(
             kernel,
             out_shape=tuple(shapes),
             grid=(grid,),
-            in_specs=[_block(p_rows), _whole(ref), *(_whole(a) for a in operands)],
+            in_specs=[
+                _block(p_rows, block),
+                _whole(ref),
+                *(_whole(a) for a in operands),
+            ],
             out_specs=tuple(specs),
             interpret=interpret,
             compiler_params=_compiler_params(),
             name="bioimp_chain_loop",
         )(_by_config(cfg, p_rows), ref, *operands)
-        return (_by_row(outs[0], n_out), *outs[1:])
+        return (rows_of(outs[0], n_out), *outs[1:])
 
     if mode == "forward":
-        return _forward_mode(program, run, n_out, padded, interpret, size or padded)
+        return _forward_mode(
+            program, run, n_out, padded, interpret, (block, grid, rows_of)
+        )
 
     @jax.custom_vjp
     def fn(cfg, ref, *operands):
@@ -718,8 +768,8 @@ def _differentiable(
             g_out = jnp.zeros(g_out.shape, g_out.dtype)
         kernel = _backward_kernel(program, want_ref)
         shapes = [jax.ShapeDtypeStruct((padded, p_rows), dtype)]
-        specs = [_block(p_rows)]
-        if want_ref:  # each block's share, summed below
+        specs = [_block(p_rows, block)]
+        if want_ref:  # each program's share, summed below
             shapes.append(jax.ShapeDtypeStruct((grid, *ref.shape), dtype))
             specs.append(pl.BlockSpec((1, *ref.shape), lambda i: (i, 0, 0)))
         both = _side_by_side(_by_config(cfg, p_rows), _by_config(g_out, p_out))
@@ -728,7 +778,7 @@ def _differentiable(
             out_shape=tuple(shapes),
             grid=(grid,),
             in_specs=[
-                _block(both.shape[1]),
+                _block(both.shape[1], block),
                 _whole(ref),
                 *(_whole(a) for a in operands),
                 res_spec,
@@ -739,41 +789,27 @@ def _differentiable(
             name="bioimp_chain_loop_reverse",
         )(both, ref, *operands, res)
         d_ref = grads[1].sum(axis=0) if want_ref else None
-        return (_by_row(grads[0], n_rows), d_ref, *(None for _ in operands))
+        return (rows_of(grads[0], n_rows), d_ref, *(None for _ in operands))
 
     fn.defvjp(fwd, bwd, symbolic_zeros=True)
     return fn
 
 
 def _forward_mode(
-    program: _Program, run, n_out: int, padded: int, interpret: bool, size: int
+    program: _Program, run, n_out: int, padded: int, interpret: bool, programs
 ):
     """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
     values, with a `jax.custom_jvp` rule that launches `_tangent_kernel` alone: it computes
-    the values beside their tangent, so a tangent costs one kernel and one compile. Where the
-    batch is one block (``padded == BLOCK``: a fit's few starts) it runs a program a
-    configuration (`_Program.one_each`), for the ``size`` configurations there are and not
-    for the block's padding (their outputs are never read, nor written), else a program a
-    block.
+    the values beside their tangent, so a tangent costs one kernel and one compile.
+    ``programs`` is `_differentiable`'s ``(block, grid, rows_of)``: a program a configuration
+    or a block, how many, and what a kernel's stored table holds.
 
     Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a parameter)
     the tangent kernel runs one program a tangent and configuration or block, and each
     computes the values; the rule (`jax.custom_batching.custom_vmap`) returns the first
     tangent's as the values, unbatched, where nothing but the tangent is batched, as the
     values of `jax.jvp` are (``jax.vmap(push, out_axes=(None, 0))`` holds)."""
-    one_each = padded == BLOCK
-    if one_each:
-        program = _Program(
-            program.plant,
-            program.opts,
-            program.layout,
-            program.n_profiles,
-            program.per_config_mix,
-            program.has_plant,
-            program.dtype,
-            one_each=True,
-        )
-    block = 1 if one_each else BLOCK
+    block, grid, rows_of = programs
     p_rows, p_both = _pow2(len(program.layout)), _pow2(2 * n_out)
     SymbolicZero = jax.custom_derivatives.SymbolicZero
 
@@ -782,7 +818,7 @@ def _forward_mode(
         both = pl.pallas_call(
             _tangent_kernel(program),
             out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
-            grid=(size if one_each else padded // block,),
+            grid=(grid,),
             in_specs=[
                 _block(2 * p_rows, block),
                 _whole(ref),
@@ -797,10 +833,7 @@ def _forward_mode(
             ref,
             *operands,
         )
-        if one_each:  # the padding's rows, never written, as zeros
-            rows = jnp.pad(both[:size, : 2 * n_out].T, ((0, 0), (0, padded - size)))
-        else:
-            rows = _by_row(both, 2 * n_out)
+        rows = rows_of(both, 2 * n_out)
         return rows[:n_out], rows[n_out:]
 
     tangent = jax.custom_batching.custom_vmap(launch)
