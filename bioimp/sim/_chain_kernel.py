@@ -503,9 +503,8 @@ def _backward_kernel(program: _Program, want_ref: bool):
                 for k, c in enumerate(kept):
                     carry[c] = res_ref[t, 0, k]
             else:
-                stored = _columns(
-                    res_ref[t], _pow2(len(kept))
-                )  # as `_joined` wrote them
+                # the row as `_joined` wrote it
+                stored = _columns(res_ref[t], _pow2(len(kept)))
                 for c, at in zip(kept, _joined_positions(len(kept)), strict=True):
                     carry[c] = stored[at]
             x_row, f_row = program.rows(ref_ref, force_ref, t)
@@ -534,12 +533,9 @@ def _backward_kernel(program: _Program, want_ref: bool):
         _, pull = jax.vjp(program.init, theta, x0)
         g_th, g_x0 = pull(g_carry)
         totals = [a + b for a, b in zip(g_theta, g_th, strict=True)]
-        program.store(
-            dcfg_ref,
-            totals
-            if program.one_each
-            else [a if a.ndim == 2 else a[:, None] for a in totals],
-        )
+        if not program.one_each:  # the law's scalars are (BLOCK,) vectors in a block
+            totals = [a if a.ndim == 2 else a[:, None] for a in totals]
+        program.store(dcfg_ref, totals)
         if want_ref:
             for j in range(n):
                 dref_ref[0, 0, j] = dref_ref[0, 0, j] + block_sum(g_x0[j])
