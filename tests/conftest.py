@@ -5,6 +5,8 @@ import contextlib
 import os
 import pathlib
 import shutil
+import subprocess
+import sys
 import tempfile
 
 # XLA:CPU compiles the tests' programs with LLVM's optimisations off: the same HLO programs
@@ -82,3 +84,11 @@ def smooth_demo():
     return bioimp.demos.reach_with_detour(
         NEUTRAL, NEUTRAL + REACH, 3.0, DT, amplitude=0.2
     )
+
+
+def fresh_python(code: str) -> str:
+    """``code`` run in a fresh interpreter (nothing imported yet); its stdout. Raises where it
+    fails."""
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout

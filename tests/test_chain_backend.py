@@ -4,8 +4,6 @@ refuses, the default backend's choice, and the sweep and fit records of the back
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +13,8 @@ import pytest
 import bioimp
 from bioimp import adaptation, demos, dmp, sim, tasks
 from bioimp.errors import BioimpError
+
+from .conftest import fresh_python
 
 # float64 on both sides, the same arithmetic in another order (`bioimp.sim._chain`): 2000 steps
 # of a closed loop agree far below this
@@ -377,9 +377,7 @@ def test_a_chain_run_never_imports_mjx():
         "print('mujoco.mjx' in sys.modules)\n"
         "print(sim.mjx_backend.static_indexing('gathers'), 'mujoco.mjx' in sys.modules)\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout.split("\n")
+    out = fresh_python(code).split("\n")
     assert out[:2] == ["False", "gathers True"]
 
 

@@ -10,6 +10,8 @@ import pytest
 from bioimp import bench, cli, sim
 from bioimp.errors import BioimpError
 
+from .conftest import fresh_python
+
 
 def test_demo_runs_stage_1_and_the_closed_loop(capsys):
     assert cli.main(["demo", "--duration", "1.0", "--backend", "mujoco"]) == 0
@@ -320,8 +322,6 @@ def test_bench_package_uses_only_public_bioimp():
 def test_commands_that_compute_nothing_do_not_load_the_simulator(argv):
     """Listing and help import neither JAX nor MuJoCo (a fresh interpreter); the time they
     take is measured by scripts/startup_time.py, not here."""
-    import subprocess
-    import sys
 
     code = (
         "import sys\n"
@@ -333,17 +333,13 @@ def test_commands_that_compute_nothing_do_not_load_the_simulator(argv):
         "heavy = sorted(m for m in ('jax', 'mujoco', 'scipy') if m in sys.modules)\n"
         "print('loaded:', heavy)\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
+    out = fresh_python(code)
     assert out.strip().endswith("loaded: []"), out
 
 
 def test_every_public_subpackage_is_reached_from_the_package():
     """``import bioimp`` then ``bioimp.tasks.get(...)`` (as the docstrings write it), for each
     public module, in a fresh interpreter; none of them is loaded before it is reached."""
-    import subprocess
-    import sys
 
     import bioimp
 
@@ -355,9 +351,7 @@ def test_every_public_subpackage_is_reached_from_the_package():
         "    assert getattr(bioimp, name).__name__ == 'bioimp.' + name, name\n"
         "print(bioimp.tasks.get('pouring').name)\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
+    out = fresh_python(code)
     assert "early: []" in out and out.strip().endswith("pouring"), out
     assert {"tasks", "fit", "sweep", "sensitivity", "params"} <= set(bioimp._SUBMODULES)
     assert set(bioimp._SUBMODULES) <= set(bioimp.__all__)
