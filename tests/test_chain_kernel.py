@@ -9,6 +9,7 @@ and the kernels' lowering for CUDA. On a CPU the kernel runs in Pallas's interpr
 import dataclasses
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -348,6 +349,57 @@ def test_the_tangent_kernel_equals_the_xla_loops_jvp(arm, truncate_every, batch)
         )
         with pytest.raises(BioimpError, match="not of the reference"):
             jax.jvp(moved_goal, (ref.goal,), (jnp.ones_like(ref.goal),))
+
+
+def _kernel_equations(jaxpr) -> dict:
+    """Each Pallas kernel's name -> the equations of its body, nested loops included."""
+
+    def count(j):
+        total = 0
+        for eqn in j.eqns:
+            total += 1
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                total += count(sub)
+        return total
+
+    found = {}
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            kernel = eqn.params["jaxpr"]
+            found[kernel.debug_info.func_name] = count(kernel)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            found.update(_kernel_equations(sub))
+    return found
+
+
+def test_the_tangent_kernel_carries_only_the_rows_with_a_tangent(arm):
+    """A tangent of the gains' beta alone (a fit of beta) traces a tangent kernel without the
+    other rows' terms: fewer equations than a tangent of every gain, the same values."""
+    steps = 6
+    with jax.enable_x64(True):
+        ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float64)
+        g = _gains(2, 3, jnp.float64, seed=5)
+        loss = lambda g: _loss(arm, ref, g, steps, "pallas-jvp")
+        t_all = jax.tree_util.tree_map(jnp.ones_like, g)
+        beta_only = lambda beta: loss(dataclasses.replace(g, beta=beta))
+        every = jax.make_jaxpr(lambda t: jax.jvp(loss, (g,), (t,)))(t_all).jaxpr
+        beta = jax.make_jaxpr(lambda t: jax.jvp(beta_only, (g.beta,), (t,)))(
+            t_all.beta
+        ).jaxpr
+        n_every = _kernel_equations(every)["bioimp_chain_loop_tangent"]
+        n_beta = _kernel_equations(beta)["bioimp_chain_loop_tangent"]
+        assert n_beta < n_every
+        with_every = jax.jvp(
+            loss,
+            (g,),
+            (
+                dataclasses.replace(
+                    jax.tree_util.tree_map(jnp.zeros_like, g), beta=t_all.beta
+                ),
+            ),
+        )
+        with_beta = jax.jvp(beta_only, (g.beta,), (t_all.beta,))
+        _assert_grads_close(with_beta, with_every, 1e-12)
 
 
 def _cuda_module(fn, args) -> str:

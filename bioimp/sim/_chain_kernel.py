@@ -37,7 +37,8 @@ TypeError about a custom_vjp function).
 Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): a tangent kernel
 runs the steps with each step's `jax.jvp`, the tangent of the gains (and plants) carried beside
 the state in registers, and writes the outputs and their tangent (the forward kernel runs only
-where no tangent is asked for). Under `jax.vmap` over tangents (a fit's forward-mode gradient:
+where no tangent is asked for). Only the inputs with a tangent carry one (the gains a fit
+moves: JAX's symbolic zeros mark the others), and the flag sums none. Under `jax.vmap` over tangents (a fit's forward-mode gradient:
 one tangent a parameter) the tangent kernel is batched, one program a tangent and block (a
 tangent and configuration, where the batch is one block), and the values stay unbatched. Reverse mode
 through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
@@ -88,6 +89,7 @@ _ACC_SCALARS = (
     "diverged",
     "out_of_range",
 )
+_FLAGS = ("saturated", "diverged", "out_of_range")  # sums of comparisons: no tangent
 
 
 def unsupported(opts: SimOptions, ref_batched: bool) -> str | None:
@@ -234,14 +236,16 @@ class _Program:
         else:
             ref[at if at else ...] = _joined(values)
 
-    def theta_of(self, columns) -> list:
-        """The block's inputs from its `_layout` rows as (BLOCK, 1) columns (scalars with
-        ``one_each``)."""
+    def theta_of(self, columns, rows=None) -> list:
+        """The block's inputs at the `_layout` positions ``rows`` (all of them by default)
+        from their (BLOCK, 1) columns, in that order (scalars with ``one_each``)."""
         if self.one_each:
             return list(columns)
+        rows = range(len(self.layout)) if rows is None else rows
+        law = _LAW_SCALARS[self.opts.law]
         return [
-            columns[i][:, 0] if name in _LAW_SCALARS[self.opts.law] else columns[i]
-            for i, (name, _) in enumerate(self.layout)
+            c[:, 0] if self.layout[i][0] in law else c
+            for i, c in zip(rows, columns, strict=True)
         ]
 
     def _inputs(self, theta):
@@ -424,6 +428,11 @@ class _Program:
         n = self.n
         return [*range(4 * n), 4 * n + _ACC_SCALARS.index("max_abs_error")]
 
+    def flag_positions(self) -> list[int]:
+        """The carry index of each flag sum (`_FLAGS`): changed by comparisons only, so
+        their derivative is zero everywhere it exists."""
+        return [4 * self.n + _ACC_SCALARS.index(name) for name in _FLAGS]
+
     def rows(self, ref_ref, force_ref, t):
         """The step's reference row and force row (lists of scalars) at time ``t``."""
         n = self.n
@@ -486,7 +495,7 @@ def _backward_kernel(program: _Program, want_ref: bool):
             g_out = [both_ref[0, p_rows + i] for i in range(n_out)]
         else:
             columns = _columns(both_ref[...], both_ref.shape[1])
-            theta = program.theta_of(columns[:p_rows])
+            theta = program.theta_of(columns[: len(program.layout)])
             g_out = columns[p_rows : p_rows + n_out]
         zero = jnp.zeros(program.shape, dtype)
         g_carry = [zero] * n_carry
@@ -543,10 +552,15 @@ def _backward_kernel(program: _Program, want_ref: bool):
     return kernel
 
 
-def _tangent_kernel(program: _Program):
+def _tangent_kernel(program: _Program, live: tuple[int, ...]):
     """``(cfg and t_cfg, ref, force?) -> out and t_out`` refs: every step with the tangent of
     its inputs carried beside the carry (`jax.jvp` of each step, traced inside the kernel),
     and at the end the outputs and their tangent side by side.
+
+    Only the `_layout` rows at ``live`` carry a tangent (``t_cfg`` holds theirs, in that
+    order): the others' is zero by construction (a fit's fixed gains), so their terms are left
+    out of the traced step rather than multiplied by zero, and their registers are free. The
+    carry's flags (`_FLAGS`) have no tangent either: they change by comparisons only.
 
     A program runs one configuration (``program.one_each``) or a block of `BLOCK`, as every
     kernel here (the module docstring).
@@ -559,35 +573,73 @@ def _tangent_kernel(program: _Program):
     steps, every = opts.n_steps, opts.truncate_every
     rows = len(program.layout)
     width = _pow2(rows)
+    flags = program.flag_positions()
+    n_carry = 5 * n + len(_ACC_SCALARS)
+    moving = [c for c in range(n_carry) if c not in flags]
 
     def kernel(both_ref, ref_ref, *rest):
         force_ref = rest[0] if n_profiles else None
         t_out_ref = rest[-1]
         if program.one_each:
-            columns = [both_ref[0, j] for j in range(width + rows)]
+            columns = [both_ref[0, j] for j in range(width + len(live))]
         else:  # the rows and their tangents side by side, one load (`_columns`)
-            columns = _columns(both_ref[...], 2 * width)
+            columns = _columns(both_ref[...], both_ref.shape[1])
         theta = program.theta_of(columns[:rows])
-        t_theta = program.theta_of(columns[width : width + rows])  # a selection: linear
+        t_live = program.theta_of(columns[width : width + len(live)], live)
+
+        def with_live(values):
+            """``theta`` with the live rows' values replaced by ``values``."""
+            out = list(theta)
+            for i, v in zip(live, values, strict=True):
+                out[i] = v
+            return out
+
+        def merged(moved, fixed):
+            """The whole carry from its entries with a tangent and the flags."""
+            carry = [None] * n_carry
+            for c, v in zip(moving, moved, strict=True):
+                carry[c] = v
+            for c, v in zip(flags, fixed, strict=True):
+                carry[c] = v
+            return carry
+
+        def step(moved, fixed, values, x_row, f_row):
+            """The step over the entries with a tangent, and the flags' next values."""
+            out = program.step(merged(moved, fixed), with_live(values), x_row, f_row)
+            return [out[c] for c in moving], [out[c] for c in flags]
+
         x0 = [ref_ref[0, j] for j in range(n)]
-        carry, t_carry = jax.jvp(lambda th: program.init(th, x0), (theta,), (t_theta,))
+        th_live = [theta[i] for i in live]
+        start = program.init(theta, x0)
+        moved, t_moved = jax.jvp(
+            lambda values: [program.init(with_live(values), x0)[c] for c in moving],
+            (th_live,),
+            (t_live,),
+        )
+        fixed = [start[c] for c in flags]
 
         def body(t, state):
-            carry, t_carry = state
+            moved, fixed, t_moved = state
             if every is not None:  # the state's tangent stops at a window start
                 cut = (jax.lax.rem(t, jnp.asarray(every, t.dtype)) == 0) & (t > 0)
-                t_carry = [
+                t_moved = [
                     jnp.where(cut, jnp.zeros_like(g), g) if c < 4 * n else g
-                    for c, g in enumerate(t_carry)
+                    for c, g in zip(moving, t_moved, strict=True)
                 ]
             x_row, f_row = program.rows(ref_ref, force_ref, t)
-            return jax.jvp(
-                lambda c, th: program.step(c, th, x_row, f_row),
-                (carry, theta),
-                (t_carry, t_theta),
+            (moved, fixed), (t_moved, _) = jax.jvp(
+                lambda m, v: step(m, fixed, v, x_row, f_row),
+                (moved, th_live),
+                (t_moved, t_live),
             )
+            return moved, fixed, t_moved
 
-        carry, t_carry = jax.lax.fori_loop(0, steps, body, (carry, t_carry))
+        moved, fixed, t_moved = jax.lax.fori_loop(
+            0, steps, body, (moved, fixed, t_moved)
+        )
+        zero = jnp.zeros(program.shape, program.dtype)
+        carry = merged(moved, fixed)
+        t_carry = merged(t_moved, [zero] * len(flags))
         program.store(t_out_ref, program.outputs(carry) + program.outputs(t_carry))
 
     return kernel
@@ -649,8 +701,7 @@ def batched(
             else:
                 a = getattr(plant_params, name)
                 columns.append(flat(a, len(i))[(slice(None), *i)])
-        cfg = jnp.stack([c.astype(dtype) for c in columns])
-        cfg = jnp.pad(cfg, ((0, 0), (0, padded - size)), mode="edge")
+        columns = tuple(c.astype(dtype) for c in columns)
         n_out = len(_ACC_SCALARS) + 2 * n
         # the force operand's profiles: each mixed in the kernel, or the one premixed wrench
         profiles = 0 if force is None else (n_profiles if per_config_mix else 1)
@@ -667,7 +718,7 @@ def batched(
         )
         mode = "forward" if opts.kernel == "pallas-jvp" else "reverse"
         out = _differentiable(program, n_out, padded, interpret, mode, size)(
-            cfg, ref, *operands
+            columns, ref, *operands
         )
         out = out[:, :size].reshape((n_out,) + tuple(batch_shape))
         sums = dict(zip(_ACC_SCALARS, out[: len(_ACC_SCALARS)], strict=True))
@@ -693,7 +744,8 @@ def _differentiable(
     mode: str = "reverse",
     size: int | None = None,
 ):
-    """``(cfg, ref, force?) -> out`` by the forward kernel, with one derivative rule.
+    """``(columns, ref, force?) -> out`` by the forward kernel, with one derivative rule;
+    ``columns`` the `_layout` rows, each (size,), stacked and padded to the kernels' table.
 
     ``mode="reverse"``: a reverse-mode rule (`jax.custom_vjp`), the forward kernel that also
     stores each step's carry, then the reverse kernel; forward mode (`jax.jvp`) through it is
@@ -713,6 +765,10 @@ def _differentiable(
     p_rows, p_out, p_kept = _pow2(n_rows), _pow2(n_out), _pow2(n_kept)
     res_shape = jax.ShapeDtypeStruct((steps, padded, p_kept), dtype)
     res_spec = pl.BlockSpec((steps, block, p_kept), lambda i: (0, i, 0))
+
+    def table(columns):
+        """The (rows, padded) table of ``columns``, the padding's copies of the last."""
+        return jnp.pad(jnp.stack(columns), ((0, 0), (0, padded - size)), mode="edge")
 
     def rows_of(table, count):
         """What a kernel stored, (padded, 2^k) -> (count, padded); the padding's rows, which a
@@ -746,15 +802,16 @@ def _differentiable(
 
     if mode == "forward":
         return _forward_mode(
-            program, run, n_out, padded, interpret, (block, grid, rows_of)
+            program, run, n_out, padded, interpret, (block, grid, rows_of, table)
         )
 
     @jax.custom_vjp
-    def fn(cfg, ref, *operands):
-        return run(False, cfg, ref, *operands)[0]
+    def fn(columns, ref, *operands):
+        return run(False, table(columns), ref, *operands)[0]
 
-    def fwd(cfg, ref, *operands):
-        values = [p.value for p in (cfg, ref, *operands)]
+    def fwd(columns, ref, *operands):
+        values = [table([p.value for p in columns])]
+        values += [p.value for p in (ref, *operands)]
         out, res = run(True, *values)
         return out, (values, res, ref.perturbed)
 
@@ -785,7 +842,8 @@ def _differentiable(
             name="bioimp_chain_loop_reverse",
         )(both, ref, *operands, res)
         d_ref = grads[1].sum(axis=0) if want_ref else None
-        return (rows_of(grads[0], n_rows), d_ref, *(None for _ in operands))
+        d_cfg = rows_of(grads[0], n_rows)[:, :size]
+        return (tuple(d_cfg), d_ref, *(None for _ in operands))
 
     fn.defvjp(fwd, bwd, symbolic_zeros=True)
     return fn
@@ -797,70 +855,86 @@ def _forward_mode(
     """`_differentiable`'s ``mode="forward"``: ``run`` (the forward kernel's launch) for the
     values, with a `jax.custom_jvp` rule that launches `_tangent_kernel` alone: it computes
     the values beside their tangent, so a tangent costs one kernel and one compile.
-    ``programs`` is `_differentiable`'s ``(block, grid, rows_of)``: a program a configuration
-    or a block, how many, and what a kernel's stored table holds.
+    ``programs`` is `_differentiable`'s ``(block, grid, rows_of, table)``: a program a
+    configuration or a block, how many, what a kernel's stored table holds, and the table of
+    the rows.
+
+    The rule's tangent kernel carries the tangent of the rows that have one (JAX's symbolic
+    zeros mark the others: a fit's fixed gains), one kernel for each such set of rows.
 
     Under `jax.vmap` over tangents (a fit's forward-mode gradient: one tangent a parameter)
     the tangent kernel runs one program a tangent and configuration or block, and each
     computes the values; the rule (`jax.custom_batching.custom_vmap`) returns the first
     tangent's as the values, unbatched, where nothing but the tangent is batched, as the
     values of `jax.jvp` are (``jax.vmap(push, out_axes=(None, 0))`` holds)."""
-    block, grid, rows_of = programs
+    block, grid, rows_of, table = programs
     p_rows, p_both = _pow2(len(program.layout)), _pow2(2 * n_out)
     SymbolicZero = jax.custom_derivatives.SymbolicZero
+    rules = {}
 
-    def launch(cfg, t_cfg, ref, *operands):
-        """``(out, t_out)``, each (n_out, padded): the tangent kernel's one launch."""
-        both = pl.pallas_call(
-            _tangent_kernel(program),
-            out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
-            grid=(grid,),
-            in_specs=[
-                _block(2 * p_rows, block),
-                _whole(ref),
-                *(_whole(a) for a in operands),
-            ],
-            out_specs=_block(p_both, block),
-            interpret=interpret,
-            compiler_params=_compiler_params(),
-            name="bioimp_chain_loop_tangent",
-        )(
-            _side_by_side(_by_config(cfg, p_rows), _by_config(t_cfg, p_rows)),
-            ref,
-            *operands,
-        )
-        rows = rows_of(both, 2 * n_out)
-        return rows[:n_out], rows[n_out:]
+    def tangent_of(live: tuple[int, ...]):
+        """The tangent kernel's launch for the rows at ``live``, with its batching rule."""
+        if live in rules:
+            return rules[live]
 
-    tangent = jax.custom_batching.custom_vmap(launch)
+        def launch(cfg, t_cfg, ref, *operands):
+            """``(out, t_out)``, each (n_out, padded): the tangent kernel's one launch."""
+            both = _side_by_side(
+                _by_config(cfg, p_rows), _by_config(t_cfg, _pow2(len(live)))
+            )
+            stored = pl.pallas_call(
+                _tangent_kernel(program, live),
+                out_shape=jax.ShapeDtypeStruct((padded, p_both), program.dtype),
+                grid=(grid,),
+                in_specs=[
+                    _block(both.shape[1], block),
+                    _whole(ref),
+                    *(_whole(a) for a in operands),
+                ],
+                out_specs=_block(p_both, block),
+                interpret=interpret,
+                compiler_params=_compiler_params(),
+                name="bioimp_chain_loop_tangent",
+            )(both, ref, *operands)
+            rows = rows_of(stored, 2 * n_out)
+            return rows[:n_out], rows[n_out:]
 
-    @tangent.def_vmap
-    def _batched(axis_size, in_batched, cfg, t_cfg, ref, *operands):
-        values_batched = any(b for i, b in enumerate(in_batched) if i != 1)
-        in_axes = [0 if b else None for b in in_batched]
-        out, t_out = jax.vmap(launch, in_axes=in_axes, axis_size=axis_size)(
-            cfg, t_cfg, ref, *operands
-        )
-        if not values_batched:  # every program computed the same values
-            out = out[0]
-        return (out, t_out), (values_batched, True)
+        tangent = jax.custom_batching.custom_vmap(launch)
+
+        @tangent.def_vmap
+        def _batched(axis_size, in_batched, cfg, t_cfg, ref, *operands):
+            values_batched = any(b for i, b in enumerate(in_batched) if i != 1)
+            in_axes = [0 if b else None for b in in_batched]
+            out, t_out = jax.vmap(launch, in_axes=in_axes, axis_size=axis_size)(
+                cfg, t_cfg, ref, *operands
+            )
+            if not values_batched:  # every program computed the same values
+                out = out[0]
+            return (out, t_out), (values_batched, True)
+
+        rules[live] = tangent
+        return tangent
 
     @jax.custom_jvp
-    def fn(cfg, ref, *operands):
-        return run(False, cfg, ref, *operands)[0]
+    def fn(columns, ref, *operands):
+        return run(False, table(columns), ref, *operands)[0]
 
     def jvp(primals, tangents):
-        cfg, ref, *operands = primals
-        t_cfg, t_ref = tangents[:2]  # the force profiles' are left out: data
+        columns, ref, *operands = primals
+        t_columns, t_ref = tangents[:2]  # the force profiles' are left out: data
         if not isinstance(t_ref, SymbolicZero):
             raise BioimpError(
                 'kernel: "pallas-jvp" carries the tangents of the gains and plants, not of '
                 'the reference (a DMP goal or tau); give kernel="xla" or "auto"'
             )
-        if isinstance(t_cfg, SymbolicZero):
-            out = run(False, cfg, ref, *operands)[0]
+        live = tuple(
+            i for i, t in enumerate(t_columns) if not isinstance(t, SymbolicZero)
+        )
+        if not live:
+            out = run(False, table(columns), ref, *operands)[0]
             return out, jnp.zeros_like(out)
-        return tangent(cfg, t_cfg, ref, *operands)
+        t_cfg = table([t_columns[i] for i in live])
+        return tangent_of(live)(table(columns), t_cfg, ref, *operands)
 
     fn.defjvp(jvp, symbolic_zeros=True)
     return fn
