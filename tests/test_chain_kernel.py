@@ -485,3 +485,26 @@ def test_a_joined_store_is_read_back_in_order(count):
     assert sorted(at) == sorted(set(at))  # each value its own column
     first = _chain_kernel._columns(joined[:, at], count)
     assert [float(c[0, 0]) for c in first] == list(range(count))
+
+
+def test_the_kernels_float32_sincos_is_within_1_5_ulp():
+    """`sincos_f32` (the kernels' float32 sine and cosine) against float64 numpy on 200,001
+    angles in [-50, 50] rad, zeros and quadrant edges included: within 1.5 ulp of the exact
+    values, as numpy's own float32 sin and cos; its derivative is (cos, -sin)."""
+    x = np.concatenate(
+        [
+            np.linspace(-50.0, 50.0, 200_001),
+            np.pi / 2 * np.arange(-31, 32),
+            np.pi / 4 * np.arange(-63, 64, 2),
+        ]
+    ).astype(np.float32)
+    sin, cos = jax.jit(_chain_kernel.sincos_f32)(jnp.asarray(x))
+    exact = x.astype(np.float64)
+    for got, want in ((sin, np.sin(exact)), (cos, np.cos(exact))):
+        ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
+        assert np.max(np.abs(np.asarray(got, np.float64) - want) / ulp) <= 1.5
+    (s, c), (ds, dc) = jax.jvp(
+        _chain_kernel.sincos_f32, (x[:5],), (np.ones(5, np.float32),)
+    )
+    np.testing.assert_array_equal(ds, c)
+    np.testing.assert_array_equal(dc, -s)

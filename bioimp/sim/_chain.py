@@ -621,11 +621,16 @@ class Kinematics:
         )
 
 
-def _hinge_rotation(axis, angle):
+def _sincos(angle):
+    """(sin, cos) of a scalar array: JAX's own functions."""
+    return jnp.sin(angle), jnp.cos(angle)
+
+
+def _hinge_rotation(axis, angle, sincos=_sincos):
     """The rotation by ``angle`` (rad, a scalar array) about the constant unit axis ``a``:
     Rodrigues' I + sin [a]x + (1 - cos) (a a^T - I), with the constant factors formed first so
     that a coordinate axis keeps its own row and column exact (and its zeros unformed)."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
+    s, c = sincos(angle)
     v = 1.0 - c
     skew = (
         (0.0, -axis[2], axis[1]),
@@ -647,13 +652,17 @@ def _hinge_rotation(axis, angle):
     return tuple(out)
 
 
-def kinematics(chain: Chain, q, _anchor_only: bool = False) -> Kinematics:
+def kinematics(
+    chain: Chain, q, _anchor_only: bool = False, sincos=_sincos
+) -> Kinematics:
     """Body, joint and end-effector-site poses at joint angles ``q`` (nv,) rad.
 
     Args:
       chain: the model.
       q: (nv,) joint angles (``qpos``), rad, or a sequence of nv scalar arrays; its dtype is
         the result's.
+      sincos: ``angle -> (sin, cos)`` of each joint's turn (JAX's by default; the fused
+        kernel's float32 one is shorter code, `bioimp.sim._chain_kernel.sincos_f32`).
 
     Returns:
       `Kinematics` (independent of the plant's parameters).
@@ -680,7 +689,7 @@ def kinematics(chain: Chain, q, _anchor_only: bool = False) -> Kinematics:
             if _anchor_only:
                 break
             angle = q[dof] - chain.qpos0[dof]
-            r = _matmul(r, _hinge_rotation(chain.jnt_axis[dof], angle))
+            r = _matmul(r, _hinge_rotation(chain.jnt_axis[dof], angle, sincos))
             p = _vsub(anchor, _matvec(r, jpos))
         rot.append(r)
         pos.append(p)

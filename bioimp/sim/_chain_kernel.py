@@ -154,6 +154,48 @@ def _layout(plant, opts: SimOptions, per_config_mix: int, has_plant: bool):
     return rows
 
 
+# sincos_f32: pi/2 in three float32 parts (Cody-Waite), and the minimax coefficients of sin
+# and cos on [-pi/4, pi/4], highest order first
+_HALF_PI_F32 = (1.5707963705062866, -4.371138828673793e-08, -1.7763568394002505e-15)
+_SIN_F32 = (2.86567956e-6, -1.98559923e-4, 8.33338592e-3, -1.66666672e-1)
+_COS_F32 = (2.44677067e-5, -1.38877297e-3, 4.16666567e-2, -5.0e-1)
+
+
+@jax.custom_jvp
+def sincos_f32(x):
+    """(sin x, cos x) of a float32 scalar array in about 30 operations, within 1.5 ulp of the
+    exact values for |x| <= 50 (tests/test_chain_kernel.py), as close as a libm's float32 sin.
+
+    A kernel's loop must fit the GPU's instruction cache, and two calls of libdevice's sinf and
+    cosf are several hundred instructions a joint, each with its own branch to a slow path for
+    large arguments: the angle is reduced once by the nearest multiple j of pi/2 (three
+    products, Cody-Waite), both polynomials are evaluated on the remainder, and j's quadrant
+    picks and signs them. Beyond |x| of about 1e4 the reduction loses accuracy (a joint angle
+    is a few radians). The derivative is (cos x, -sin x), not the polynomials'."""
+    j = jnp.floor(x * (2.0 / math.pi) + 0.5)
+    r = x
+    for part in _HALF_PI_F32:
+        r = r - j * part
+    r2 = r * r
+    p_sin, p_cos = _SIN_F32[0], _COS_F32[0]
+    for a, b in zip(_SIN_F32[1:], _COS_F32[1:], strict=True):
+        p_sin, p_cos = p_sin * r2 + a, p_cos * r2 + b
+    s, c = r + (r * r2) * p_sin, p_cos * r2 + 1.0
+    quadrant = j - 4.0 * jnp.floor(j * 0.25)  # 0, 1, 2 or 3
+    odd = (quadrant == 1.0) | (quadrant == 3.0)
+    sin, cos = jnp.where(odd, c, s), jnp.where(odd, s, c)
+    sin = jnp.where(quadrant >= 2.0, -sin, sin)
+    cos = jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos, cos)
+    return sin, cos
+
+
+@sincos_f32.defjvp
+def _sincos_f32_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    sin, cos = sincos_f32(x)
+    return (sin, cos), (cos * t, -sin * t)
+
+
 def _clamp(x, lo, hi):
     """x clamped to the constant [lo, hi]; an infinite bound forms no operation."""
     if np.isfinite(lo):
@@ -312,7 +354,8 @@ class _Program:
         sums = carry[4 * n : 4 * n + len(_ACC_SCALARS)]
         k_sum = carry[4 * n + len(_ACC_SCALARS) :]
         zero = jnp.zeros(self.shape, dtype)
-        kin = _chain.kinematics(chain, q)
+        sincos = sincos_f32 if np.dtype(dtype) == np.float32 else _chain._sincos
+        kin = _chain.kinematics(chain, q, sincos=sincos)
         if opts.compensation == "none":
             comp = [zero] * n
         else:
