@@ -83,6 +83,9 @@
 #                                                  # (scripts/phases.py), on an empty compilation
 #                                                  # cache, then again on the cache they filled;
 #                                                  # the tangent kernel's float64 parity
+#   bash scripts/device_bench.sh "$OUT" trig       # the fit's step (8 starts x 10,000) and its
+#                                                  # values with the kernels' float32 sin/cos
+#                                                  # and with libdevice's ($OUT/trig.jsonl)
 #   bash scripts/device_bench.sh "$OUT" fit-compile  # the fit step's trace, lower, compile and
 #                                                  # first run per gradient mode, fresh processes
 #   bash scripts/device_bench.sh "$OUT" kernel-block  # the kernels' gradient at 4,096 with
@@ -546,6 +549,10 @@ PY
     done
     rows="$out/kernel_jvp.jsonl"
     [ "${RACE_PARITY:-1}" = 0 ] || kb 100 tangent-parity --batch 64 --steps 2000
+    ;;
+  trig)
+    rows="$out/trig.jsonl"
+    kb 150 trig --batch 8 --steps 10000
     ;;
   fit-compile)
     # where the fit's compile goes (scripts/fit_compile.py: trace, lower, compile, first run of

@@ -24,6 +24,12 @@
         the same with blocks of 64 configurations a program (2 warps; under 32, one warp with
         idle lanes; one size per process, as the block is read when the kernel is built)
 
+    python scripts/kernel_bench.py OUT.jsonl trig [--batch 8] [--steps 10000]
+        the pouring fit's step in forward mode (the tangent kernel) and its values alone (the
+        forward kernel), --batch starts, with the kernels' float32 sine and cosine
+        (`_chain_kernel.sincos_f32`) and with JAX's (libdevice's sinf and cosf) in turn: the
+        loop's code size against the GPU's instruction cache, in microseconds a control step
+
 Each row is appended to OUT.jsonl (and printed) as soon as it is measured.
 """
 
@@ -210,6 +216,42 @@ def tangent_parity(path, batch, steps):
     )
 
 
+def trig(path, batch, steps):
+    from bioimp.bench import fitting
+    from bioimp.fit import problem as fit_problem
+    from bioimp.sim import _chain
+
+    problem, published = fitting.fit_problem(steps, "forward", "chain")
+    z = jnp.zeros((batch, len(published)), jnp.float32)
+    own = _chain_kernel.sincos_f32
+    for variant, sincos in (("sincos_f32", own), ("jax", _chain._sincos)):
+        _chain_kernel.sincos_f32 = sincos  # read when the kernel is traced
+        try:
+            losses = fit_problem._per_start_losses(problem)
+            for part, fn in (
+                ("step", fit_problem._setup(problem)),
+                ("values", lambda z, f=losses: f(z)[0]),
+            ):
+                _, compile_s, run_s, runs = timing.warm_runs(jax.jit(fn), z)
+                _emit(
+                    path,
+                    dict(
+                        mode="trig",
+                        variant=variant,
+                        part=part,
+                        starts=batch,
+                        steps=steps,
+                        device=sim.device_name(),
+                        compile_s=compile_s,
+                        run_s=run_s,
+                        runs_s=runs,
+                        us_per_step=run_s / steps * 1e6,
+                    ),
+                )
+        finally:
+            _chain_kernel.sincos_f32 = own
+
+
 def reference(path, step_counts):
     model, params = _workload.reference()
     dt = model.opt.timestep
@@ -252,6 +294,7 @@ def main():
             "gradient-parity",
             "tangent-parity",
             "reference",
+            "trig",
         ),
     )
     p.add_argument("--batch", type=int, default=64)
@@ -266,6 +309,8 @@ def main():
         gradient_parity(a.out, a.batch, a.steps)
     elif a.what == "tangent-parity":
         tangent_parity(a.out, a.batch, a.steps)
+    elif a.what == "trig":
+        trig(a.out, a.batch, a.steps)
     elif a.what == "reference":
         reference(a.out, [int(b) for b in a.batches.split(",")])
     elif a.what == "gradient":
