@@ -7,7 +7,9 @@ import pytest
 
 from bioimp import adaptation, reproduce, robots, tasks
 from bioimp.errors import BioimpError
-from bioimp.tasks._signals import resample
+from bioimp.tasks._signals import read_table, resample
+
+from .conftest import fresh_python
 
 JOINTS = ("S0", "S1", "E0", "E1", "W0", "W1", "W2")
 
@@ -97,6 +99,38 @@ def test_resample_cubic_is_accurate_and_keeps_the_time_span():
     tt = np.arange(2001) / 2000.0
     expected = np.stack([np.sin(2 * np.pi * tt), np.cos(np.pi * tt)], axis=1)
     np.testing.assert_allclose(y, expected, atol=2e-5)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 501])
+def test_the_smooth_resample_is_scipys_not_a_knot_spline(n):
+    """`resample(smooth=True)` against ``scipy.interpolate.CubicSpline`` (not-a-knot), the
+    spline it writes out, on random samples of every length it treats apart and on the
+    pouring demonstration: equal to rounding."""
+    from scipy.interpolate import CubicSpline
+
+    from bioimp.tasks._builtin import DEMO_RATE_HZ, _demo_path
+
+    rng = np.random.default_rng(n)
+    samples = [rng.normal(size=(n, 3))]
+    if n == 501:
+        samples.append(read_table(_demo_path("pouring"), "demo", (7,))[0])
+    for x in samples:
+        t = np.arange(len(x)) / DEMO_RATE_HZ
+        y = resample(x, DEMO_RATE_HZ, 2000.0, smooth=True)
+        want = CubicSpline(t, x, axis=0)(np.arange(len(y)) / 2000.0)
+        np.testing.assert_allclose(y, want, rtol=0, atol=1e-12 * np.abs(want).max())
+
+
+def test_loading_a_task_leaves_scipy_interpolate_unimported():
+    """A fit or a simulation of a built-in task does not pay for ``scipy.interpolate``."""
+    code = (
+        "import sys\n"
+        "from bioimp import tasks\n"
+        "task = tasks.get('pouring')\n"
+        "task.reference()\n"
+        "print('scipy.interpolate' in sys.modules)\n"
+    )
+    assert fresh_python(code).strip() == "False"
 
 
 # --- task files -------------------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from bioimp.errors import BioimpError
 
@@ -125,5 +124,52 @@ def resample(
     if np.isclose(rate, new_rate):
         return np.array(values, float)
     if smooth:
-        return CubicSpline(t, values, axis=0)(t_new)
+        return _not_a_knot(np.asarray(values, float), rate, t_new)
     return np.stack([np.interp(t_new, t, col) for col in values.T], axis=1)
+
+
+def _not_a_knot(y: np.ndarray, rate: float, t_new: np.ndarray) -> np.ndarray:
+    """The not-a-knot cubic spline through (T, c) samples ``y`` taken at ``rate`` Hz from t = 0,
+    at the times ``t_new`` (within the samples' span): ``scipy.interpolate.CubicSpline``'s
+    default, to rounding (tests/test_tasks.py), written here for evenly spaced samples so that
+    loading a task does not import ``scipy.interpolate`` (about 0.4 s).
+
+    With h = 1 / rate and the second derivatives m_i at the samples, the spline is C2 where
+    ``m_{i-1} + 4 m_i + m_{i+1} = 6 (y_{i+1} - 2 y_i + y_{i-1}) / h^2`` (1 <= i <= T-2), and
+    not-a-knot makes its third derivative continuous at the second and the last but one
+    sample, ``m_0 - 2 m_1 + m_2 = 0`` and its mirror: those rows reduce the first and last
+    equations to ``6 m_1 = r_1`` and ``6 m_{T-2} = r_{T-2}``, and the rest is tridiagonal
+    (the Thomas algorithm, each column at once). Three samples give their parabola and two
+    their line, as SciPy's spline does."""
+    n, h = len(y), 1.0 / rate
+    if n == 2:
+        m = np.zeros_like(y)
+    else:
+        r = 6.0 * (y[2:] - 2.0 * y[1:-1] + y[:-2]) / h**2  # rows 1 .. n-2
+        m = np.zeros_like(y)
+        if n == 3:  # one parabola: equal second derivatives
+            m[:] = r[0] / 6.0
+        else:
+            m[1], m[-2] = r[0] / 6.0, r[-1] / 6.0
+            inner = r[1:-1].copy()  # rows 2 .. n-3, unknowns m_2 .. m_{n-3}
+            if len(inner):
+                inner[0] -= m[1]
+                inner[-1] -= m[-2]
+                diag = np.full(len(inner), 4.0)
+                for i in range(
+                    1, len(inner)
+                ):  # elimination below the unit off-diagonals
+                    w = 1.0 / diag[i - 1]
+                    diag[i] -= w
+                    inner[i] -= w * inner[i - 1]
+                inner[-1] /= diag[-1]
+                for i in range(len(inner) - 2, -1, -1):
+                    inner[i] = (inner[i] - inner[i + 1]) / diag[i]
+                m[2:-2] = inner
+            m[0] = 2.0 * m[1] - m[2]
+            m[-1] = 2.0 * m[-2] - m[-3]
+    k = np.clip(np.floor(t_new * rate).astype(int), 0, n - 2)
+    u = (t_new - k * h)[:, None]
+    y0, y1, m0, m1 = y[k], y[k + 1], m[k], m[k + 1]
+    slope = (y1 - y0) / h - h * (2.0 * m0 + m1) / 6.0
+    return y0 + u * (slope + u * (m0 / 2.0 + u * (m1 - m0) / (6.0 * h)))
