@@ -278,7 +278,6 @@ def fit(
     # Third step: regression of f_target on the basis.
     c = _basis_centres(int(n_basis), alpha_s, tau, times[-1], centres)
     h = _basis_widths(c, overlap)
-    basis = _normalised_basis(np, c, h, s)  # (T, N), normalised psi
     if method == "lwr":
         # each gamma_i is its own weighted fit, with psi_i as the sample weights (Ijspeert et al.)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
@@ -286,7 +285,7 @@ def fit(
         denom = (psi * s[:, None] ** 2).sum(axis=0)[:, None]
         weights = (numer / np.maximum(denom, 1e-300)).T
     else:
-        design = basis * s[:, None]
+        design = _normalised_basis(np, c, h, s) * s[:, None]  # (T, N), normalised psi
         gram = design.T @ design + regularization * np.eye(design.shape[1])
         weights = np.linalg.lstsq(gram, design.T @ f_target, rcond=None)[0].T
 
