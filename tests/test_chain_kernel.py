@@ -487,6 +487,42 @@ def test_a_joined_store_is_read_back_in_order(count):
     assert [float(c[0, 0]) for c in first] == list(range(count))
 
 
+def _kernel_primitives(jaxpr, found=None) -> dict:
+    """Each Pallas kernel's name -> the set of primitives in its body, nested loops included."""
+    found = {} if found is None else found
+
+    def names(j, out):
+        for eqn in j.eqns:
+            out.add(eqn.primitive.name)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                names(sub, out)
+        return out
+
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            kernel = eqn.params["jaxpr"]
+            found[kernel.debug_info.func_name] = names(kernel, set())
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            _kernel_primitives(sub, found)
+    return found
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_the_float32_kernels_take_their_own_sine_and_cosine(arm, dtype):
+    """In float32 the kernels' joint rotations use `sincos_f32` (short code: the loops must
+    fit the GPU's instruction cache), no libdevice sin or cos; in float64 JAX's own."""
+    with jax.enable_x64(dtype == jnp.float64):
+        ref = _reference([0.0, 0.3], [0.4, -0.2], dtype)
+        g = _gains(2, 3, dtype, seed=5)
+        loss = lambda g: _loss(arm, ref, g, 4, "pallas-jvp")
+        t = jax.tree_util.tree_map(jnp.ones_like, g)
+        jaxpr = jax.make_jaxpr(lambda t: jax.jvp(loss, (g,), (t,)))(t).jaxpr
+    kernels = _kernel_primitives(jaxpr)
+    assert set(kernels) == {"bioimp_chain_loop_tangent"}
+    trig = {"sin", "cos"} & kernels["bioimp_chain_loop_tangent"]
+    assert trig == (set() if dtype == jnp.float32 else {"sin", "cos"})
+
+
 def test_the_kernels_float32_sincos_is_within_1_5_ulp():
     """`sincos_f32` (the kernels' float32 sine and cosine) against float64 numpy on 200,001
     angles in [-50, 50] rad, zeros and quadrant edges included: within 1.5 ulp of the exact
