@@ -11,7 +11,9 @@ Triton IR for CUDA, then compiled by the ``triton`` package for sm_90 with its p
 kernel's. ``compile`` runs where ``pip install triton`` went (it needs neither jax
 nor bioimp): per kernel, ``triton.compile``'s wall time and the slowest passes of its ttgir
 stage (``MLIR_ENABLE_TIMING``), and with ``--ptxas`` (a ptxas that reads Triton's PTX) the
-registers and spills. This measures private code, the kernels of `bioimp.sim._chain_kernel`,
+registers and spills, and (with the ``nvdisasm`` beside it) the steps' loop's size in SASS
+instructions: a loop longer than the SM's instruction cache fetches its code from L2 every
+step, which for one warp is most of its time. This measures private code, the kernels of `bioimp.sim._chain_kernel`,
 lowered as tests/test_chain_kernel.py lowers them (``interpret=False`` on a CPU host).
 """
 
@@ -69,7 +71,8 @@ def dump(folder: str, gradient: str, starts: int, steps: int) -> None:
 def compile_all(folder: str, ptxas: str | None) -> None:
     os.environ["MLIR_ENABLE_TIMING"] = "1"
     os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")
-    for name in sorted(f for f in os.listdir(folder) if f.endswith(".ttir")):
+    kernels = [f for f in os.listdir(folder) if f.endswith(".ttir")]
+    for name in sorted(f for f in kernels if os.path.isfile(os.path.join(folder, f))):
         cache = os.path.join(folder, "cache-" + name)  # empty: Triton compiles afresh
         shutil.rmtree(cache, ignore_errors=True)
         os.environ["TRITON_CACHE_DIR"] = cache
@@ -104,7 +107,7 @@ def compile_all(folder: str, ptxas: str | None) -> None:
         if ptxas:
             t = time.perf_counter()
             out = subprocess.run(
-                [ptxas, "-v", "-arch=sm_90a", path + ".ptx", "-o", os.devnull],
+                [ptxas, "-v", "-arch=sm_90a", path + ".ptx", "-o", path + ".cubin"],
                 capture_output=True,
                 text=True,
             ).stderr
@@ -113,7 +116,34 @@ def compile_all(folder: str, ptxas: str | None) -> None:
             spills = re.search(r"(\d+) bytes spill stores", out)
             row["registers"] = int(regs.group(1)) if regs else None
             row["spill_store_bytes"] = int(spills.group(1)) if spills else None
+            nvdisasm = os.path.join(os.path.dirname(ptxas), "nvdisasm")
+            if os.path.exists(nvdisasm):
+                sass = subprocess.run(
+                    [nvdisasm, "-c", path + ".cubin"], capture_output=True, text=True
+                ).stdout
+                row["loop_instructions"] = _loop_instructions(sass)
+                row["loop_kib"] = round(row["loop_instructions"] * 16 / 1024, 1)
         print(json.dumps(row))
+
+
+def _loop_instructions(sass: str) -> int:
+    """The SASS instructions (16 bytes each on sm_90) of the kernel's longest loop, the steps'
+    loop: from the label of the backward branch spanning most code to that branch."""
+    lines = sass.splitlines()
+    labels = {
+        m.group(1): i
+        for i, line in enumerate(lines)
+        if (m := re.match(r"^\.(\w+):", line))
+    }
+    spans = [
+        (labels[m.group(1)], i)
+        for i, line in enumerate(lines)
+        if (m := re.search(r"BRA `\(\.(\w+)\)", line)) and labels.get(m.group(1), i) < i
+    ]
+    start, end = max(spans, key=lambda span: span[1] - span[0])
+    return sum(
+        1 for line in lines[start : end + 1] if re.match(r"^\s+/\*[0-9a-f]+\*/", line)
+    )
 
 
 def main() -> None:
