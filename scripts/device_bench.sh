@@ -521,6 +521,7 @@ PY
     # filled; the comparisons in $out/race_cold.json and $out/race_warm.json, every row in
     # $out/race.jsonl, the runs' fit.json and sweep.json in $out/race.tar.gz; then the
     # tangent kernel against the XLA loop in float64 ($out/kernel_jvp.jsonl)
+    # A process that imports what both import and starts the GPU runs first (not timed).
     # RACE_ITERATIONS=N runs the fit's first N iterations only (it first beats the sweep at
     # its 12th); RACE_HEATS=cold runs the first pair only; RACE_FIT_LIMIT=S stops the fit
     # (SIGINT) after S seconds, its rows kept (no comparison then); RACE_PARITY=0 leaves out
@@ -533,6 +534,10 @@ PY
     fi
     export BIOIMP_CACHE_DIR="$d/cache"
     wall() { python3 -c "import json,sys; print([json.loads(l)['t'] for l in open(sys.argv[1]) if json.loads(l).get('run')==sys.argv[2] and json.loads(l)['what']=='exit'][-1])" "$p" "$1"; }
+    # a machine's first process pays more for its imports and the CUDA start (2-3 s more, in
+    # every earlier run of this case, all of it on the first sweep): one process takes that
+    # first, so each timed command starts as a later one does
+    python3 -c "import bioimp.cli, bioimp.fit, bioimp.sweep, mujoco, jax; jax.devices()"
     for heat in ${RACE_HEATS:-cold warm}; do
       RUN_NAME=sweep-$heat timeout -k 5 120 python3 scripts/phases.py "$p" -- sweep \
         sweeps/pouring_14.toml --out "$d/sweep-$heat" --no-progress 2>&1 \
