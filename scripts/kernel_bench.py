@@ -27,8 +27,8 @@
     python scripts/kernel_bench.py OUT.jsonl trig [--batch 8] [--steps 10000]
         the pouring fit's step in forward mode (the tangent kernel) and its values alone (the
         forward kernel), --batch starts, with the kernels' float32 sine and cosine
-        (`_chain_kernel.sincos_f32`) and with JAX's (libdevice's sinf and cosf) in turn: the
-        loop's code size against the GPU's instruction cache, in microseconds a control step
+        (`_chain_kernel.sincos_f32`) and with JAX's (libdevice's sinf and cosf) in turn: what
+        the shorter code is worth, in microseconds a control step
 
 Each row is appended to OUT.jsonl (and printed) as soon as it is measured.
 """

@@ -12,8 +12,8 @@ kernel's. ``compile`` runs where ``pip install triton`` went (it needs neither j
 nor bioimp): per kernel, ``triton.compile``'s wall time and the slowest passes of its ttgir
 stage (``MLIR_ENABLE_TIMING``), and with ``--ptxas`` (a ptxas that reads Triton's PTX) the
 registers and spills, and (with the ``nvdisasm`` beside it) the steps' loop's size in SASS
-instructions: a loop longer than the SM's instruction cache fetches its code from L2 every
-step, which for one warp is most of its time. This measures private code, the kernels of `bioimp.sim._chain_kernel`,
+instructions: one warp runs a step's instructions in sequence, so a fit's time per step
+follows the loop's length. This measures private code, the kernels of `bioimp.sim._chain_kernel`,
 lowered as tests/test_chain_kernel.py lowers them (``interpret=False`` on a CPU host).
 """
 

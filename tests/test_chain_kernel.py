@@ -509,8 +509,8 @@ def _kernel_primitives(jaxpr, found=None) -> dict:
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_the_float32_kernels_take_their_own_sine_and_cosine(arm, dtype):
-    """In float32 the kernels' joint rotations use `sincos_f32` (short code: the loops must
-    fit the GPU's instruction cache), no libdevice sin or cos; in float64 JAX's own."""
+    """In float32 the kernels' joint rotations use `sincos_f32` (shorter code, a quicker
+    step), no libdevice sin or cos; in float64 JAX's own."""
     with jax.enable_x64(dtype == jnp.float64):
         ref = _reference([0.0, 0.3], [0.4, -0.2], dtype)
         g = _gains(2, 3, dtype, seed=5)

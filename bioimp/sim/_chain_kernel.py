@@ -166,12 +166,13 @@ def sincos_f32(x):
     """(sin x, cos x) of a float32 scalar array in about 30 operations, within 1.5 ulp of the
     exact values for |x| <= 50 (tests/test_chain_kernel.py), as close as a libm's float32 sin.
 
-    A kernel's loop must fit the GPU's instruction cache, and two calls of libdevice's sinf and
-    cosf are several hundred instructions a joint, each with its own branch to a slow path for
-    large arguments: the angle is reduced once by the nearest multiple j of pi/2 (three
-    products, Cody-Waite), both polynomials are evaluated on the remainder, and j's quadrant
-    picks and signs them. Beyond |x| of about 1e4 the reduction loses accuracy (a joint angle
-    is a few radians). The derivative is (cos x, -sin x), not the polynomials'."""
+    A kernel's step is one thread's instructions in sequence, and its time follows their
+    number (BENCHMARKS.md): libdevice's sinf and cosf are two calls a joint, each with its own
+    range reduction and a branch to a slow path for large arguments, about a ninth of the
+    tangent kernel's loop. Here the angle is reduced once by the nearest multiple j of pi/2
+    (three products, Cody-Waite), both polynomials are evaluated on the remainder, and j's
+    quadrant picks and signs them. Beyond |x| of about 1e4 the reduction loses accuracy (a
+    joint angle is a few radians). The derivative is (cos x, -sin x), not the polynomials'."""
     j = jnp.floor(x * (2.0 / math.pi) + 0.5)
     r = x
     for part in _HALF_PI_F32:
