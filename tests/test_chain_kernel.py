@@ -544,3 +544,36 @@ def test_the_kernels_float32_sincos_is_within_1_5_ulp():
     )
     np.testing.assert_array_equal(ds, c)
     np.testing.assert_array_equal(dc, -s)
+
+
+@pytest.mark.parametrize("gradient, traced", [("forward", 1), ("reverse", 2)])
+def test_a_fits_step_traces_the_kernels_step_once_a_kernel(
+    monkeypatch, gradient, traced
+):
+    """Tracing the pouring fit's step traces the chain's step once for the tangent kernel
+    (forward mode), or once for the forward kernel and once for the reverse one: not the
+    primal's forward kernel as well (a jit around the kernels' rule made JAX trace it), nor the
+    tangent kernel a second time for its batching rule. The trace is most of the step's
+    wait on an empty compilation cache (BENCHMARKS.md)."""
+    from bioimp.bench import fitting
+    from bioimp.fit import problem as fit_problem
+
+    kernel = "pallas-jvp" if gradient == "forward" else "pallas"
+    monkeypatch.setattr(fit_problem, "_kernel", lambda problem: kernel)
+    calls = []
+    step = _chain_kernel._Program.step
+    monkeypatch.setattr(
+        _chain_kernel._Program,
+        "step",
+        lambda self, *a: calls.append(1) or step(self, *a),
+    )
+    problem, published = fitting.fit_problem(20, gradient, "chain")
+    z = jnp.zeros((4, len(published)), jnp.float32)
+    jaxpr = jax.make_jaxpr(fit_problem._setup(problem))(z).jaxpr
+    assert len(calls) == traced
+    names = set(_kernel_primitives(jaxpr))
+    assert names == (
+        {"bioimp_chain_loop_tangent"}
+        if gradient == "forward"
+        else {"bioimp_chain_loop", "bioimp_chain_loop_reverse"}
+    )

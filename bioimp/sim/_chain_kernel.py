@@ -62,6 +62,7 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
@@ -921,7 +922,22 @@ def _forward_mode(
         if live in rules:
             return rules[live]
 
+        traced = {}  # input shapes -> the launch's jaxpr
+
         def launch(cfg, t_cfg, ref, *operands):
+            """`launch_kernel` from its jaxpr, traced once for these input shapes: the batching
+            rule's `jax.vmap` of it then batches the traced Pallas call instead of tracing the
+            kernel's body a second time (`jax.custom_batching.custom_vmap` traces the
+            unbatched function first)."""
+            args = (cfg, t_cfg, ref, *operands)
+            shapes = tuple((jnp.shape(a), jnp.result_type(a)) for a in args)
+            if shapes not in traced:
+                specs = [jax.ShapeDtypeStruct(*shape) for shape in shapes]
+                traced[shapes] = jax.make_jaxpr(launch_kernel)(*specs)
+            jaxpr = traced[shapes]
+            return tuple(jax.extend.core.jaxpr_as_fun(jaxpr)(*args))
+
+        def launch_kernel(cfg, t_cfg, ref, *operands):
             """``(out, t_out)``, each (n_out, padded): the tangent kernel's one launch."""
             both = _side_by_side(
                 _by_config(cfg, p_rows), _by_config(t_cfg, _pow2(len(live)))
