@@ -38,11 +38,12 @@ Forward mode is a second rule, ``kernel="pallas-jvp"`` (`jax.custom_jvp`): a tan
 runs the steps with each step's `jax.jvp`, the tangent of the gains (and plants) carried beside
 the state in registers, and writes the outputs and their tangent (the forward kernel runs only
 where no tangent is asked for). Only the inputs with a tangent carry one (the gains a fit
-moves: JAX's symbolic zeros mark the others), and the flag sums none. Under `jax.vmap` over tangents (a fit's forward-mode gradient:
-one tangent a parameter) the tangent kernel is batched, one program a tangent and block (a
-tangent and configuration, where the batch is one block), and the values stay unbatched. Reverse mode
-through this rule is JAX's error (a Pallas call has no transpose); a tangent of the reference
-is refused by name. ``kernel="auto"`` runs the XLA loop for every traced call.
+moves: JAX's symbolic zeros mark the others), and the flag sums none. Under `jax.vmap` over
+tangents (a fit's forward-mode gradient: one tangent a parameter) the tangent kernel is
+batched, one program a tangent and block (a tangent and configuration, where the batch is one
+block), and the values stay unbatched. Reverse mode through this rule is JAX's error (a
+Pallas call has no transpose); a tangent of the reference is refused by name.
+``kernel="auto"`` runs the XLA loop for every traced call.
 
 A batch of one block (up to `BLOCK` configurations: a fit's starts) runs a program a
 configuration instead, every value a scalar, read and written value by value
