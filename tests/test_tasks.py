@@ -121,6 +121,11 @@ def test_the_smooth_resample_is_scipys_not_a_knot_spline(n):
         np.testing.assert_allclose(y, want, rtol=0, atol=1e-12 * np.abs(want).max())
 
 
+def test_a_one_sample_demonstration_is_refused_by_name():
+    with pytest.raises(BioimpError, match="at least 2 samples to resample, got 1"):
+        resample(np.zeros((1, 7)), 100.0, 2000.0, smooth=True)
+
+
 def test_loading_a_task_leaves_scipy_interpolate_unimported():
     """A fit or a simulation of a built-in task does not pay for ``scipy.interpolate``."""
     code = (

@@ -124,6 +124,10 @@ def resample(
     if np.isclose(rate, new_rate):
         return np.array(values, float)
     if smooth:
+        if len(values) < 2:
+            raise BioimpError(
+                f"a demonstration needs at least 2 samples to resample, got {len(values)}"
+            )
         return _not_a_knot(np.asarray(values, float), rate, t_new)
     return np.stack([np.interp(t_new, t, col) for col in values.T], axis=1)
 
