@@ -491,14 +491,8 @@ def _simulate_jax(
             compiled[key], (plant_key, key), args, programs
         )
     elif kernel:
-        # traced (jax.jvp, jax.grad, an outer jit), the kernels' rule is reached directly:
-        # through the jit, JAX would first trace the primal function (the forward kernel) to
-        # stage the rule's call, only to discard it (a fit's step traced it for nothing)
-        fn = compiled[key]
-        if any(traced(a) for a in jax.tree_util.tree_leaves(args)):
-            fn = fn.__wrapped__
         try:
-            metrics, traces = fn(*args)
+            metrics, traces = compiled[key](*args)
         except TypeError as err:  # jax.jvp: the kernels have a reverse-mode rule only
             if "custom_vjp" not in str(err):
                 raise

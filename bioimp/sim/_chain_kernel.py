@@ -156,25 +156,34 @@ def _layout(plant, opts: SimOptions, per_config_mix: int, has_plant: bool):
     return rows
 
 
-# sincos_f32: pi/2 in three float32 parts (Cody-Waite), and the minimax coefficients of sin
-# and cos on [-pi/4, pi/4], highest order first
-_HALF_PI_F32 = (1.5707963705062866, -4.371138828673793e-08, -1.7763568394002505e-15)
+# sincos_f32: pi/2 in four float32 parts (Cody-Waite), the first three of 8, 12 and 12
+# significant bits, so that j times each is exact for |j| < 4096 with or without fused
+# multiply-adds; and the minimax coefficients of sin and cos on [-pi/4, pi/4], highest order
+# first
+_HALF_PI_F32 = (
+    1.5703125,
+    0.0004838705062866211,
+    -4.371395334601402e-08,
+    2.5633440682570896e-12,
+)
 _SIN_F32 = (2.86567956e-6, -1.98559923e-4, 8.33338592e-3, -1.66666672e-1)
 _COS_F32 = (2.44677067e-5, -1.38877297e-3, 4.16666567e-2, -5.0e-1)
 
 
 @jax.custom_jvp
 def sincos_f32(x):
-    """(sin x, cos x) of a float32 scalar array in about 30 operations, within 1.5 ulp of the
-    exact values for |x| <= 50 (tests/test_chain_kernel.py), as close as a libm's float32 sin.
+    """(sin x, cos x) of a float32 scalar array in about 30 operations, within 2 ulp of the
+    exact values for |x| <= 50 whether or not the compiler fuses its multiply-adds
+    (tests/test_chain_kernel.py; numpy's own float32 sin is within 1.5).
 
     A kernel's step is one thread's instructions in sequence, and its time follows their
     number (BENCHMARKS.md): libdevice's sinf and cosf are two calls a joint, each with its own
     range reduction and a branch to a slow path for large arguments, about a ninth of the
     tangent kernel's loop. Here the angle is reduced once by the nearest multiple j of pi/2
-    (three products, Cody-Waite), both polynomials are evaluated on the remainder, and j's
-    quadrant picks and signs them. Beyond |x| of about 1e4 the reduction loses accuracy (a
-    joint angle is a few radians). The derivative is (cos x, -sin x), not the polynomials'."""
+    (four products, Cody-Waite), both polynomials are evaluated on the remainder, and j's
+    quadrant picks and signs them. Beyond |x| of about 6,000 the reduction loses accuracy, and
+    far beyond it (a diverged run's angles) the values leave [-1, 1]; a joint angle is a few
+    radians. The derivative is (cos x, -sin x), not the polynomials'."""
     j = jnp.floor(x * (2.0 / math.pi) + 0.5)
     r = x
     for part in _HALF_PI_F32:
