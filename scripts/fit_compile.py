@@ -3,10 +3,15 @@ its compiled step (`bioimp.fit.Problem.step`) traced, lowered and compiled, each
 with JAX's own compile events (tracing, lowering to MLIR, the backend's compile) summed.
 
     python scripts/fit_compile.py OUT.jsonl [--gradient forward,reverse] [--starts 8]
-        [--steps 10000] [--backend chain]
+        [--steps 10000] [--backend chain] [--kernel] [--trace-only]
 
 One JSON row per gradient mode, appended to OUT.jsonl (and printed) as it is measured; run
-each in a fresh process (no persistent compilation cache is set here).
+each in a fresh process (no persistent compilation cache is set here). The step is the one
+`bioimp.fit.Problem.step` runs, jitted here without its kept program. ``--kernel`` traces
+the chain backend's Pallas kernels' rule of each mode (``"pallas-jvp"`` forward,
+``"pallas"`` reverse) on any host, as a GPU runs them, by replacing the private
+`bioimp.fit.problem._kernel`; with ``--trace-only`` the row holds the trace alone (a CPU host
+cannot lower those kernels).
 """
 
 import argparse
@@ -19,6 +24,7 @@ import jax
 
 from bioimp import sim
 from bioimp.bench import fitting
+from bioimp.fit import problem as fit_problem
 
 
 def main():
@@ -28,6 +34,8 @@ def main():
     p.add_argument("--starts", type=int, default=8)
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--backend", default="chain")
+    p.add_argument("--kernel", action="store_true")
+    p.add_argument("--trace-only", action="store_true")
     a = p.parse_args()
     events = collections.Counter()
     jax.monitoring.register_event_duration_secs_listener(
@@ -35,11 +43,27 @@ def main():
     )
     for gradient in a.gradient.split(","):
         events.clear()
+        if a.kernel:
+            rule = "pallas-jvp" if gradient == "forward" else "pallas"
+            fit_problem._kernel = lambda problem, rule=rule: rule
         problem, published = fitting.fit_problem(a.steps, gradient, a.backend)
         z = jax.numpy.zeros((a.starts, len(published)), jax.numpy.float32)
+        _ = problem.task_reference  # the DMP fit, outside the trace's time
         t0 = time.perf_counter()
-        traced = problem.step.trace(z)
+        traced = jax.jit(fit_problem._setup(problem)).trace(z)
         t1 = time.perf_counter()
+        if a.trace_only:
+            row = dict(
+                gradient=gradient,
+                backend=problem.backend,
+                kernel=fit_problem._kernel(problem),
+                starts=a.starts,
+                steps=a.steps,
+                device=sim.device_name(),
+                trace_s=t1 - t0,
+            )
+            _emit(a.out, row)
+            continue
         lowered = traced.lower()
         t2 = time.perf_counter()
         compiled = lowered.compile()
@@ -61,11 +85,15 @@ def main():
             events_s={k.rsplit("/", 1)[-1]: v for k, v in events.items()},
             triton_ptxas_flags=os.environ.get("JAX_TRITON_PTXAS_EXTRA_FLAGS", ""),
         )
-        line = json.dumps(row, default=float)
-        print(line, flush=True)
-        with open(a.out, "a") as f:
-            f.write(line + "\n")
+        _emit(a.out, row)
         del compiled, lowered, traced
+
+
+def _emit(path, row):
+    line = json.dumps(row, default=float)
+    print(line, flush=True)
+    with open(path, "a") as f:
+        f.write(line + "\n")
 
 
 if __name__ == "__main__":
