@@ -219,12 +219,12 @@ def tangent_parity(path, batch, steps):
 def trig(path, batch, steps):
     from bioimp.bench import fitting
     from bioimp.fit import problem as fit_problem
-    from bioimp.sim import _chain
 
     problem, published = fitting.fit_problem(steps, "forward", "chain")
     z = jnp.zeros((batch, len(published)), jnp.float32)
     own = _chain_kernel.sincos_f32
-    for variant, sincos in (("sincos_f32", own), ("jax", _chain._sincos)):
+    jax_sincos = lambda angle: (jnp.sin(angle), jnp.cos(angle))
+    for variant, sincos in (("sincos_f32", own), ("jax", jax_sincos)):
         _chain_kernel.sincos_f32 = sincos  # read when the kernel is traced
         try:
             losses = fit_problem._per_start_losses(problem)

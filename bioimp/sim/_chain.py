@@ -652,21 +652,20 @@ def _hinge_rotation(axis, angle, sincos=_sincos):
     return tuple(out)
 
 
-def kinematics(
-    chain: Chain, q, _anchor_only: bool = False, sincos=_sincos
-) -> Kinematics:
+def kinematics(chain: Chain, q, _anchor_only: bool = False, sincos=None) -> Kinematics:
     """Body, joint and end-effector-site poses at joint angles ``q`` (nv,) rad.
 
     Args:
       chain: the model.
       q: (nv,) joint angles (``qpos``), rad, or a sequence of nv scalar arrays; its dtype is
         the result's.
-      sincos: ``angle -> (sin, cos)`` of each joint's turn (JAX's by default; the fused
+      sincos: ``angle -> (sin, cos)`` of each joint's turn (None: JAX's; the fused
         kernel's float32 one is shorter code, `bioimp.sim._chain_kernel.sincos_f32`).
 
     Returns:
       `Kinematics` (independent of the plant's parameters).
     """
+    sincos = sincos or _sincos
     if _anchor_only:
         dtype = np.dtype(np.float64)
     elif isinstance(

@@ -366,7 +366,7 @@ class _Program:
         sums = carry[4 * n : 4 * n + len(_ACC_SCALARS)]
         k_sum = carry[4 * n + len(_ACC_SCALARS) :]
         zero = jnp.zeros(self.shape, dtype)
-        sincos = sincos_f32 if np.dtype(dtype) == np.float32 else _chain._sincos
+        sincos = sincos_f32 if np.dtype(dtype) == np.float32 else None
         kin = _chain.kinematics(chain, q, sincos=sincos)
         if opts.compensation == "none":
             comp = [zero] * n

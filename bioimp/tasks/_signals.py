@@ -136,7 +136,7 @@ def _not_a_knot(y: np.ndarray, rate: float, t_new: np.ndarray) -> np.ndarray:
     """The not-a-knot cubic spline through (T, c) samples ``y`` taken at ``rate`` Hz from t = 0,
     at the times ``t_new`` (within the samples' span): ``scipy.interpolate.CubicSpline``'s
     default, to rounding (tests/test_tasks.py), written here for evenly spaced samples so that
-    loading a task does not import ``scipy.interpolate`` (about 0.4 s).
+    loading a task does not import ``scipy.interpolate`` (a heavy import at a fit's start).
 
     With h = 1 / rate and the second derivatives m_i at the samples, the spline is C2 where
     ``m_{i-1} + 4 m_i + m_{i+1} = 6 (y_{i+1} - 2 y_i + y_{i-1}) / h^2`` (1 <= i <= T-2), and
