@@ -795,6 +795,34 @@ def test_the_robust_aggregates():
     assert robust.worst_count(0.001, 8) == 1
 
 
+def test_the_worst_plant_is_differentiated_through_its_own_loss():
+    """ "worst" takes the maximum by an index and a gather: its derivative is the worst plant's
+    tangent, with no comparison against the maximum (`bioimp.metrics.largest`; `jnp.max`'s rule
+    compares each loss with the maximum for equality, which fails where XLA rounds the two
+    differently and leaves 0 / 0). The same for the largest error of a step."""
+    from bioimp import metrics
+    from bioimp.fit import robust
+
+    per = jnp.array([[1.0, 4.0, 2.0], [0.5, 0.75, 0.75]])
+    tangent = jnp.array([[10.0, 20.0, 30.0], [1.0, 2.0, 3.0]])
+    value, d = jax.jvp(
+        lambda p: robust.reduce(p, "worst", 0.25, jnp), (per,), (tangent,)
+    )
+    np.testing.assert_array_equal(value, [4.0, 0.75])
+    np.testing.assert_array_equal(
+        d, [20.0, 2.0]
+    )  # ties: the first worst plant's tangent
+    for fn in (
+        lambda p: robust.reduce(p, "worst", 0.25, jnp),
+        lambda p: metrics.largest(jnp.abs(p), jnp),
+    ):
+        jaxpr = jax.make_jaxpr(lambda p, t, fn=fn: jax.jvp(fn, (p,), (t,)))(
+            per, tangent
+        )
+        assert "eq" not in {e.primitive.name for e in jaxpr.eqns}
+    np.testing.assert_array_equal(metrics.largest(np.asarray(per), np), [4.0, 0.75])
+
+
 @pytest.mark.parametrize(
     "table, message",
     [
@@ -887,6 +915,12 @@ def test_a_robust_fit_end_to_end(tmp_path, capsys):
         "--no-plots",
     ]
     assert cli.main(args) == 0
+    # the worst plant's gradient moved the fit (one iteration's, float32, against the C
+    # engine's central difference in float64 in pi: 9.4e-6 at the first start)
+    history = pq.read_table(out / "history.parquet").to_pydict()
+    first = [i for i, it in enumerate(history["iteration"]) if it == 0]
+    assert all(np.isfinite(history["grad.pi"][i]) for i in first)
+    assert abs(history["grad.pi"][first[0]]) > 1e-6
     meta = json.loads((out / "fit.json").read_text())
     drawn = meta["spec"]["robust"]["values"]
     assert len(drawn["model.payload_mass"]) == 2 and 0.2 <= min(

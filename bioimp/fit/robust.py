@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from bioimp import _checks, params, robots, sim
+from bioimp import _checks, metrics, params, robots, sim
 from bioimp.errors import BioimpError
 
 AGGREGATES = ("mean", "cvar", "worst")
@@ -72,8 +72,8 @@ def reduce(per_plant, how: str, alpha: float, xp):
     25 plants is 7, not the 8 that 0.28 * 25 = 7.000000000000001 would give."""
     if how == "mean":
         return xp.mean(per_plant, axis=1)
-    if how == "worst":
-        return xp.max(per_plant, axis=1)
+    if how == "worst":  # differentiated through the worst plant's own loss
+        return metrics.largest(per_plant, xp)
     k = worst_count(alpha, per_plant.shape[1])
     worst = -xp.sort(-per_plant, axis=1)[:, :k]
     return xp.mean(worst, axis=1)
