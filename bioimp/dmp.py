@@ -418,15 +418,20 @@ def rollout(
     if not isinstance(dt, jax.core.Tracer) and not (np.isfinite(dt) and dt > 0):
         raise BioimpError(f"dt: must be a positive sample period in s, got {dt!r}")
     params = with_task(params, x0=x0, goal=goal, tau=tau)
+    return _passes(params, int(n_steps), dt, scheme, _unroll())
+
+
+def _passes(params: DMPParams, n_steps: int, dt, scheme, unroll: int):
+    """`rollout`'s integration of ``params`` from rest, each sequential pass ``unroll`` steps
+    an iteration."""
     state = initial_state(params)
-    n_steps = int(n_steps)
     # The same arithmetic as `step` a step at a time, in three passes: the phase (a product
     # in sequence, as `step` forms it), Eq. 4 at every phase at once, then Eqs. 1-2 in
     # sequence. Each sequential pass is elementwise, so on a GPU XLA fuses `GPU_UNROLL` steps
     # of it into one kernel (`_unroll`): a few hundred small kernels rather than several a step.
     decay = _decay(params, dt)
     _, s = jax.lax.scan(
-        lambda s, _: (s * decay, s), state.s, None, length=n_steps, unroll=_unroll()
+        lambda s, _: (s * decay, s), state.s, None, length=n_steps, unroll=unroll
     )
     basis = _normalised_basis(jnp, params.centres, params.widths, s)
     # elementwise products and a sum, not a matrix product: a GPU's float32 matrix units
@@ -441,9 +446,53 @@ def rollout(
         return _transform(params, x, y, *terms, dt, scheme), (x, y / params.tau)
 
     _, (x, xd) = jax.lax.scan(
-        body, (state.x, state.y), (start_terms, forcing_terms), unroll=_unroll()
+        body, (state.x, state.y), (start_terms, forcing_terms), unroll=unroll
     )
     return x, xd
+
+
+# `rollout_f64`'s program, one per (n_steps, scheme, unroll)
+_rollout_jit = jax.jit(_passes, static_argnums=(1, 3, 4))
+
+
+def rollout_f64(
+    params: DMPParams,
+    n_steps: int,
+    dt,
+    *,
+    scheme: Literal["euler", "semi_implicit"] = "euler",
+) -> tuple[np.ndarray, np.ndarray]:
+    """`rollout` from rest in float64 on the host's CPU, as numpy arrays: the parameters'
+    values read as float64, the passes one step an iteration.
+
+    Where a reference is rolled out once for many simulations (a fit's loss, the C backend's
+    runs), this spares the GPU's compile of `rollout` (seconds: there its passes are unrolled
+    `GPU_UNROLL` steps an iteration), and it is the float64 arithmetic the C backend runs in.
+    Where JAX has no CPU device (``JAX_PLATFORMS`` without ``cpu``) it runs on the default one.
+
+    Returns:
+      ``(x, x_dot)``, each (n_steps, n) float64, as `rollout`'s under ``jax.enable_x64``.
+    """
+    _checks.choice(scheme, SCHEMES, "scheme", quoted=True)
+    if not (_checks.is_integer(n_steps) and n_steps >= 1):
+        raise BioimpError(f"n_steps: must be a positive integer, got {n_steps!r}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise BioimpError(f"dt: must be a positive sample period in s, got {dt!r}")
+    try:
+        device, unroll = jax.devices("cpu")[0], 1
+    except RuntimeError:  # no CPU backend in this process
+        device, unroll = None, _unroll()
+    with jax.enable_x64(True):
+        p = DMPParams(
+            **{
+                f.name: np.asarray(getattr(params, f.name), np.float64)
+                for f in dataclasses.fields(DMPParams)
+            }
+        )
+        x, xd = _rollout_jit(
+            jax.device_put(p, device), int(n_steps), float(dt), scheme, unroll
+        )
+        return np.asarray(x), np.asarray(xd)
 
 
 # steps of a sequential pass of `rollout` fused into one kernel on a GPU

@@ -48,7 +48,7 @@ def main():
             fit_problem._kernel = lambda problem, rule=rule: rule
         problem, published = fitting.fit_problem(a.steps, gradient, a.backend)
         z = jax.numpy.zeros((a.starts, len(published)), jax.numpy.float32)
-        _ = problem.task_reference  # the DMP fit, outside the trace's time
+        _ = problem.reference  # the DMP fit and its rollout, outside the trace's time
         t0 = time.perf_counter()
         traced = jax.jit(fit_problem._setup(problem)).trace(z)
         t1 = time.perf_counter()

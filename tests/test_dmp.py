@@ -114,6 +114,33 @@ def test_rollout_is_step_after_step(smooth_demo, scheme):
             )
 
 
+@pytest.mark.parametrize("scheme", dmp.SCHEMES)
+def test_the_float64_host_rollout_is_the_rollout(smooth_demo, scheme):
+    """`rollout_f64` (XLA:CPU, one step an iteration) of a float32 fit against `rollout` of the
+    same values in float64: equal to rounding, float64 numpy arrays, whatever JAX's default."""
+    p = dmp.fit(smooth_demo, DT, n_basis=30)
+    p = dataclasses.replace(p, goal=p.goal + 0.1)
+    assert p.x0.dtype == jnp.float32
+    got = dmp.rollout_f64(p, 3000, DT, scheme=scheme)
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(np.asarray(a, np.float64)), p
+        )
+        want = jax.jit(dmp.rollout, static_argnums=1, static_argnames="scheme")(
+            p64, 3000, DT, scheme=scheme
+        )
+    for a, b in zip(got, want, strict=True):
+        assert isinstance(a, np.ndarray) and a.dtype == np.float64
+        assert a.shape == (3000, smooth_demo.shape[1])
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * float(np.abs(b).max()))
+    with pytest.raises(BioimpError, match="n_steps"):
+        dmp.rollout_f64(p, 0, DT)
+    with pytest.raises(BioimpError, match="dt"):
+        dmp.rollout_f64(p, 10, -DT)
+    with pytest.raises(BioimpError, match="scheme"):
+        dmp.rollout_f64(p, 10, DT, scheme="rk4")
+
+
 def test_explicit_euler_step_matches_eq_1():
     """One `step` against Eqs. 1-2 written out by hand (explicit Euler, the default scheme)."""
     demo = demos.reach_with_detour(np.zeros(2), [0.5, -0.3], 1.0, DT, amplitude=0.1)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bioimp import _checks, _fields, _xla, adaptation, params, robots, sim
+from bioimp import _checks, _fields, _xla, adaptation, dmp, params, robots, sim
 from bioimp.errors import BioimpError
 from bioimp.fit import bounds, loss
 from bioimp.fit import robust as robust_mod
@@ -85,6 +85,22 @@ class Problem:
         """The task's reference (`bioimp.tasks.Task.reference`: a DMP fit), fitted once for
         every simulation of the problem."""
         return self.task.reference()
+
+    @functools.cached_property
+    def reference(self):
+        """What every simulation of the problem tracks: the task's DMP (`task_reference`)
+        rolled out once over the horizon in float64 on the host (`bioimp.dmp.rollout_f64`,
+        the integration `bioimp.simulate` runs in its program), as an (angles, velocities)
+        pair; or the task's posture.
+
+        Rolled out once, the reference is a constant of the step rather than a pass of it: the
+        step's program neither compiles nor runs the DMP's integration (each iteration would
+        repeat the same 10,000 steps of it), and the C engine's evaluations read the same
+        float64 values."""
+        ref = self.task_reference
+        if not isinstance(ref, dmp.DMPParams):
+            return ref
+        return dmp.rollout_f64(ref, self.n_steps, float(self.task.model().opt.timestep))
 
     @functools.cached_property
     def task_wrench(self):
@@ -187,8 +203,8 @@ def _check_corners(problem: Problem) -> None:
 
 def _scene(problem: Problem, dtype, xp=jnp):
     """``(model, reference, wrench, plants)``: what every simulation of the problem shares,
-    the task's model and reference, its wrench cut to the horizon (or None), and the robust
-    loss's sampled plants in ``dtype`` (or None)."""
+    the task's model and reference (`Problem.reference`), its wrench cut to the horizon (or
+    None), and the robust loss's sampled plants in ``dtype`` (or None)."""
     task = problem.task
     wrench = problem.task_wrench
     if wrench is not None:
@@ -198,7 +214,7 @@ def _scene(problem: Problem, dtype, xp=jnp):
         plants = jax.tree_util.tree_map(
             lambda a: xp.asarray(a, dtype), problem.robust.plants
         )
-    return task.model(), problem.task_reference, wrench, plants
+    return task.model(), problem.reference, wrench, plants
 
 
 def _per_start_losses(problem: Problem, truncate_every=None):

@@ -184,8 +184,6 @@ def default_backend(model=None) -> str:
 
 
 _PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-# the C backend's reference, rolled out once per (n_steps, scheme) shape, not once per call
-_dmp_rollout = jax.jit(dmp.rollout, static_argnums=1, static_argnames="scheme")
 
 
 @functools.partial(jax.jit, static_argnums=(1, 3))
@@ -527,13 +525,12 @@ def _runs_kernel(opts, ref_batched, args) -> bool:
 def _dmp_reference_f64(ref, ref_batched, opts, dt):
     """The DMP rolled out in float64 (whatever JAX's default), as the C backend's arithmetic is:
     (T, n) shared, or time-major (T, B, n) when goal / tau vary per configuration."""
+    if not ref_batched:
+        return dmp.rollout_f64(ref, opts.n_steps, dt, scheme=opts.dmp_scheme)
     with jax.enable_x64(True):
         ref = jax.tree_util.tree_map(
             lambda a: jax.numpy.asarray(np.asarray(a, np.float64)), ref
         )
-        if not ref_batched:
-            x_r, x_r_dot = _dmp_rollout(ref, opts.n_steps, dt, scheme=opts.dmp_scheme)
-            return np.asarray(x_r), np.asarray(x_r_dot)
         flat = lambda a, tail: a.reshape((-1,) + a.shape[a.ndim - tail :])
         ref = dataclasses.replace(ref, goal=flat(ref.goal, 1), tau=flat(ref.tau, 0))
         x_r, x_r_dot = _dmp_rollout_batched(ref, opts.n_steps, dt, opts.dmp_scheme)
