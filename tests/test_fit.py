@@ -575,7 +575,11 @@ def test_a_later_fit_of_the_same_problem_reads_its_step_back_untraced(
 
 def test_the_loop_compiles_its_update_once(tiny_problem):
     """The optimiser's update takes the starts fresh at the first iteration and as its own
-    outputs after: it compiles once, not once for each (committed and uncommitted arrays)."""
+    outputs after: it compiles once, not once for each (committed and uncommitted arrays), and
+    in a thread of its own while the step compiles, for the step's outputs as they come (the
+    update's first call finds it compiled)."""
+    import threading
+
     from bioimp.fit import optimize
 
     spec, problem = tiny_problem
@@ -585,14 +589,14 @@ def test_the_loop_compiles_its_update_once(tiny_problem):
         if name.endswith("backend_compile_duration") and "apply" in str(
             kwargs.get("fun_name")
         ):
-            compiled.append(secs)
+            compiled.append(threading.current_thread().name)
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         optimize.fit(problem, fit_spec.initial_values(spec), iterations=3)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
-    assert len(compiled) == 1
+    assert compiled == ["bioimp-update"]
 
 
 def _frozen_problem(tmp_path, losses_of, text=TINY):

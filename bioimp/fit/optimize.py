@@ -22,6 +22,7 @@ bounds (random in each parameter's scale) reach regions where the clip is inacti
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 
 import jax
@@ -34,7 +35,7 @@ from bioimp.errors import BioimpError
 from bioimp.fit import bounds
 from bioimp.fit.problem import Problem, _check_init
 from bioimp.fit.state import LoopState
-from bioimp.sim import _devices
+from bioimp.sim import _devices, _programs
 
 
 @dataclasses.dataclass
@@ -229,16 +230,45 @@ def _launcher(problem: Problem, optimizer, clip, n_starts: int):
         z = jnp.where(running[:, None], optax.apply_updates(z, updates), z)
         return z, state, running
 
+    compiling = []  # the update's compile in a thread, joined before its first call
+
     def launch(z, state, running):
+        if not compiling and _devices.count() == 1:
+            compiling.append(_compile_aside(apply, z, state, running))
         (_, (per_start, metrics, values)), grad = problem.step(_on_devices(z))
         cut = lambda a: a[:n_starts]
         per_start, grad, values = cut(per_start), cut(grad), cut(values)
         metrics = {k: cut(v) for k, v in metrics.items()}
+        if compiling:
+            compiling[0].join()
         return (per_start, metrics, values, grad), *apply(
             z, state, grad, per_start, running
         )
 
     return launch
+
+
+def _compile_aside(apply, z, state, running) -> threading.Thread:
+    """The update compiled in a thread for the step's outputs as they will come (the starts'
+    shape, dtype and device), while the step traces and compiles: XLA's compile releases the
+    GIL, and the update's first call then finds it compiled. Where the caller's thread has its
+    own setting of what a trace depends on (``with jax.enable_x64(True)``, say), which the new
+    thread would not see, or whatever else goes wrong there, the compile is left to that call."""
+    like = lambda shape: jax.ShapeDtypeStruct(shape, z.dtype, sharding=z.sharding)
+    settings = {name: getattr(jax.config, name) for name in _programs.TRACE_SETTINGS}
+
+    def compile_update():
+        here = {name: getattr(jax.config, name) for name in _programs.TRACE_SETTINGS}
+        if here != settings:
+            return
+        try:
+            apply.lower(z, state, like(z.shape), like(z.shape[:1]), running).compile()
+        except Exception:  # noqa: BLE001 - the first call compiles it instead
+            pass
+
+    thread = threading.Thread(target=compile_update, name="bioimp-update", daemon=True)
+    thread.start()
+    return thread
 
 
 def _on_devices(z):

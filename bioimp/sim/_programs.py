@@ -47,7 +47,7 @@ from bioimp.sim._inputs import traced
 
 FOLDER = "bioimp-programs"
 MAGIC = b"bioimp exported program 1\n"  # then the program's sha256 (hex), a newline, the program
-_CONFIG = (  # JAX settings that change what a trace produces
+TRACE_SETTINGS = (  # JAX settings that change what a trace produces
     "jax_enable_x64",
     "jax_default_matmul_precision",
     "jax_numpy_dtype_promotion",
@@ -111,7 +111,7 @@ def key(identity, leaves, tree) -> str:
         ],
         "platform": device.platform,
         "device": getattr(device, "device_kind", device.platform),
-        "config": {name: str(getattr(jax.config, name)) for name in _CONFIG},
+        "config": {name: str(getattr(jax.config, name)) for name in TRACE_SETTINGS},
         **_fixed_parts(),
     }
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
