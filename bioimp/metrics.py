@@ -59,20 +59,6 @@ class MetricsAcc:
     steps: Float[Array, "*batch"]
 
 
-def largest(x, xp):
-    """The maximum of ``x`` over its last axis, differentiated through the element it is (the
-    first of equal ones).
-
-    `jax.numpy.max`'s derivative finds the maximal elements by comparing each with the maximum
-    for equality; XLA may compute ``x`` again for that comparison in another fusion, rounded
-    differently in float32, and then no element compares equal and the derivative is 0 / 0 or
-    x / 0. An index and a gather have no such comparison."""
-    if xp is not jax.numpy:
-        return xp.max(x, axis=-1)
-    pick = jax.numpy.argmax(x, axis=-1)
-    return jax.numpy.take_along_axis(x, pick[..., None], axis=-1)[..., 0]
-
-
 def init(like, xp) -> MetricsAcc:
     """Zero sums shaped after ``like``, an (..., n_joints) array."""
     zeros = xp.zeros(like.shape[:-1], like.dtype)
@@ -116,7 +102,7 @@ def accumulate(
     outside = xp.any((q < q_range[:, 0]) | (q > q_range[:, 1]), axis=-1)
     return MetricsAcc(
         sq_error=acc.sq_error + xp.mean(e**2, axis=-1),
-        max_abs_error=xp.maximum(acc.max_abs_error, largest(xp.abs(e), xp)),
+        max_abs_error=xp.maximum(acc.max_abs_error, xp.max(xp.abs(e), axis=-1)),
         sq_tau=acc.sq_tau + xp.sum(tau_c**2, axis=-1),
         sq_feedback=acc.sq_feedback + xp.sum(v**2, axis=-1),
         sq_feedforward=acc.sq_feedforward + xp.sum(u**2, axis=-1),

@@ -801,30 +801,24 @@ def test_the_robust_aggregates():
 
 def test_the_worst_plant_is_differentiated_through_its_own_loss():
     """ "worst" takes the maximum by an index and a gather: its derivative is the worst plant's
-    tangent, with no comparison against the maximum (`bioimp.metrics.largest`; `jnp.max`'s rule
-    compares each loss with the maximum for equality, which fails where XLA rounds the two
-    differently and leaves 0 / 0). The same for the largest error of a step."""
-    from bioimp import metrics
+    tangent, with no comparison against the maximum (`jnp.max`'s rule compares each loss with
+    the maximum for equality, which fails where XLA rounds the two differently and leaves
+    0 / 0)."""
     from bioimp.fit import robust
 
     per = jnp.array([[1.0, 4.0, 2.0], [0.5, 0.75, 0.75]])
     tangent = jnp.array([[10.0, 20.0, 30.0], [1.0, 2.0, 3.0]])
-    value, d = jax.jvp(
-        lambda p: robust.reduce(p, "worst", 0.25, jnp), (per,), (tangent,)
-    )
+    worst = lambda p: robust.reduce(p, "worst", 0.25, jnp)
+    value, d = jax.jvp(worst, (per,), (tangent,))
     np.testing.assert_array_equal(value, [4.0, 0.75])
     np.testing.assert_array_equal(
         d, [20.0, 2.0]
     )  # ties: the first worst plant's tangent
-    for fn in (
-        lambda p: robust.reduce(p, "worst", 0.25, jnp),
-        lambda p: metrics.largest(jnp.abs(p), jnp),
-    ):
-        jaxpr = jax.make_jaxpr(lambda p, t, fn=fn: jax.jvp(fn, (p,), (t,)))(
-            per, tangent
-        )
-        assert "eq" not in {e.primitive.name for e in jaxpr.eqns}
-    np.testing.assert_array_equal(metrics.largest(np.asarray(per), np), [4.0, 0.75])
+    jaxpr = jax.make_jaxpr(lambda p, t: jax.jvp(worst, (p,), (t,)))(per, tangent)
+    assert "eq" not in {e.primitive.name for e in jaxpr.eqns}
+    np.testing.assert_array_equal(
+        robust.reduce(np.asarray(per), "worst", 0.25, np), [4.0, 0.75]
+    )
 
 
 @pytest.mark.parametrize(

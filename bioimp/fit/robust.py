@@ -22,9 +22,10 @@ import dataclasses
 import fractions
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
-from bioimp import _checks, metrics, params, robots, sim
+from bioimp import _checks, params, robots, sim
 from bioimp.errors import BioimpError
 
 AGGREGATES = ("mean", "cvar", "worst")
@@ -72,11 +73,26 @@ def reduce(per_plant, how: str, alpha: float, xp):
     25 plants is 7, not the 8 that 0.28 * 25 = 7.000000000000001 would give."""
     if how == "mean":
         return xp.mean(per_plant, axis=1)
-    if how == "worst":  # differentiated through the worst plant's own loss
-        return metrics.largest(per_plant, xp)
+    if how == "worst":
+        return _worst(per_plant, xp)
     k = worst_count(alpha, per_plant.shape[1])
     worst = -xp.sort(-per_plant, axis=1)[:, :k]
     return xp.mean(worst, axis=1)
+
+
+def _worst(per_plant, xp):
+    """The largest loss of each row, differentiated through the plant it is (the first of
+    equal ones).
+
+    `jax.numpy.max`'s derivative finds the maximal elements by comparing each with the maximum
+    for equality. XLA may compute the losses again for that comparison in another fusion,
+    rounded differently in float32 (their multiply-adds contracted otherwise), and then no
+    element compares equal and the derivative is 0 / 0 or x / 0. An index and a gather have no
+    such comparison."""
+    if xp is np:
+        return np.max(per_plant, axis=1)
+    pick = jnp.argmax(per_plant, axis=1)
+    return jnp.take_along_axis(per_plant, pick[:, None], axis=1)[:, 0]
 
 
 def worst_count(alpha: float, n_plants: int) -> int:
