@@ -552,15 +552,59 @@ def test_the_kernels_float32_sincos_is_within_2_ulp(fused):
     np.testing.assert_array_equal(dc, -s)
 
 
-@pytest.mark.parametrize("gradient, traced", [("forward", 2), ("reverse", 3)])
+def test_under_jit_tells_an_outer_jit_from_eager_transformations():
+    from bioimp.sim import _inputs
+
+    seen = []
+    note = lambda x: seen.append(_inputs.under_jit(x)) or x
+    jax.jit(note)(1.0)
+    jax.jit(lambda x: jax.vmap(lambda y: jax.jvp(note, (y,), (y,))[0])(x))(jnp.ones(2))
+    jax.jvp(note, (1.0,), (1.0,))
+    jax.vmap(note)(jnp.ones(2))
+    assert seen == [True, True, False, False]
+    assert not _inputs.under_jit(jnp.ones(2)) and not _inputs.under_jit(None)
+
+
+def test_the_kernels_trace_into_an_outer_jit_and_stay_cached_eagerly(arm, monkeypatch):
+    """Under an outer `jax.jit`, `bioimp.simulate` traces the kernels into that program: the
+    tangent kernel alone, its inputs converted as simulate's own jit converts them (a float64
+    numpy gain where x64 is off becomes float32). Eager `jax.jvp` goes through simulate's jit,
+    which traces the primal too but only once: a second call traces nothing. The values agree
+    either way."""
+    calls = []
+    step = _chain_kernel._Program.step
+    monkeypatch.setattr(
+        _chain_kernel._Program,
+        "step",
+        lambda self, *a: calls.append(1) or step(self, *a),
+    )
+    ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
+    g = _gains(2, 3, jnp.float32)
+    g = dataclasses.replace(g, delta=np.asarray(g.delta, np.float64))
+    t = jnp.ones_like(g.pi)
+    loss = lambda pi: _loss(arm, ref, dataclasses.replace(g, pi=pi), 8, "pallas-jvp")
+    eager = [jax.jvp(loss, (g.pi,), (t,)) for _ in range(2)]
+    assert (
+        len(calls) == 2
+    )  # the forward kernel (the primal) and the tangent kernel, once
+    jitted = jax.jit(lambda pi: jax.jvp(loss, (pi,), (t,)))(g.pi)
+    assert len(calls) == 3  # the tangent kernel alone
+    for got, want in zip(jitted, eager[0], strict=True):
+        assert got.dtype == jnp.float32
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+@pytest.mark.parametrize("gradient, traced", [("forward", 1), ("reverse", 2)])
 def test_a_fits_step_traces_the_kernels_step_once_a_kernel(
     monkeypatch, gradient, traced
 ):
-    """Tracing the pouring fit's step traces the chain's step once for the tangent kernel
-    (forward mode), or once for the reverse kernel, besides once for the forward kernel (JAX
-    traces a jitted custom rule's primal to stage its call): not the tangent kernel a second
-    time for its batching rule. The trace is much of the step's wait on an empty compilation
-    cache (BENCHMARKS.md)."""
+    """Tracing the pouring fit's step traces the chain's step once a kernel it runs: the
+    tangent kernel (forward mode), or the forward kernel that stores the carries and the
+    reverse kernel. Not the tangent kernel a second time for its batching rule, and not the
+    forward kernel as the primal of the custom rule (JAX traces that for a rule called under a
+    jit of its own, so `bioimp.simulate` traces the kernels into an outer jit's program
+    directly, `bioimp.sim._inputs.under_jit`). The trace is much of the step's wait on an
+    empty compilation cache (BENCHMARKS.md)."""
     from bioimp.bench import fitting
     from bioimp.fit import problem as fit_problem
 

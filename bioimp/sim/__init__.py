@@ -50,6 +50,7 @@ from bioimp.sim._inputs import (
     explicit_reference,
     external_force,
     traced,
+    under_jit,
 )
 from bioimp.sim._model import physics_model
 from bioimp.sim._options import (
@@ -490,7 +491,14 @@ def _simulate_jax(
         )
     elif kernel:
         try:
-            metrics, traces = compiled[key](*args)
+            if under_jit(args):
+                # traced into the caller's program: through this call's own jit, JAX would
+                # trace the kernels' primal (the forward kernel) before their derivative rule
+                # under jax.jvp, and drop it (a third of a fit's trace)
+                args = jax.tree_util.tree_map(jax.numpy.asarray, args)
+                metrics, traces = compiled[key].__wrapped__(*args)
+            else:
+                metrics, traces = compiled[key](*args)
         except TypeError as err:  # jax.jvp: the kernels have a reverse-mode rule only
             if "custom_vjp" not in str(err):
                 raise

@@ -18,6 +18,25 @@ def traced(value) -> bool:
     )
 
 
+def under_jit(value) -> bool:
+    """Whether a traced leaf of ``value`` belongs to the trace of an outer `jax.jit` (under
+    any `jax.jvp` or `jax.vmap` within it), rather than to an eager transformation.
+
+    JAX has no public test for this: it walks each tracer's trace and the traces beneath it
+    (their private ``_trace`` and ``parent_trace``), looking for the jit's ``DynamicJaxprTrace``
+    by name. Where a JAX version lacks those attributes it answers False, which only costs a
+    caller the faster path it guards."""
+    for leaf in jax.tree_util.tree_leaves(value):
+        trace = (
+            getattr(leaf, "_trace", None) if isinstance(leaf, jax.core.Tracer) else None
+        )
+        while trace is not None:
+            if type(trace).__name__ == "DynamicJaxprTrace":
+                return True
+            trace = getattr(trace, "parent_trace", None)
+    return False
+
+
 def explicit_reference(reference, n_joints: int, n_steps: int | None, dt: float):
     """Angles and velocities (n_steps, n) from an explicit reference.
 
