@@ -552,6 +552,19 @@ def test_the_kernels_float32_sincos_is_within_2_ulp(fused):
     np.testing.assert_array_equal(dc, -s)
 
 
+def _count_step_traces(monkeypatch) -> list:
+    """A list that grows by one each time a kernel's step (`_chain_kernel._Program.step`) is
+    traced."""
+    calls = []
+    step = _chain_kernel._Program.step
+    monkeypatch.setattr(
+        _chain_kernel._Program,
+        "step",
+        lambda self, *a: calls.append(1) or step(self, *a),
+    )
+    return calls
+
+
 def test_under_jit_tells_an_outer_jit_from_eager_transformations():
     from bioimp.sim import _inputs
 
@@ -571,22 +584,15 @@ def test_the_kernels_trace_into_an_outer_jit_and_stay_cached_eagerly(arm, monkey
     numpy gain where x64 is off becomes float32). Eager `jax.jvp` goes through simulate's jit,
     which traces the primal too but only once: a second call traces nothing. The values agree
     either way."""
-    calls = []
-    step = _chain_kernel._Program.step
-    monkeypatch.setattr(
-        _chain_kernel._Program,
-        "step",
-        lambda self, *a: calls.append(1) or step(self, *a),
-    )
+    calls = _count_step_traces(monkeypatch)
     ref = _reference([0.0, 0.3], [0.4, -0.2], jnp.float32)
     g = _gains(2, 3, jnp.float32)
     g = dataclasses.replace(g, delta=np.asarray(g.delta, np.float64))
     t = jnp.ones_like(g.pi)
     loss = lambda pi: _loss(arm, ref, dataclasses.replace(g, pi=pi), 8, "pallas-jvp")
     eager = [jax.jvp(loss, (g.pi,), (t,)) for _ in range(2)]
-    assert (
-        len(calls) == 2
-    )  # the forward kernel (the primal) and the tangent kernel, once
+    # the forward kernel (the primal) and the tangent kernel, once
+    assert len(calls) == 2
     jitted = jax.jit(lambda pi: jax.jvp(loss, (pi,), (t,)))(g.pi)
     assert len(calls) == 3  # the tangent kernel alone
     for got, want in zip(jitted, eager[0], strict=True):
@@ -610,13 +616,7 @@ def test_a_fits_step_traces_the_kernels_step_once_a_kernel(
 
     kernel = "pallas-jvp" if gradient == "forward" else "pallas"
     monkeypatch.setattr(fit_problem, "_kernel", lambda problem: kernel)
-    calls = []
-    step = _chain_kernel._Program.step
-    monkeypatch.setattr(
-        _chain_kernel._Program,
-        "step",
-        lambda self, *a: calls.append(1) or step(self, *a),
-    )
+    calls = _count_step_traces(monkeypatch)
     problem, published = fitting.fit_problem(20, gradient, "chain")
     z = jnp.zeros((4, len(published)), jnp.float32)
     jaxpr = jax.make_jaxpr(fit_problem._setup(problem))(z).jaxpr
