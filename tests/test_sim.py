@@ -2,6 +2,7 @@
 the paper's gain sets, compilation, transforms, gradients and bad input."""
 
 import dataclasses
+import sys
 
 import chex
 import jax
@@ -982,3 +983,59 @@ def test_gradient_along_random_directions_in_gain_space(seed):
 
         along32 = _projection(jax.grad(loss32)(base32), direction32)
         np.testing.assert_allclose(along32, fd, rtol=1e-2)
+
+
+def _counted(fn, rule: str, passes: dict):
+    """``fn``, counting in ``passes[rule]`` its calls made by the function named ``rule``."""
+
+    def counted(*args, **kwargs):
+        if sys._getframe(1).f_code.co_name == rule:
+            passes[rule] = passes.get(rule, 0) + 1
+        return fn(*args, **kwargs)
+
+    return counted
+
+
+@pytest.mark.parametrize("backend", JAX_BACKENDS)
+def test_the_loops_step_is_batched_and_differentiated_in_one_pass(
+    small_arm, backend, monkeypatch
+):
+    """`jax.lax.scan`'s rules find which parts of the carry vary under `jax.vmap`, carry a
+    non-zero tangent under `jax.jvp`, or are linearized under `jax.grad`, by fixed points that
+    pass over the step again each time a part turns out to vary that did not at the start. The
+    loop's initial carry depends on the gains from the start, so each rule passes over the step
+    once: simulate's vmap over configurations, the tangents' vmap of a fit's or a study's
+    forward mode, the tangent itself, reverse mode's linearization (three passes each without).
+    The rules are JAX's private functions; the test counts their calls from scan's rules."""
+    from jax._src.interpreters import ad, batching
+
+    passes = {}
+    rules = (
+        (batching, "batch_jaxpr", "_scan_batching_rule"),
+        (ad, "jvp_jaxpr", "_scan_jvp"),
+        (ad, "linearize_jaxpr", "_scan_linearize"),
+    )
+    for module, name, rule in rules:
+        if not hasattr(module, name):
+            pytest.skip(f"this JAX has no {module.__name__}.{name}")
+
+        monkeypatch.setattr(module, name, _counted(getattr(module, name), rule, passes))
+    model, reference, _ = small_arm
+    gains = _random_gains(2, seed=3, joints=3)
+
+    def score(scale, n_steps):
+        g = dataclasses.replace(gains, alpha=gains.alpha * scale)
+        m = bioimp.simulate(model, reference, g, n_steps=n_steps, backend=backend)
+        return jnp.sum(m.metrics["rmse"] + m.metrics["effort"])
+
+    tangents = jnp.eye(3, dtype=gains.alpha.dtype)
+    jax.jit(
+        lambda s: jax.vmap(lambda t: jax.jvp(lambda x: score(x, 5), (s,), (t,)))(
+            tangents
+        )
+    ).trace(jnp.ones(3, gains.alpha.dtype))
+    assert passes == {"_scan_batching_rule": 2, "_scan_jvp": 1}
+    passes.clear()
+    # a horizon of its own: JAX caches the tangent program of simulate's jit above
+    jax.jit(jax.grad(lambda x: score(x, 6))).trace(jnp.ones(3, gains.alpha.dtype))
+    assert passes == {"_scan_batching_rule": 1, "_scan_linearize": 1}

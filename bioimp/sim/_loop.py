@@ -59,6 +59,38 @@ class Observation(NamedTuple):
     aux: Any
 
 
+def _batched_from_the_start(carry, inputs):
+    """``carry``'s values, as a function of every floating-point array of ``inputs``.
+
+    `jax.lax.scan` learns which parts of its carry vary under `jax.vmap` (over configurations,
+    or over a fit's or a study's tangents) by a fixed point: it traces the step again each time
+    a part turns out to vary that did not at the start (the state once the torque has moved it,
+    the metrics once the state has). `jax.jvp`'s rule finds the non-zero tangents and
+    `jax.grad`'s the carry it must differentiate the same way. The state, the adaptation and
+    the metrics all come to depend on the gains within a few steps; an initial carry that
+    depends on them from the start (through an exact zero) reaches every fixed point in one
+    trace of the step instead of three (BENCHMARKS.md, "Tracing"). The values are unchanged: the
+    zero is 0 * (a sum of the inputs) where that sum is finite, else 0, and a floating-point
+    part gets it added; any other part (the divergence flags) is selected by a test of it.
+    """
+    leaves = [
+        a
+        for a in jax.tree_util.tree_leaves(inputs)
+        if jnp.issubdtype(jnp.result_type(a), jnp.floating)
+    ]
+    if not leaves:
+        return carry
+    total = sum(jnp.sum(a) for a in leaves)
+    zero = jnp.where(jnp.isfinite(total), total * 0, 0)
+
+    def tie(a):
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            return a + zero.astype(a.dtype)
+        return jnp.where(zero == 0, a, a)
+
+    return jax.tree_util.tree_map(tie, carry)
+
+
 def rollout(
     plant, opts: SimOptions, gains, reference, force, force_weights, plant_params
 ):
@@ -108,12 +140,15 @@ def rollout(
         )
     if opts.truncate_every is not None:
         xs["k"] = jnp.arange(opts.n_steps, dtype=jnp.int32)
-    carry = (
-        physics.initial(q0),
-        ref_state,
-        adaptation.initial_state(gains),
-        metrics.init(gains.alpha, jnp),
+    state, adapt, acc = _batched_from_the_start(
+        (
+            physics.initial(q0),
+            adaptation.initial_state(gains),
+            metrics.init(gains.alpha, jnp),
+        ),
+        (gains, reference, force_weights, plant_params),
     )
+    carry = (state, ref_state, adapt, acc)
 
     def step(carry, x):
         state, ref_state, adapt, acc = carry
