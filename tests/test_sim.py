@@ -1020,7 +1020,11 @@ def test_the_loops_step_is_batched_and_differentiated_in_one_pass(
             pytest.skip(f"this JAX has no {module.__name__}.{name}")
 
         monkeypatch.setattr(module, name, _counted(getattr(module, name), rule, passes))
-    model, reference, _ = small_arm
+    # JAX caches each rule's result for a program: a fresh model gets simulate programs of its
+    # own, and nothing is left from programs that other tests traced
+    model = bioimp.tasks.get(SMALL_ARM_TASK).model()
+    reference = small_arm[1]
+    jax.clear_caches()
     gains = _random_gains(2, seed=3, joints=3)
 
     def score(scale, n_steps):
