@@ -187,11 +187,15 @@ def test_nominal_plant_is_bitwise_the_run_without_one(problem):
 
 
 def test_thread_counts_give_bitwise_the_same_results(problem):
+    """One thread, or the simulations in shares over two threads (several shares each), write
+    the same rows: a share's simulations are its own. The loop is compiled serial (numba's
+    parallel loop took four times as long to compile); the threads are the caller's."""
     model, gains, x_r, x_r_dot = problem
     opts = sim.SimOptions(n_steps=STEPS, trace_every=100)
     one = mujoco_backend.rollout(model, opts, gains, x_r, x_r_dot, nthread=1)
     two = mujoco_backend.rollout(model, opts, gains, x_r, x_r_dot, nthread=2)
     _assert_equal(one, two, 0)
+    assert not _compiled._loop.targetoptions.get("parallel")
 
 
 def test_divergence_is_flagged_by_both_loops(tmp_path):
@@ -326,7 +330,7 @@ def test_tendon_armature_reaches_the_nominal_compensation():
         np.testing.assert_array_equal(nominal[name], plain[name], err_msg=name)
 
 
-def test_runs_from_two_python_threads_take_turns(problem):
+def test_runs_from_two_python_threads_get_their_own_results(problem):
     """Two threads calling the C backend at once get each its own, unmixed results."""
     from concurrent.futures import ThreadPoolExecutor
 

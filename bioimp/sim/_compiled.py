@@ -5,8 +5,11 @@ per control step, so each step pays Python's and numpy's per-call costs on top o
 each simulation runs all of its control steps inside one compiled function: ``mj_step1`` (the
 position and velocity stages at the measured state, which give ``qfrc_bias`` and the end
 effector's pose), the controller, ``mj_step2`` (actuation, acceleration, Euler integration),
-the metric sums; the simulations are spread over threads (``numba.prange``) with the GIL
-released, as `mujoco.rollout` spreads its own. MuJoCo's C functions are called through their
+the metric sums; the simulations are spread over threads in contiguous shares, each thread
+running the compiled loop over its share with the GIL released, as `mujoco.rollout` spreads its
+own. The loop itself is serial: numba compiles it in about a quarter of the time its parallel
+form took (4 s against 15 s on the 2-core host, once per installation: the compile is cached
+on disk). MuJoCo's C functions are called through their
 addresses in the ``libmujoco`` the ``mujoco`` package loads, on the ``mjModel`` / ``mjData``
 that its Python objects own (``_address``, the bindings' pointer to the C struct).
 
@@ -20,11 +23,11 @@ tolerance). This is the law's only second implementation.
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import functools
 import glob
 import os
-import threading
 
 import mujoco
 import numba
@@ -135,9 +138,8 @@ def _size_names() -> tuple[str, ...]:
 
 
 _LAYOUTS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-# numba's fallback thread pool (workqueue, where no OpenMP or TBB is found) aborts the process
-# if two threads launch parallel loops at once; runs from several Python threads take turns
-_RUN_LOCK = threading.Lock()
+# shares a thread: more shares than threads even out simulations that stop early (diverged)
+SHARES_PER_THREAD = 4
 
 
 def layout(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
@@ -276,8 +278,10 @@ def law_step(
     return k, u, v
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def _loop(
+    first,
+    last,
     fns,
     model,
     data_offsets,
@@ -304,7 +308,8 @@ def _loop(
     acc_flags,
     traces,
 ):
-    """Every simulation's control steps (see the module docstring); results in place.
+    """The control steps of simulations ``first`` to ``last - 1`` (see the module docstring);
+    results in place, in those simulations' rows only.
 
     Shapes (B simulations, n joints, T steps): ``fns`` `C_FUNCTIONS`' addresses; ``model`` the
     physics model's address (the nominal model, which the compensation also uses);
@@ -321,14 +326,10 @@ def _loop(
     stiffness_sum, stiffness_last; ``acc_flags`` (B, 2) diverged, out_of_range; ``traces``
     (8, B, T // trace_every or 0, n), `TRACE_FIELDS` order.
     """
-    n_sim = scalars.shape[0]
     n_steps, n = x_r.shape[0], x_r.shape[2]
     n_force = force.shape[1] if force.shape[0] else 0
     own_model = plant[0].shape[0] > 0
-    for sim in numba.prange(n_sim):
-        s = np.int64(
-            sim
-        )  # prange's index is unsigned: it would mix with int64 as float
+    for s in range(first, last):
         m = model
         if (
             own_model
@@ -337,9 +338,7 @@ def _loop(
             for f in range(len(PLANT_FIELDS)):
                 size = plant[f].shape[1]
                 dest = _field(m, model_offsets, f, size)
-                for c in range(
-                    size
-                ):  # element-wise: parfors drop slice stores to C memory
+                for c in range(size):
                     dest[c] = plant[f][s, c]
         d = _call_ptr(fns[F_MAKE], (m,))
         if own_model:
@@ -559,41 +558,47 @@ def rollout(
     acc_flags = np.zeros((n_sim, 2), np.bool_)
     traces = np.zeros((8, n_sim, opts.n_steps // every if every else 0, n))
     data_offsets, model_offsets = layout(model)
-    threads = numba.config.NUMBA_NUM_THREADS
-    threads = threads if nthread <= 0 else min(nthread, threads)
-    with _RUN_LOCK:
-        previous = numba.get_num_threads()
-        numba.set_num_threads(threads)
-        try:
-            _loop(
-                function_addresses(),
-                model._address,
-                data_offsets,
-                model_offsets,
-                fields,
-                friction,
-                comp,
-                model.ntendon > 0,
-                LAW_CODES[opts.law],
-                scalars,
-                joints,
-                x_r,
-                x_r_dot,
-                f64(limits),
-                f64(q_range),
-                float(opts.max_qvel),
-                force,
-                mix,
-                int(site),
-                body,
-                every,
-                acc_scalars,
-                acc_joints,
-                acc_flags,
-                traces,
-            )
-        finally:
-            numba.set_num_threads(previous)
+    args = (
+        function_addresses(),
+        model._address,
+        data_offsets,
+        model_offsets,
+        fields,
+        friction,
+        comp,
+        model.ntendon > 0,
+        LAW_CODES[opts.law],
+        scalars,
+        joints,
+        x_r,
+        x_r_dot,
+        f64(limits),
+        f64(q_range),
+        float(opts.max_qvel),
+        force,
+        mix,
+        int(site),
+        body,
+        every,
+        acc_scalars,
+        acc_joints,
+        acc_flags,
+        traces,
+    )
+    threads = numba.config.NUMBA_NUM_THREADS  # the machine's CPUs, or NUMBA_NUM_THREADS
+    threads = min(threads if nthread <= 0 else min(nthread, threads), n_sim)
+    bounds = np.linspace(0, n_sim, min(n_sim, threads * SHARES_PER_THREAD) + 1)
+    shares = [
+        (int(a), int(b))
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        if int(b) > int(a)
+    ]
+    if threads == 1:
+        _loop(0, n_sim, *args)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            for done in [pool.submit(_loop, a, b, *args) for a, b in shares]:
+                done.result()  # a share's error, raised here
     acc = metrics.MetricsAcc(
         sq_error=acc_scalars[:, 0],
         max_abs_error=acc_scalars[:, 1],
