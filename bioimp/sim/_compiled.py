@@ -587,15 +587,15 @@ def rollout(
     )
     threads = numba.config.NUMBA_NUM_THREADS  # the machine's CPUs, or NUMBA_NUM_THREADS
     threads = min(threads if nthread <= 0 else min(nthread, threads), n_sim)
-    bounds = np.linspace(0, n_sim, min(n_sim, threads * SHARES_PER_THREAD) + 1)
-    shares = [
-        (int(a), int(b))
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
-        if int(b) > int(a)
-    ]
     if threads == 1:
         _loop(0, n_sim, *args)
     else:
+        bounds = np.linspace(0, n_sim, min(n_sim, threads * SHARES_PER_THREAD) + 1)
+        shares = [
+            (int(a), int(b))
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+            if int(b) > int(a)
+        ]
         with concurrent.futures.ThreadPoolExecutor(threads) as pool:
             for done in [pool.submit(_loop, a, b, *args) for a, b in shares]:
                 done.result()  # a share's error, raised here
