@@ -7,9 +7,9 @@ position and velocity stages at the measured state, which give ``qfrc_bias`` and
 effector's pose), the controller, ``mj_step2`` (actuation, acceleration, Euler integration),
 the metric sums; the simulations are spread over threads in contiguous shares, each thread
 running the compiled loop over its share with the GIL released, as `mujoco.rollout` spreads its
-own. The loop itself is serial: numba compiles it in about a quarter of the time its parallel
-form took (4 s against 15 s on the 2-core host, once per installation: the compile is cached
-on disk). MuJoCo's C functions are called through their
+own. The loop itself is serial: numba compiles it in well under half the time its parallel
+form took (a first call of 6-7 s against 14-15 s on the 2-core host, BENCHMARKS.md; once per
+installation, the compile being cached on disk). MuJoCo's C functions are called through their
 addresses in the ``libmujoco`` the ``mujoco`` package loads, on the ``mjModel`` / ``mjData``
 that its Python objects own (``_address``, the bindings' pointer to the C struct).
 
